@@ -1,0 +1,35 @@
+# KalPose — the README's commands. `make test` and `make demo` create the venv if it is missing.
+PYTHON ?= python3
+VENV   := .venv
+BIN    := $(VENV)/bin
+STAMP  := $(VENV)/.installed
+export OMP_NUM_THREADS ?= 1
+
+.PHONY: install test lint pytest demo bench clean
+
+$(STAMP): pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/pip install --quiet --upgrade pip
+	$(BIN)/pip install --quiet -e '.[dev]'
+	touch $(STAMP)
+
+install: $(STAMP)
+
+lint: $(STAMP)
+	$(BIN)/ruff check .
+	$(BIN)/ruff format --check .
+	$(BIN)/mypy kalpose_env agents train
+
+pytest: $(STAMP)
+	$(BIN)/pytest
+
+test: lint pytest
+
+demo: $(STAMP)
+	$(BIN)/kalpose demo --out runs/demo
+
+bench: $(STAMP)
+	$(BIN)/python benchmarks/bench.py --out runs/bench/bench.json
+
+clean:
+	rm -rf runs/demo runs/bench .pytest_cache .mypy_cache .ruff_cache

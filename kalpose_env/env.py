@@ -1,0 +1,349 @@
+"""``KalPose-v0``: one window of noisy vehicle detections per episode, scored against ground truth."""
+
+from __future__ import annotations
+
+import math
+from typing import Any, Final, SupportsFloat
+
+import gymnasium as gym
+import numpy as np
+import numpy.typing as npt
+from gymnasium import spaces
+
+from kalpose_env.cob import CobFn, empirical_cob
+from kalpose_env.geometry import POSE_DIM, POSE_FIELDS, YAW, X, Y, Z
+from kalpose_env.metrics import summarize
+from kalpose_env.windows import WindowsDataset, build_windows
+
+DIRECTIONS: Final[tuple[str, ...]] = ("forward", "backward")
+CONTEXTS: Final[tuple[str, ...]] = ("window", "causal")
+SAMPLINGS: Final[tuple[str, ...]] = ("sequential", "random")
+#: Bound of the pose boxes (metres / radians): wide enough for any detection, finite for samplers.
+POSE_BOUND: Final[float] = 1000.0
+
+ObsType = dict[str, npt.NDArray[np.float32]]
+
+
+class KalPoseEnv(gym.Env[ObsType, npt.NDArray[np.float32]]):
+    """Filter a window of noisy 3D vehicle detections, one frame per step.
+
+    ## Description
+
+    KalPose turns the DeepKalPose task (Di Bella et al., Electronics Letters 2024) into an
+    episodic environment. A vehicle track is cut into windows of ``T`` frames (10 Hz, KITTI
+    camera-2 frame: x right, y down, z forward, metres; yaw = KITTI ``rotation_y``). Each episode
+    streams one window: at step ``k`` the agent sees the detector's measurement of frame ``k``
+    (and, depending on ``context``, the rest of the window) and answers with its estimate of the
+    true pose ``[x, y, z, yaw]`` of that frame. Windows come from one
+    :class:`~kalpose_env.windows.WindowsDataset`, the same arrays the batched trainer and the
+    evaluation read.
+
+    ## Action Space
+
+    ``Box(-1000, 1000, (4,), float32)``: the estimate ``[x, y, z, yaw]`` of the current frame
+    (metres, radians; yaw is compared after wrapping, so any real value is allowed). A wrong shape
+    or a non-finite value raises ``ValueError``.
+
+    ## Observation Space
+
+    A ``Dict`` of float32 arrays, always finite (a missed detection is 0 with ``detected = 0``,
+    never NaN):
+
+    | Key           | Shape  | Meaning                                                          |
+    |---------------|--------|------------------------------------------------------------------|
+    | `measurement` | (4,)   | detected pose of the current frame, 0 if missed                  |
+    | `detected`    | (1,)   | 1 if the detector saw the car in the current frame               |
+    | `window`      | (T, 4) | the window's measurements in stream order (0 where not visible)  |
+    | `window_mask` | (T,)   | 1 where `window` holds a visible detection                       |
+    | `step`        | (1,)   | index k of the current frame in the stream, 0 … T-1              |
+
+    With ``context="window"`` (the paper's offline smoother) the whole window is visible at every
+    step; with ``context="causal"`` (online) entries after step ``k`` are masked out.
+    With ``direction="backward"`` the window is streamed reversed (the paper's S^b).
+
+    ## Rewards
+
+    ``-(|Δx| + |Δy| + |Δz| + 1 - cos Δyaw)`` of the action against the ground truth of the frame:
+    the paper's training loss, so the return is minus the summed supervised loss of the episode.
+
+    ## Starting State
+
+    ``reset`` selects a window: with ``sampling="sequential"`` the windows are visited in order
+    0, 1, 2, … (wrapping; a reset with a ``seed`` restarts at 0), with ``sampling="random"``
+    one is drawn with ``self.np_random``.
+    ``options={"index": i, "direction": "forward"|"backward"}`` picks a window and a direction.
+
+    ## Episode End
+
+    * Termination: all ``T`` frames of the window have been estimated. The final ``info``
+      carries ``episode_metrics`` (ARED, Acc, Mederr, MSE under both protocols) and
+      ``estimates`` (T, 4) in forward time.
+    * Truncation: never (the episode length is fixed at ``T``).
+
+    ``info`` of every step describes the frame the action estimated: ``gt`` (4,), ``depth``,
+    ``occlusion``, ``truncation``, ``detected``, ``frame`` (index in forward time), ``index``
+    (window), ``direction`` and ``ids`` (source, sequence, track, first frame).
+
+    ## Arguments
+
+    ```python
+    import gymnasium as gym
+    import kalpose_env  # registers KalPose-v0
+
+    env = gym.make("KalPose-v0", source="synthetic", detector="mono", window=20,
+                   split="subtrain", direction="forward", context="window",
+                   sampling="sequential", render_mode=None)
+    ```
+
+    * ``source``: ``synthetic`` (default, embedded), ``linear-gaussian`` or ``kitti``.
+    * ``detector``: ``mono`` (default), ``gaussian`` or ``file`` (with ``detections=DIR``).
+    * ``window``, ``stride``, ``split`` (``subtrain``, ``subval``, ``all``), ``data_seed``:
+      passed to :func:`~kalpose_env.windows.build_windows` together with any extra keyword
+      (``kitti_root``, ``sequences``, ``detections``, ``score_threshold``, ...).
+    * ``dataset``: a ready :class:`~kalpose_env.windows.WindowsDataset` (overrides the above).
+    * ``direction``, ``context``, ``sampling``: see above. ``render_mode``: ``ansi`` or
+      ``rgb_array``.
+
+    ## Version History
+
+    * v0: initial release.
+    """
+
+    metadata: dict[str, Any] = {"render_modes": ["ansi", "rgb_array"], "render_fps": 10}  # noqa: RUF012
+
+    def __init__(
+        self,
+        source: str = "synthetic",
+        detector: str | None = None,
+        window: int = 20,
+        stride: int = 1,
+        split: str = "subtrain",
+        data_seed: int = 0,
+        direction: str = "forward",
+        context: str = "window",
+        sampling: str = "sequential",
+        render_mode: str | None = None,
+        dataset: WindowsDataset | None = None,
+        **options: Any,
+    ) -> None:
+        for kind, value, valid in (
+            ("direction", direction, DIRECTIONS),
+            ("context", context, CONTEXTS),
+            ("sampling", sampling, SAMPLINGS),
+        ):
+            if value not in valid:
+                raise ValueError(f"unknown {kind} {value!r}; valid: {', '.join(valid)}")
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise ValueError(f"unknown render_mode {render_mode!r}; valid: {self.metadata['render_modes']}")
+        self.dataset = (
+            dataset
+            if dataset is not None
+            else build_windows(source, detector, window, stride, split, data_seed, **options)
+        )
+        self.direction = direction
+        self.context = context
+        self.sampling = sampling
+        self.render_mode = render_mode
+        t = self.dataset.window
+        self.T = t
+        bound = np.float32(POSE_BOUND)
+        self.observation_space: spaces.Dict = spaces.Dict(  # type: ignore[assignment]
+            {
+                "measurement": spaces.Box(-bound, bound, (POSE_DIM,), np.float32),
+                "detected": spaces.Box(0.0, 1.0, (1,), np.float32),
+                "window": spaces.Box(-bound, bound, (t, POSE_DIM), np.float32),
+                "window_mask": spaces.Box(0.0, 1.0, (t,), np.float32),
+                "step": spaces.Box(0.0, float(t - 1), (1,), np.float32),
+            }
+        )
+        self.action_space = spaces.Box(-bound, bound, (POSE_DIM,), np.float32)
+        # Episode state (set by reset).
+        self._next_index = 0
+        self._index = -1
+        self._ep_direction = direction
+        self._k = 0
+        self._meas = np.zeros((t, POSE_DIM), np.float32)
+        self._det = np.zeros(t, np.float32)
+        self._gt = np.zeros((t, POSE_DIM), np.float64)
+        self._win = np.zeros((t, POSE_DIM), np.float32)
+        self._mask = np.zeros(t, np.float32)
+        self._est = np.zeros((t, POSE_DIM), np.float64)
+        self._order = np.arange(t)
+
+    # ------------------------------------------------------------------ episode control
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[ObsType, dict[str, Any]]:
+        super().reset(seed=seed)
+        options = options or {}
+        if seed is not None:
+            self._next_index = 0  # a seeded reset restarts the sequential order: reproducible
+        n = self.dataset.n_windows
+        if "index" in options:
+            index = int(options["index"])
+            if not 0 <= index < n:
+                raise ValueError(f"options['index'] must be in [0, {n}), got {index}")
+        elif self.sampling == "random":
+            index = int(self.np_random.integers(n))
+        else:
+            index = self._next_index % n
+            self._next_index = index + 1
+        direction = str(options.get("direction", self.direction))
+        if direction not in DIRECTIONS:
+            raise ValueError(f"unknown direction {direction!r}; valid: {', '.join(DIRECTIONS)}")
+        self._index, self._ep_direction, self._k = index, direction, 0
+        t = self.T
+        self._order = np.arange(t) if direction == "forward" else np.arange(t - 1, -1, -1)
+        ds = self.dataset
+        self._meas = ds.meas[index][self._order].astype(np.float32)
+        self._det = ds.detected[index][self._order].astype(np.float32)
+        self._meas[self._det == 0] = 0.0
+        self._gt = np.asarray(ds.gt[index][self._order], dtype=np.float64)
+        self._est = np.zeros((t, POSE_DIM), np.float64)
+        if self.context == "window":
+            self._win = self._meas.copy()
+            self._mask = self._det.copy()
+        else:
+            self._win = np.zeros((t, POSE_DIM), np.float32)
+            self._mask = np.zeros(t, np.float32)
+            self._reveal(0)
+        return self._obs(), {"index": index, "direction": direction, "ids": ds.ids(index)}
+
+    def _reveal(self, k: int) -> None:
+        self._win[k] = self._meas[k]
+        self._mask[k] = self._det[k]
+
+    def _obs(self) -> ObsType:
+        k = min(self._k, self.T - 1)
+        return {
+            "measurement": self._meas[k].copy(),
+            "detected": self._det[k : k + 1].copy(),
+            "window": self._win.copy(),
+            "window_mask": self._mask.copy(),
+            "step": np.array([k], dtype=np.float32),
+        }
+
+    def step(self, action: npt.ArrayLike) -> tuple[ObsType, SupportsFloat, bool, bool, dict[str, Any]]:
+        if self._index < 0:
+            raise RuntimeError("call reset() before step()")
+        if self._k >= self.T:
+            raise RuntimeError("the episode has terminated; call reset()")
+        a = np.asarray(action, dtype=np.float64)
+        if a.shape != (POSE_DIM,):
+            a = a.reshape(-1) if a.size == POSE_DIM else a
+            if a.shape != (POSE_DIM,):
+                raise ValueError(
+                    f"action must have shape ({POSE_DIM},) = {list(POSE_FIELDS)}, got {np.shape(action)}"
+                )
+        if not np.all(np.isfinite(a)):
+            raise ValueError(f"action must be finite, got {a.tolist()}")
+        k = self._k
+        g = self._gt[k]
+        reward = -(abs(a[X] - g[X]) + abs(a[Y] - g[Y]) + abs(a[Z] - g[Z]) + 1.0 - math.cos(a[YAW] - g[YAW]))
+        self._est[k] = a
+        frame = int(self._order[k])
+        ds = self.dataset
+        i = self._index
+        info: dict[str, Any] = {
+            "gt": g.copy(),
+            "depth": float(ds.depth[i, frame]),
+            "occlusion": int(ds.occlusion[i, frame]),
+            "truncation": float(ds.truncation[i, frame]),
+            "detected": bool(self._det[k] > 0),
+            "frame": frame,
+            "index": i,
+            "direction": self._ep_direction,
+            "ids": ds.ids(i),
+        }
+        self._k = k + 1
+        terminated = self._k >= self.T
+        if terminated:
+            est_fwd = self.estimates()
+            info["estimates"] = est_fwd
+            info["episode_metrics"] = {
+                "detected": summarize(est_fwd, ds.gt[i], ds.detected[i]),
+                "all": summarize(est_fwd, ds.gt[i]),
+            }
+        elif self.context == "causal":
+            self._reveal(self._k)
+        return self._obs(), float(reward), terminated, False, info
+
+    def estimates(self) -> npt.NDArray[np.float64]:
+        """The actions of the current episode so far, (T, 4) in forward time (0 where not yet)."""
+        out = np.zeros_like(self._est)
+        out[self._order] = self._est
+        return out
+
+    # ------------------------------------------------------------------ rendering
+    def render(self) -> str | npt.NDArray[np.uint8] | None:  # type: ignore[override]
+        from kalpose_env import render
+
+        if self.render_mode is None:
+            gym.logger.warn("render() called without a render_mode; pass render_mode=...")
+            return None
+        if self.render_mode == "ansi":
+            return render.ansi_row(self)
+        return render.birdseye(self)
+
+
+class BidirectionalEpisodes(gym.Wrapper[ObsType, npt.NDArray[np.float32], ObsType, npt.NDArray[np.float32]]):
+    """Run the forward and then the backward episode of each window and combine them with a COB.
+
+    Episodes alternate: ``reset()`` starts the forward episode of a window, the next ``reset()``
+    the backward episode of the *same* window. When the backward episode terminates, ``info``
+    holds ``combined`` (T, 4) in forward time, ``cob_choice`` (the weight of the backward
+    branch), ``forward`` and ``backward`` estimates and ``combined_metrics`` under both
+    protocols. The COB is pluggable (default: the paper's empirical rule,
+    :func:`kalpose_env.cob.empirical_cob`). Each branch is its own episode, so recurrent
+    policies see ``episode_start`` at the start of each branch.
+    """
+
+    def __init__(self, env: gym.Env[ObsType, npt.NDArray[np.float32]], cob: CobFn = empirical_cob) -> None:
+        super().__init__(env)
+        self.cob = cob
+        self._pending: tuple[int, npt.NDArray[np.float64]] | None = None
+        self._phase = "forward"
+
+    @property
+    def base(self) -> KalPoseEnv:
+        env = self.env.unwrapped
+        assert isinstance(env, KalPoseEnv)
+        return env
+
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[ObsType, dict[str, Any]]:
+        opts = dict(options or {})
+        if self._phase == "backward" and self._pending is not None and "index" not in opts:
+            opts["index"] = self._pending[0]
+            opts["direction"] = "backward"
+        else:
+            opts["direction"] = "forward"
+            self._phase = "forward"
+            self._pending = None
+        obs, info = self.env.reset(seed=seed, options=opts)
+        info["branch"] = opts["direction"]
+        return obs, info
+
+    def step(
+        self, action: npt.NDArray[np.float32]
+    ) -> tuple[ObsType, SupportsFloat, bool, bool, dict[str, Any]]:
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        if terminated:
+            if info["direction"] == "forward":
+                self._pending = (int(info["index"]), np.asarray(info["estimates"]))
+                self._phase = "backward"
+            elif self._pending is not None and self._pending[0] == info["index"]:
+                ds = self.base.dataset
+                i = int(info["index"])
+                fwd, bwd = self._pending[1][None], np.asarray(info["estimates"])[None]
+                combined, choice = self.cob(fwd, bwd, ds.meas[i : i + 1], ds.detected[i : i + 1])
+                info["forward"], info["backward"] = fwd[0], bwd[0]
+                info["combined"], info["cob_choice"] = combined[0], float(choice[0])
+                info["combined_metrics"] = {
+                    "detected": summarize(combined[0], ds.gt[i], ds.detected[i]),
+                    "all": summarize(combined[0], ds.gt[i]),
+                }
+                self._pending = None
+                self._phase = "forward"
+        return obs, reward, terminated, truncated, info

@@ -1,0 +1,253 @@
+"""KITTI tracking: reading ``label_02`` ground truth and detection result files, and association.
+
+Label line (17 fields, space separated)::
+
+    frame track_id type truncated occluded alpha x1 y1 x2 y2 h w l x y z rotation_y
+
+Detection result line (KITTI tracking result format, 18 fields; ``track_id`` may be -1)::
+
+    frame track_id type truncated occluded alpha x1 y1 x2 y2 h w l x y z rotation_y score
+
+Only ``Car`` objects are used. A gap in a GT track splits it (a window never spans a missing frame).
+Malformed lines raise :class:`KittiFormatError` naming ``file:line``.
+
+The ``file`` detector associates detections to GT Car tracks frame by frame with the Hungarian
+algorithm on 3D centre distance, gated at ``max(gate_m, gate_rel * z_gt)`` (monocular depth error
+grows with depth); a GT frame left unmatched is a missed detection.
+"""
+
+from __future__ import annotations
+
+from collections import defaultdict
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Final
+
+import numpy as np
+import numpy.typing as npt
+from scipy.optimize import linear_sum_assignment
+
+from kalpose_env.geometry import KITTI_FX, POSE_DIM
+from kalpose_env.tracks import Track, split_at_gaps
+
+FloatArray = npt.NDArray[np.float64]
+BoolArray = npt.NDArray[np.bool_]
+
+#: Focal length of P2 per KITTI tracking training sequence (from the calibration files).
+SEQUENCE_FX: Final[dict[int, float]] = {15: 707.0493, 19: 718.3351, 20: 718.856}
+CAR: Final[str] = "Car"
+N_LABEL_FIELDS: Final[int] = 17
+N_RESULT_FIELDS: Final[int] = 18
+
+
+class KittiFormatError(ValueError):
+    """A malformed KITTI label or detection line; the message starts with ``file:line``."""
+
+
+@dataclass(frozen=True)
+class KittiObjects:
+    """Parsed rows of one file (only the requested types), as arrays."""
+
+    frame: npt.NDArray[np.int64]
+    track_id: npt.NDArray[np.int64]
+    truncated: FloatArray
+    occluded: npt.NDArray[np.int64]
+    dims: FloatArray  # (n, 3) h, w, l
+    pose: FloatArray  # (n, 4) x, y, z, rotation_y
+    score: FloatArray
+
+    def __len__(self) -> int:
+        return len(self.frame)
+
+
+def parse_kitti_file(path: Path, with_score: bool, types: Iterable[str] = (CAR,)) -> KittiObjects:
+    """Parse a label (17 fields) or result (18 fields) file, keeping rows whose type is in ``types``.
+
+    Raises:
+        FileNotFoundError: if ``path`` does not exist.
+        KittiFormatError: on a line with the wrong number of fields or a non-numeric value.
+    """
+    want = set(types)
+    n_fields = N_RESULT_FIELDS if with_score else N_LABEL_FIELDS
+    rows: list[list[float]] = []
+    text = path.read_text(encoding="utf-8", errors="replace")
+    for lineno, line in enumerate(text.splitlines(), start=1):
+        parts = line.split()
+        if not parts:
+            continue
+        if len(parts) not in (n_fields, n_fields + 1) or (not with_score and len(parts) != n_fields):
+            raise KittiFormatError(
+                f"{path}:{lineno}: expected {n_fields} fields "
+                f"({'result' if with_score else 'label'} format), got {len(parts)}: {line.strip()!r}"
+            )
+        if parts[2] not in want:
+            continue
+        try:
+            vals = [float(p) for i, p in enumerate(parts) if i != 2]
+        except ValueError as exc:
+            raise KittiFormatError(f"{path}:{lineno}: non-numeric field ({exc}): {line.strip()!r}") from None
+        if not all(np.isfinite(vals)):
+            raise KittiFormatError(f"{path}:{lineno}: non-finite value: {line.strip()!r}")
+        if vals[0] < 0 or vals[0] != int(vals[0]):
+            raise KittiFormatError(f"{path}:{lineno}: frame must be a non-negative integer: {parts[0]!r}")
+        rows.append(vals)
+    if not rows:
+        a = np.zeros((0, n_fields - 1))
+    else:
+        a = np.asarray(rows, dtype=np.float64)
+    # columns after removing 'type': 0 frame 1 id 2 trunc 3 occ 4 alpha 5-8 bbox 9 h 10 w 11 l
+    # 12 x 13 y 14 z 15 ry [16 score]
+    return KittiObjects(
+        frame=a[:, 0].astype(np.int64),
+        track_id=a[:, 1].astype(np.int64),
+        truncated=np.clip(a[:, 2], 0.0, 1.0),
+        occluded=np.clip(a[:, 3], 0, 3).astype(np.int64),
+        dims=a[:, 9:12].copy(),
+        pose=a[:, 12:16].copy(),
+        score=a[:, 16].copy() if with_score else np.ones(len(a)),
+    )
+
+
+def label_path(root: Path, sequence: int) -> Path:
+    return root / "label_02" / f"{sequence:04d}.txt"
+
+
+def load_kitti_tracks(root: Path, sequences: Sequence[int]) -> list[Track]:
+    """Car tracks of the given sequences from ``root/label_02``, split at gaps.
+
+    Raises:
+        FileNotFoundError: naming the path tried and ``KALPOSE_KITTI_ROOT`` when the root or a
+            label file is missing.
+    """
+    if not (root / "label_02").is_dir():
+        raise FileNotFoundError(
+            f"KITTI tracking labels not found: {root / 'label_02'} does not exist "
+            f"(resolved from {root}); pass kitti_root=... / --kitti-root or set KALPOSE_KITTI_ROOT"
+        )
+    tracks: list[Track] = []
+    for seq in sequences:
+        path = label_path(root, seq)
+        if not path.is_file():
+            raise FileNotFoundError(
+                f"KITTI label file not found: {path} (set KALPOSE_KITTI_ROOT or kitti_root)"
+            )
+        obj = parse_kitti_file(path, with_score=False)
+        fx = SEQUENCE_FX.get(int(seq), KITTI_FX)
+        for tid in np.unique(obj.track_id):
+            sel = obj.track_id == tid
+            frames = obj.frame[sel]
+            if len(np.unique(frames)) != len(frames):
+                raise KittiFormatError(f"{path}: track {tid} has two boxes in one frame")
+            tracks.extend(
+                split_at_gaps(
+                    int(seq),
+                    int(tid),
+                    frames,
+                    obj.pose[sel],
+                    obj.occluded[sel],
+                    obj.truncated[sel],
+                    obj.dims[sel],
+                    fx=fx,
+                )
+            )
+    return tracks
+
+
+@dataclass
+class AssociationStats:
+    """How the detections of a file detector matched the GT Car frames."""
+
+    gt_frames: int = 0
+    matched: int = 0
+    detections: int = 0
+    unmatched_detections: int = 0
+    sum_dist: float = 0.0
+    missing_files: list[str] = field(default_factory=list)
+
+    @property
+    def recall(self) -> float:
+        return self.matched / self.gt_frames if self.gt_frames else float("nan")
+
+    def summary(self) -> str:
+        mean = self.sum_dist / self.matched if self.matched else float("nan")
+        miss = f", missing files: {', '.join(self.missing_files)}" if self.missing_files else ""
+        return (
+            f"association: {self.matched}/{self.gt_frames} GT car frames matched "
+            f"(recall {self.recall:.3f}), {self.detections} detections, "
+            f"{self.unmatched_detections} unmatched (false positives or other objects), "
+            f"mean centre distance {mean:.2f} m{miss}"
+        )
+
+
+class FileDetector:
+    """Real detections from per-sequence KITTI tracking result files (``DIR/0000.txt`` ...)."""
+
+    name = "file"
+
+    def __init__(
+        self,
+        directory: Path,
+        score_threshold: float = 0.0,
+        gate_m: float = 3.0,
+        gate_rel: float = 0.15,
+        types: Sequence[str] = (CAR,),
+    ) -> None:
+        if not directory.is_dir():
+            raise FileNotFoundError(f"detections directory not found: {directory}")
+        self.directory = directory
+        self.score_threshold = float(score_threshold)
+        self.gate_m = float(gate_m)
+        self.gate_rel = float(gate_rel)
+        self.types = tuple(types)
+        self.stats = AssociationStats()
+
+    def detect(self, tracks: Sequence[Track], seed: int) -> list[tuple[FloatArray, BoolArray]]:
+        """Associate detections to ``tracks`` frame by frame; ``seed`` is unused (real data)."""
+        del seed
+        self.stats = AssociationStats()
+        out: list[tuple[FloatArray, BoolArray]] = [
+            (np.zeros((len(t), POSE_DIM)), np.zeros(len(t), dtype=bool)) for t in tracks
+        ]
+        by_seq: dict[int, list[int]] = defaultdict(list)
+        for i, t in enumerate(tracks):
+            by_seq[t.sequence].append(i)
+        for seq, members in by_seq.items():
+            path = self.directory / f"{seq:04d}.txt"
+            if not path.is_file():
+                self.stats.missing_files.append(path.name)
+                self.stats.gt_frames += sum(len(tracks[i]) for i in members)
+                continue
+            det = parse_kitti_file(path, with_score=True, types=self.types)
+            keep = det.score >= self.score_threshold
+            det_frame, det_pose = det.frame[keep], det.pose[keep]
+            self.stats.detections += int(keep.sum())
+            gt_by_frame: dict[int, list[tuple[int, int]]] = defaultdict(list)
+            for i in members:
+                for k, f in enumerate(tracks[i].frames):
+                    gt_by_frame[int(f)].append((i, k))
+            det_order = np.argsort(det_frame, kind="stable")
+            det_frame, det_pose = det_frame[det_order], det_pose[det_order]
+            bounds = np.searchsorted(det_frame, np.arange(det_frame.max() + 2 if len(det_frame) else 1))
+            for f, gts in gt_by_frame.items():
+                self.stats.gt_frames += len(gts)
+                if f + 1 >= len(bounds):
+                    continue
+                d = det_pose[bounds[f] : bounds[f + 1]]
+                if len(d) == 0:
+                    continue
+                g = np.stack([tracks[i].gt[k] for i, k in gts])
+                dist = np.linalg.norm(g[:, None, :3] - d[None, :, :3], axis=-1)
+                gate = np.maximum(self.gate_m, self.gate_rel * np.abs(g[:, 2]))[:, None]
+                cost = np.where(dist <= gate, dist, 1e6)
+                rows, cols = linear_sum_assignment(cost)
+                for r, c in zip(rows, cols, strict=True):
+                    if cost[r, c] >= 1e6:
+                        continue
+                    i, k = gts[r]
+                    out[i][0][k] = d[c]
+                    out[i][1][k] = True
+                    self.stats.matched += 1
+                    self.stats.sum_dist += float(dist[r, c])
+            self.stats.unmatched_detections = self.stats.detections - self.stats.matched
+        return out

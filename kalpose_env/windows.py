@@ -1,0 +1,361 @@
+"""The windows dataset: the single source of truth for the env, the trainer and the evaluation.
+
+``build_windows(source, detector, window, stride, split, seed)`` produces a :class:`WindowsDataset`
+of N windows of T frames cut (stride ``stride``, the paper uses 1) from ground-truth tracks, with
+measurements from a detector model. A window never spans a frame without ground truth, because
+tracks are split at gaps before cutting. The same arguments always give the same arrays.
+
+Arrays (N windows, T frames):
+
+=============== ============ =========================================================
+``gt``          (N, T, 4)    ground-truth pose [x, y, z, yaw] (float64)
+``meas``        (N, T, 4)    detected pose; 0 where the detector missed the car
+``detected``    (N, T)       detector saw the car (bool)
+``depth``       (N, T)       ground-truth depth z, metres
+``occlusion``   (N, T)       KITTI occlusion level 0 visible … 3 fully occluded / unknown
+``truncation``  (N, T)       truncated fraction 0..1
+``dims``        (N, T, 3)    box [h, w, l], metres
+``sequence``    (N,)         sequence index;  ``track`` (N,) track id;  ``first_frame`` (N,)
+=============== ============ =========================================================
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Sequence
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any, Final
+
+import numpy as np
+import numpy.typing as npt
+
+from kalpose_env.detectors import Detector, GaussianDetector
+from kalpose_env.geometry import POSE_DIM, Z
+from kalpose_env.linear_gaussian import LinearGaussianModel, linear_gaussian_tracks
+from kalpose_env.tracks import Track
+
+FloatArray = npt.NDArray[np.float64]
+
+SOURCES: Final[tuple[str, ...]] = ("synthetic", "linear-gaussian", "kitti")
+DETECTORS: Final[tuple[str, ...]] = ("gaussian", "mono", "file")
+SPLITS: Final[tuple[str, ...]] = ("subtrain", "subval", "all")
+#: Sequences of the qd-3dt ``subval`` split (KITTI tracking training set); also used by
+#: the synthetic source, whose 21 scenes mirror KITTI's 21 sequences.
+SUBVAL_SEQUENCES: Final[tuple[int, ...]] = (1, 4, 11, 12, 13, 14, 15, 18)
+N_SEQUENCES: Final[int] = 21
+DEFAULT_KITTI_ROOT: Final[str] = "../shared/data/kitti_tracking"
+KITTI_ROOT_ENV: Final[str] = "KALPOSE_KITTI_ROOT"
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """A named (source, detector, default split) triple used by ``kalpose compare``."""
+
+    source: str
+    detector: str
+    split: str
+
+
+SCENARIOS: Final[dict[str, Scenario]] = {
+    "synthetic-mono": Scenario("synthetic", "mono", "subval"),
+    "linear-gaussian": Scenario("linear-gaussian", "gaussian", "subval"),
+    "kitti-mono": Scenario("kitti", "mono", "subval"),
+    "kitti-file": Scenario("kitti", "file", "subval"),
+}
+
+
+def _check_choice(kind: str, value: str, valid: Sequence[str]) -> None:
+    if value not in valid:
+        raise ValueError(f"unknown {kind} {value!r}; valid {kind}s: {', '.join(valid)}")
+
+
+def split_sequences(split: str, n_sequences: int = N_SEQUENCES) -> list[int]:
+    """Sequence indices of a split: ``subval`` (qd-3dt), ``subtrain`` (the rest) or ``all``."""
+    _check_choice("split", split, SPLITS)
+    every = list(range(n_sequences))
+    if split == "all":
+        return every
+    if split == "subval":
+        return [s for s in every if s in SUBVAL_SEQUENCES]
+    return [s for s in every if s not in SUBVAL_SEQUENCES]
+
+
+def kitti_root(root: str | os.PathLike[str] | None = None) -> Path:
+    """Resolve the KITTI tracking root: argument, else ``$KALPOSE_KITTI_ROOT``, else the default."""
+    if root is not None:
+        return Path(root)
+    env = os.environ.get(KITTI_ROOT_ENV)
+    if env:
+        return Path(env)
+    return Path(DEFAULT_KITTI_ROOT)
+
+
+@dataclass(frozen=True)
+class WindowsConfig:
+    """Everything that determines a windows dataset (hashable: used as a cache key)."""
+
+    source: str = "synthetic"
+    detector: str = "mono"
+    window: int = 20
+    stride: int = 1
+    split: str = "all"
+    seed: int = 0
+    options: tuple[tuple[str, Any], ...] = ()
+
+
+@dataclass(frozen=True, eq=False)
+class WindowsDataset:
+    """N windows of T frames; see the module docstring for the arrays."""
+
+    gt: FloatArray
+    meas: FloatArray
+    detected: npt.NDArray[np.bool_]
+    depth: FloatArray
+    occlusion: npt.NDArray[np.int8]
+    truncation: npt.NDArray[np.float32]
+    dims: npt.NDArray[np.float32]
+    sequence: npt.NDArray[np.int64]
+    track: npt.NDArray[np.int64]
+    first_frame: npt.NDArray[np.int64]
+    config: WindowsConfig = field(default_factory=WindowsConfig)
+    model: LinearGaussianModel | None = None
+    reversed_time: bool = False
+
+    @property
+    def source(self) -> str:
+        return self.config.source
+
+    @property
+    def n_windows(self) -> int:
+        return int(self.gt.shape[0])
+
+    @property
+    def window(self) -> int:
+        return int(self.gt.shape[1])
+
+    def __len__(self) -> int:
+        return self.n_windows
+
+    def ids(self, i: int) -> dict[str, Any]:
+        """The identifiers of window ``i``: source, sequence, track and first frame."""
+        return {
+            "source": self.source,
+            "sequence": int(self.sequence[i]),
+            "track": int(self.track[i]),
+            "first_frame": int(self.first_frame[i]),
+        }
+
+    def subset(self, index: npt.ArrayLike) -> WindowsDataset:
+        """The windows selected by ``index`` (an int array or a boolean mask)."""
+        idx = np.asarray(index)
+        return replace(
+            self,
+            **{name: getattr(self, name)[idx] for name in _PER_WINDOW},
+        )
+
+    def reversed(self) -> WindowsDataset:
+        """Time-reversed windows (the paper's backward input S^b): frame k ↔ frame T-1-k."""
+        rev = {name: getattr(self, name)[:, ::-1].copy() for name in _PER_FRAME}
+        return replace(self, **rev, reversed_time=not self.reversed_time)
+
+    def mean_substituted(self) -> FloatArray:
+        """Measurements with missed frames replaced by the mean of the window's valid ones.
+
+        This is the paper's handling of missed detections. A window with no detection at all
+        falls back to zeros (there is nothing to average).
+        """
+        return mean_substitute(self.meas, self.detected)
+
+
+_PER_FRAME = ("gt", "meas", "detected", "depth", "occlusion", "truncation", "dims")
+_PER_WINDOW = (*_PER_FRAME, "sequence", "track", "first_frame")
+
+
+def mean_substitute(meas: FloatArray, detected: npt.NDArray[np.bool_]) -> FloatArray:
+    """Replace missed frames of each window by the mean of its detected frames (paper).
+
+    ``meas`` (..., T, 4), ``detected`` (..., T). The yaw is averaged as an angle
+    (``atan2`` of the mean sine and cosine) so that ±π does not average to 0.
+    """
+    m = np.asarray(meas, dtype=np.float64)
+    d = np.asarray(detected, dtype=bool)[..., None]
+    cnt = d.sum(axis=-2, keepdims=True)
+    safe = np.maximum(cnt, 1)
+    mean = np.where(d, m, 0.0).sum(axis=-2, keepdims=True) / safe
+    yaw = m[..., 3:4]
+    s = np.where(d, np.sin(yaw), 0.0).sum(axis=-2, keepdims=True)
+    c = np.where(d, np.cos(yaw), 0.0).sum(axis=-2, keepdims=True)
+    mean[..., 3:4] = np.arctan2(s, c)
+    mean = np.where(cnt > 0, mean, 0.0)
+    return np.where(d, m, mean)
+
+
+def cut_windows(
+    tracks: Sequence[Track],
+    detections: Sequence[tuple[FloatArray, npt.NDArray[np.bool_]]],
+    window: int,
+    stride: int,
+    config: WindowsConfig,
+    model: LinearGaussianModel | None = None,
+) -> WindowsDataset:
+    """Cut every track of at least ``window`` frames into windows (vectorised per track)."""
+    if window < 1:
+        raise ValueError(f"window must be >= 1, got {window}")
+    if stride < 1:
+        raise ValueError(f"stride must be >= 1, got {stride}")
+    parts: dict[str, list[np.ndarray]] = {name: [] for name in _PER_WINDOW}
+    for tr, (meas, det) in zip(tracks, detections, strict=True):
+        n = len(tr)
+        if n < window:
+            continue
+        starts = np.arange(0, n - window + 1, stride)
+        idx = starts[:, None] + np.arange(window)[None, :]
+        meas = np.where(det[:, None], meas, 0.0)
+        parts["gt"].append(tr.gt[idx])
+        parts["meas"].append(meas[idx])
+        parts["detected"].append(det[idx])
+        parts["depth"].append(tr.gt[idx, Z])
+        parts["occlusion"].append(tr.occlusion[idx])
+        parts["truncation"].append(tr.truncation[idx])
+        parts["dims"].append(tr.dims[idx])
+        parts["sequence"].append(np.full(len(starts), tr.sequence))
+        parts["track"].append(np.full(len(starts), tr.track_id))
+        parts["first_frame"].append(tr.frames[starts])
+    if not parts["gt"]:
+        raise ValueError(
+            f"no track of {config.source!r} (split {config.split!r}) is at least "
+            f"{window} frames long: the windows dataset would be empty"
+        )
+    cat = {name: np.concatenate(v, axis=0) for name, v in parts.items()}
+    return WindowsDataset(
+        gt=cat["gt"].astype(np.float64),
+        meas=cat["meas"].astype(np.float64),
+        detected=cat["detected"].astype(bool),
+        depth=cat["depth"].astype(np.float64),
+        occlusion=cat["occlusion"].astype(np.int8),
+        truncation=cat["truncation"].astype(np.float32),
+        dims=cat["dims"].astype(np.float32),
+        sequence=cat["sequence"].astype(np.int64),
+        track=cat["track"].astype(np.int64),
+        first_frame=cat["first_frame"].astype(np.int64),
+        config=config,
+        model=model,
+    )
+
+
+def make_tracks(
+    source: str, split: str, seed: int, window: int, **options: Any
+) -> tuple[list[Track], LinearGaussianModel | None]:
+    """Ground-truth tracks of one source and split (see the ``Sources`` in the README)."""
+    _check_choice("source", source, SOURCES)
+    _check_choice("split", split, SPLITS)
+    if source == "linear-gaussian":
+        return linear_gaussian_tracks(
+            split,
+            seed,
+            length=int(options.get("track_length", window)),
+            n_tracks=int(options.get("n_tracks", 2000)),
+        )
+    if source == "synthetic":
+        from kalpose_env.scenes import synthetic_tracks
+
+        seqs = options.get("sequences") or split_sequences(split)
+        return synthetic_tracks(seqs, seed=seed), None
+    from kalpose_env.kitti import load_kitti_tracks
+
+    seqs = options.get("sequences") or split_sequences(split)
+    return load_kitti_tracks(kitti_root(options.get("kitti_root")), seqs), None
+
+
+def make_detector(name: str, source: str, model: LinearGaussianModel | None, **options: Any) -> Detector:
+    """A detector by name; ``options`` go to its constructor (see :mod:`kalpose_env.detectors`)."""
+    _check_choice("detector", name, DETECTORS)
+    kwargs = dict(options.get("detector_kwargs") or {})
+    if name == "gaussian":
+        if model is not None:
+            kwargs.setdefault("std", model.meas_std)
+            kwargs.setdefault("wrap_yaw", False)
+        return GaussianDetector(**kwargs)
+    if name == "mono":
+        from kalpose_env.detectors import MonoDetector
+
+        return MonoDetector(**kwargs)
+    if source != "kitti":
+        raise ValueError("the 'file' detector reads KITTI tracking result files: use source 'kitti'")
+    from kalpose_env.kitti import FileDetector
+
+    det_dir = options.get("detections")
+    if det_dir is None:
+        raise ValueError("the 'file' detector needs a detections directory (detections=DIR)")
+    return FileDetector(
+        Path(det_dir),
+        score_threshold=float(options.get("score_threshold", 0.0)),
+        **kwargs,
+    )
+
+
+_CACHE: dict[WindowsConfig, WindowsDataset] = {}
+_CACHE_MAX = 8
+
+
+def build_windows(
+    source: str = "synthetic",
+    detector: str | None = None,
+    window: int = 20,
+    stride: int = 1,
+    split: str = "all",
+    seed: int = 0,
+    **options: Any,
+) -> WindowsDataset:
+    """Build (or fetch from the in-process cache) the windows dataset for these arguments.
+
+    Args:
+        source: ``synthetic`` (default), ``linear-gaussian`` or ``kitti``.
+        detector: ``gaussian``, ``mono`` or ``file``; default ``gaussian`` for linear-gaussian,
+            ``mono`` otherwise.
+        window: frames per window T (paper: 20).
+        stride: offset between consecutive windows of a track (paper: 1).
+        split: ``subtrain``, ``subval`` or ``all``.
+        seed: seeds the scenes and the detector noise.
+        **options: ``kitti_root``, ``sequences``, ``detections`` (file detector directory),
+            ``score_threshold``, ``detector_kwargs`` (dict for the detector), ``n_tracks`` and
+            ``track_length`` (linear-gaussian).
+    """
+    _check_choice("source", source, SOURCES)
+    if detector is None:
+        detector = "gaussian" if source == "linear-gaussian" else "mono"
+    _check_choice("detector", detector, DETECTORS)
+    _check_choice("split", split, SPLITS)
+    key = WindowsConfig(source, detector, int(window), int(stride), split, int(seed), _freeze(options))
+    hit = _CACHE.get(key)
+    if hit is not None:
+        return hit
+    tracks, model = make_tracks(source, split, seed, window, **options)
+    det = make_detector(detector, source, model, **options)
+    detections = det.detect(tracks, seed)
+    ds = cut_windows(tracks, detections, window, stride, key, model)
+    for name in _PER_WINDOW:
+        getattr(ds, name).setflags(write=False)
+    if len(_CACHE) >= _CACHE_MAX:
+        _CACHE.pop(next(iter(_CACHE)))
+    _CACHE[key] = ds
+    return ds
+
+
+def _freeze(options: dict[str, Any]) -> tuple[tuple[str, Any], ...]:
+    def freeze(v: Any) -> Any:
+        if isinstance(v, dict):
+            return tuple(sorted((k, freeze(x)) for k, x in v.items()))
+        if isinstance(v, list | tuple):
+            return tuple(freeze(x) for x in v)
+        if isinstance(v, os.PathLike):
+            return os.fspath(v)
+        return v
+
+    return tuple(sorted((k, freeze(v)) for k, v in options.items() if v is not None))
+
+
+def pose_dim() -> int:
+    """Number of pose components (4)."""
+    return POSE_DIM

@@ -1,0 +1,169 @@
+"""The ``kalpose`` command line: ``compare``, ``calibrate``, ``windows``.
+
+Run ``kalpose <command> --help`` for the options of each command.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Sequence
+
+from rich.console import Console
+
+
+def _compare(ns: argparse.Namespace) -> int:
+    from train.evaluate import (
+        CompareArgs,
+        format_table,
+        parse_agents,
+        parse_sequences,
+        run_compare,
+        write_result,
+    )
+
+    args = CompareArgs(
+        scenario=ns.scenario,
+        agents=parse_agents(ns.agents),
+        split=ns.split,
+        protocol=ns.protocol,
+        detections=ns.detections,
+        sequences=parse_sequences(ns.sequences),
+        windows=ns.windows,
+        seed=ns.seed,
+        kitti_root=ns.kitti_root,
+        window=ns.window,
+    )
+    result = run_compare(args)
+    print(format_table(result))
+    if ns.json:
+        path = write_result(result, ns.json)
+        print(f"wrote {path}")
+    return 0
+
+
+def _windows(ns: argparse.Namespace) -> int:
+    import numpy as np
+
+    from kalpose_env.windows import build_windows
+
+    ds = build_windows(
+        ns.source,
+        ns.detector,
+        ns.window,
+        ns.stride,
+        ns.split,
+        ns.seed,
+        **({"kitti_root": ns.kitti_root} if ns.kitti_root else {}),
+    )
+    det = ds.detected
+    print(
+        f"{ds.source}/{ds.config.detector} split {ds.config.split}: {ds.n_windows} windows of "
+        f"{ds.window} frames from {len(np.unique(ds.sequence))} sequences; detected "
+        f"{100 * det.mean():.1f} % of frames; depth median {np.median(ds.depth):.1f} m, "
+        f"p90 {np.percentile(ds.depth, 90):.1f} m"
+    )
+    return 0
+
+
+def _calibrate(ns: argparse.Namespace) -> int:
+    from kalpose_env import calibration
+
+    argv = ["--source", ns.source, "--seed", str(ns.seed)]
+    if ns.kitti_root:
+        argv += ["--kitti-root", ns.kitti_root]
+    return int(calibration.main(argv))
+
+
+#: Agents of the demo table, in order; those not (yet) registered are skipped.
+DEMO_AGENTS = (
+    "raw",
+    "kf-cv",
+    "kf-ca",
+    "rts-cv",
+    "kf-cv-tuned",
+    "rts-cv-tuned",
+    "edlkf-forward",
+    "edlkf-backward",
+    "deepkalpose",
+    "deepkalpose-learned-cob",
+    "edlkf-online",
+)
+
+
+def _demo(ns: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from agents import agent_names
+    from kalpose_env.atomic import atomic_write_text
+    from train.evaluate import CompareArgs, format_table, run_compare, write_result
+
+    names = tuple(a for a in DEMO_AGENTS if a in agent_names())
+    console = Console()
+    console.print(f"[bold]KalPose demo[/]: synthetic-mono, agents {', '.join(names)}")
+    result = run_compare(CompareArgs(scenario="synthetic-mono", agents=names, seed=ns.seed))
+    table = format_table(result)
+    print(table)
+    out = Path(ns.out)
+    write_result(result, out / "results.json")
+    atomic_write_text(out / "results.md", table)
+    console.print(f"wrote {out / 'results.json'} and {out / 'results.md'}")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="kalpose", description=__doc__)
+    sub = p.add_subparsers(dest="command", required=True)
+
+    c = sub.add_parser("compare", help="score agents on the same windows and print the table")
+    c.add_argument(
+        "--scenario",
+        default="synthetic-mono",
+        help="synthetic-mono (default), linear-gaussian, kitti-mono, kitti-file",
+    )
+    c.add_argument("--agents", default="raw", help="comma-separated agent names")
+    c.add_argument("--split", default=None, help="subtrain, subval (default) or all")
+    c.add_argument("--protocol", default="detected", help="detected (paper) or all")
+    c.add_argument("--detections", default=None, help="directory of KITTI result files (kitti-file)")
+    c.add_argument("--sequences", nargs="*", default=None, help="sequence indices, e.g. 1 4 11")
+    c.add_argument("--windows", type=int, default=None, help="score N evenly spread windows")
+    c.add_argument("--window", type=int, default=20, help="frames per window T (paper: 20)")
+    c.add_argument("--seed", type=int, default=0, help="data (scene and detector) seed")
+    c.add_argument("--kitti-root", default=None, help="KITTI tracking root (or KALPOSE_KITTI_ROOT)")
+    c.add_argument("--json", default=None, help="write results JSON here")
+    c.set_defaults(func=_compare)
+
+    w = sub.add_parser("windows", help="build a windows dataset and print its summary")
+    w.add_argument("--source", default="synthetic")
+    w.add_argument("--detector", default=None)
+    w.add_argument("--window", type=int, default=20)
+    w.add_argument("--stride", type=int, default=1)
+    w.add_argument("--split", default="all")
+    w.add_argument("--seed", type=int, default=0)
+    w.add_argument("--kitti-root", default=None)
+    w.set_defaults(func=_windows)
+
+    k = sub.add_parser("calibrate", help="simulated mono detector errors beside the real table")
+    k.add_argument("--source", default="kitti", help="kitti (default) or synthetic")
+    k.add_argument("--seed", type=int, default=0)
+    k.add_argument("--kitti-root", default=None)
+    k.set_defaults(func=_calibrate)
+    d = sub.add_parser("demo", help="the main job on the embedded synthetic default")
+    d.add_argument("--out", default="runs/demo")
+    d.add_argument("--seed", type=int, default=0)
+    d.set_defaults(func=_demo)
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    ns = parser.parse_args(argv)
+    try:
+        return int(ns.func(ns))
+    except (ValueError, FileNotFoundError) as exc:
+        Console(stderr=True).print(f"[bold red]error:[/] {exc}")
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,151 @@
+"""``kalpose compare``: score agents on the same windows and print the table.
+
+Every agent is run batched over one :class:`~kalpose_env.windows.WindowsDataset` (the same
+arrays the env streams), so all rows of a table see exactly the same windows and frames.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from agents import agent_names, make_agent
+from kalpose_env.atomic import atomic_write_json
+from kalpose_env.metrics import PROTOCOLS, evaluate
+from kalpose_env.windows import SCENARIOS, WindowsDataset, build_windows
+
+
+@dataclass(frozen=True)
+class CompareArgs:
+    """Arguments of one comparison (see ``kalpose compare --help``)."""
+
+    scenario: str = "synthetic-mono"
+    agents: tuple[str, ...] = ("raw",)
+    split: str | None = None
+    protocol: str = "detected"
+    detections: str | None = None
+    sequences: tuple[int, ...] | None = None
+    windows: int | None = None
+    seed: int = 0
+    kitti_root: str | None = None
+    window: int = 20
+
+
+def scenario_windows(args: CompareArgs, split: str | None = None) -> WindowsDataset:
+    """The windows dataset of a scenario and split (default: the scenario's evaluation split)."""
+    if args.scenario not in SCENARIOS:
+        raise ValueError(f"unknown scenario {args.scenario!r}; valid: {', '.join(SCENARIOS)}")
+    sc = SCENARIOS[args.scenario]
+    options: dict[str, Any] = {}
+    if args.kitti_root is not None:
+        options["kitti_root"] = args.kitti_root
+    if args.sequences:
+        options["sequences"] = list(args.sequences)
+    if sc.detector == "file":
+        if args.detections is None:
+            raise ValueError("scenario 'kitti-file' needs --detections DIR (KITTI result files)")
+        options["detections"] = args.detections
+    return build_windows(
+        sc.source,
+        sc.detector,
+        args.window,
+        1,
+        split or args.split or sc.split,
+        args.seed,
+        **options,
+    )
+
+
+def subsample(ds: WindowsDataset, n: int | None) -> WindowsDataset:
+    """``n`` windows evenly spread over the dataset (all of them if n is None or too large)."""
+    if n is None or n >= ds.n_windows:
+        return ds
+    if n <= 0:
+        raise ValueError(f"--windows must be positive, got {n}")
+    return ds.subset(np.unique(np.linspace(0, ds.n_windows - 1, n).round().astype(np.int64)))
+
+
+def run_compare(args: CompareArgs) -> dict[str, Any]:
+    """Score every agent on the same windows; returns the JSON-ready result dict."""
+    if args.protocol not in PROTOCOLS:
+        raise ValueError(f"unknown protocol {args.protocol!r}; valid: {', '.join(PROTOCOLS)}")
+    unknown = [a for a in args.agents if a not in agent_names()]
+    if unknown:
+        raise ValueError(f"unknown agent(s) {', '.join(unknown)}; valid agents: {', '.join(agent_names())}")
+    ds = subsample(scenario_windows(args), args.windows)
+    train_split = "subtrain"
+    train_ds: WindowsDataset | None = None
+    results: dict[str, Any] = {}
+    for name in args.agents:
+        if train_ds is None and name != "raw":
+            train_ds = scenario_windows(args, split=train_split)
+        t0 = time.perf_counter()
+        agent = make_agent(name, scenario=args.scenario, train=train_ds, model=ds.model, seed=args.seed)
+        est = agent.estimate(ds)
+        elapsed = time.perf_counter() - t0
+        res = evaluate(est, ds.gt, ds.detected, ds.depth, ds.occlusion, args.protocol)
+        res["seconds"] = elapsed
+        results[name] = res
+    return {
+        "scenario": args.scenario,
+        "protocol": args.protocol,
+        "split": args.split or SCENARIOS[args.scenario].split,
+        "n_windows": ds.n_windows,
+        "agents": results,
+    }
+
+
+HEADLINE = (
+    ("ARED %", "ared_pct", "{:.2f}"),
+    ("Acc(π/6) %", "acc_pi6_pct", "{:.2f}"),
+    ("Acc(π/18) %", "acc_pi18_pct", "{:.2f}"),
+    ("Mederr °", "mederr_deg", "{:.2f}"),
+    ("MSE dB", "mse_db", "{:.2f}"),
+    ("frames", "n_frames", "{:d}"),
+)
+
+
+def format_table(result: dict[str, Any]) -> str:
+    """A Markdown table of the headline metrics, one row per agent."""
+    head = "| agent | " + " | ".join(h for h, _, _ in HEADLINE) + " |"
+    sep = "|---|" + "---:|" * len(HEADLINE)
+    rows = [head, sep]
+    for name, res in result["agents"].items():
+        cells = []
+        for _, key, fmt in HEADLINE:
+            v = res[key]
+            cells.append(fmt.format(int(v)) if key == "n_frames" else fmt.format(float(v)))
+        rows.append(f"| {name} | " + " | ".join(cells) + " |")
+    title = (
+        f"{result['scenario']} · split {result['split']} · protocol {result['protocol']} · "
+        f"{result['n_windows']} windows"
+    )
+    return title + "\n\n" + "\n".join(rows) + "\n"
+
+
+def write_result(result: dict[str, Any], path: str | Path) -> Path:
+    """Write the comparison JSON atomically."""
+    return atomic_write_json(path, result)
+
+
+def parse_agents(text: str) -> tuple[str, ...]:
+    names = tuple(a.strip() for a in text.split(",") if a.strip())
+    if not names:
+        raise ValueError("--agents needs at least one agent name")
+    return names
+
+
+def parse_sequences(items: Sequence[str] | None) -> tuple[int, ...] | None:
+    if not items:
+        return None
+    out: list[int] = []
+    for item in items:
+        for part in item.split(","):
+            if part.strip():
+                out.append(int(part))
+    return tuple(out)
