@@ -1,0 +1,217 @@
+"""KalPose-v0 against Gymnasium, SB3 and torchrl checkers; determinism; step equals batched."""
+
+from __future__ import annotations
+
+import pickle
+import warnings
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import kalpose_env
+from agents import make_agent
+from kalpose_env.cob import empirical_cob
+from kalpose_env.env import BidirectionalEpisodes, KalPoseEnv
+from kalpose_env.windows import build_windows
+
+LG = {"source": "linear-gaussian", "n_tracks": 40}
+
+
+@pytest.fixture(autouse=True)
+def _quiet() -> Any:
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message=".*symmetric and normalized.*")
+        warnings.filterwarnings("ignore", message=".*normalized.*")
+        yield
+
+
+def rollout(env: gym.Env[Any, Any], policy: Any, **reset_kw: Any) -> tuple[np.ndarray, list[float], dict[str, Any]]:
+    obs, info = env.reset(**reset_kw)
+    acts, rewards = [], []
+    state = None
+    start = np.array([True])
+    done = False
+    while not done:
+        a, state = policy.predict(obs, state, start)
+        start = np.array([False])
+        obs, r, term, trunc, info = env.step(a)
+        acts.append(a)
+        rewards.append(float(r))
+        done = term or trunc
+    return np.asarray(acts), rewards, info
+
+
+def test_registered_on_import_twice() -> None:
+    import importlib
+
+    importlib.reload(kalpose_env)
+    assert kalpose_env.ENV_ID in gym.registry
+
+
+@pytest.mark.parametrize("kwargs", [LG, {"source": "kitti", "detector": "gaussian", "split": "subval"}])
+def test_gymnasium_and_sb3_checkers(kwargs: dict[str, Any]) -> None:
+    from gymnasium.utils.env_checker import check_env
+    from stable_baselines3.common.env_checker import check_env as sb3_check_env
+
+    check_env(gym.make("KalPose-v0", **kwargs).unwrapped)
+    sb3_check_env(KalPoseEnv(**kwargs))
+    check_env(KalPoseEnv(context="causal", direction="backward", sampling="random", **kwargs))
+
+
+def test_torchrl_gymenv_specs() -> None:
+    from torchrl.envs import GymEnv
+    from torchrl.envs.utils import check_env_specs
+
+    env = GymEnv("KalPose-v0", **LG)
+    check_env_specs(env)
+    td = env.rollout(25)
+    assert td.shape[0] == 20  # one window, T = 20 steps, then done
+    assert bool(td["next", "done"][-1])
+
+
+@pytest.mark.parametrize("mode", ["sync", "async"])
+def test_make_vec_two_envs(mode: str) -> None:
+    env_id = "KalPose-v0" if mode == "sync" else "kalpose_env:KalPose-v0"
+    vec = gym.make_vec(env_id, num_envs=2, vectorization_mode=mode, **LG)
+    try:
+        obs, _ = vec.reset(seed=0)
+        assert obs["window"].shape == (2, 20, 4)
+        for _ in range(25):  # crosses an autoreset
+            obs, r, term, trunc, _ = vec.step(obs["measurement"])
+            assert r.shape == (2,) and np.all(np.isfinite(r))
+    finally:
+        vec.close()
+
+
+def test_pickle_and_spec_json_round_trip() -> None:
+    env = gym.make("KalPose-v0", **LG)
+    spec = gym.envs.registration.EnvSpec.from_json(env.spec.to_json())
+    assert spec == env.spec
+    env.reset(seed=1)
+    env.step(np.zeros(4, np.float32))
+    clone = pickle.loads(pickle.dumps(env))
+    a = env.step(np.ones(4, np.float32))
+    b = clone.step(np.ones(4, np.float32))
+    assert a[1] == b[1] and np.array_equal(a[0]["window"], b[0]["window"])
+
+
+def test_same_seed_identical_episodes() -> None:
+    raw = make_agent("raw")
+    e1 = KalPoseEnv(sampling="random", **LG)
+    e2 = KalPoseEnv(sampling="random", **LG)
+    r1 = [rollout(e1, raw, seed=7)[1] for _ in range(1)] + [rollout(e1, raw)[1] for _ in range(3)]
+    r2 = [rollout(e2, raw, seed=7)[1] for _ in range(1)] + [rollout(e2, raw)[1] for _ in range(3)]
+    assert r1 == r2
+    r3 = [rollout(e2, raw, seed=8)[1]] + [rollout(e2, raw)[1] for _ in range(3)]
+    assert r1 != r3
+
+
+def test_reward_is_minus_paper_loss_and_info() -> None:
+    env = KalPoseEnv(**LG)
+    ds = env.dataset
+    obs, info = env.reset(options={"index": 3})
+    assert info["index"] == 3
+    a = np.array([1.0, 2.0, 3.0, 0.5], np.float32)
+    _, r, term, trunc, info = env.step(a)
+    g = ds.gt[3, 0]
+    expected = -(abs(1 - g[0]) + abs(2 - g[1]) + abs(3 - g[2]) + 1 - np.cos(0.5 - g[3]))
+    assert r == pytest.approx(expected, rel=1e-6)
+    np.testing.assert_array_equal(info["gt"], g)
+    assert info["frame"] == 0 and info["direction"] == "forward" and not term and not trunc
+    assert info["ids"]["source"] == "linear-gaussian"
+
+
+def test_backward_streams_reversed_window_and_causal_masks_future() -> None:
+    env = KalPoseEnv(direction="backward", context="causal", **LG)
+    ds = env.dataset
+    obs, _ = env.reset(options={"index": 0})
+    np.testing.assert_allclose(obs["measurement"], ds.meas[0, -1].astype(np.float32))
+    assert obs["window_mask"].sum() == 1 and obs["window_mask"][0] == 1
+    obs, *_, info = env.step(obs["measurement"])
+    assert info["frame"] == 19
+    assert obs["window_mask"][:2].tolist() == [1.0, 1.0] and obs["window_mask"][2:].sum() == 0
+    np.testing.assert_allclose(obs["window"][1], ds.meas[0, -2].astype(np.float32))
+
+
+@pytest.mark.parametrize("context", ["window", "causal"])
+def test_step_equals_batched_raw(context: str) -> None:
+    env = KalPoseEnv(context=context, **LG)
+    raw = make_agent("raw")
+    ds = env.dataset
+    for i in range(5):
+        acts, _, info = rollout(env, raw, options={"index": i})
+        if context == "window":
+            np.testing.assert_allclose(acts, raw.estimate(ds.subset([i]))[0], atol=1e-4)
+        np.testing.assert_allclose(info["estimates"], acts, atol=1e-6)
+
+
+def test_missed_detection_is_zero_never_nan() -> None:
+    env = KalPoseEnv(source="kitti", detector="gaussian", split="subval")
+    ds = build_windows("kitti", "gaussian", split="subval")
+    assert ds.detected.all()
+    obs, _ = env.reset()
+    for v in obs.values():
+        assert np.all(np.isfinite(v))
+
+
+def test_bad_actions_raise_clear_errors() -> None:
+    env = KalPoseEnv(**LG)
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match=r"action must have shape \(4,\)"):
+        env.step(np.zeros(3))
+    with pytest.raises(ValueError, match="finite"):
+        env.step(np.array([np.nan, 0, 0, 0]))
+    with pytest.raises(ValueError, match="finite"):
+        env.step(np.array([np.inf, 0, 0, 0]))
+    with pytest.raises(ValueError, match="index"):
+        env.reset(options={"index": 10**6})
+    with pytest.raises(ValueError, match="valid: forward, backward"):
+        KalPoseEnv(direction="sideways", **LG)
+    with pytest.raises(RuntimeError, match="reset"):
+        KalPoseEnv(**LG).step(np.zeros(4))
+
+
+def test_bidirectional_wrapper_applies_cob() -> None:
+    env = BidirectionalEpisodes(KalPoseEnv(source="kitti", detector="gaussian", split="subval"))
+    raw = make_agent("raw")
+    ds = env.base.dataset
+    _, _, info_f = rollout(env, raw)
+    assert "combined" not in info_f
+    _, _, info_b = rollout(env, raw)
+    assert info_b["direction"] == "backward" and info_b["index"] == info_f["index"] == 0
+    combined, choice = empirical_cob(
+        raw.estimate(ds.subset([0]))[None, 0], raw.estimate(ds.subset([0]), "backward"), ds.meas[:1], ds.detected[:1]
+    )
+    np.testing.assert_allclose(info_b["combined"], combined[0], atol=1e-4)
+    assert info_b["cob_choice"] == choice[0]
+    assert set(info_b["combined_metrics"]) == {"detected", "all"}
+    _, _, info_next = rollout(env, raw)
+    assert info_next["direction"] == "forward" and info_next["index"] == 1
+
+
+def test_empirical_cob_picks_nearer_end() -> None:
+    meas = np.zeros((2, 5, 4))
+    meas[0, :, 2] = [10, 20, 30, 40, 50]  # forward starts nearer
+    meas[1, :, 2] = [50, 40, 30, 20, 10]  # backward starts nearer
+    det = np.ones((2, 5), bool)
+    det[1, -1] = False  # backward start judged at the nearest detected frame (20 m)
+    fwd, bwd = np.zeros((2, 5, 4)), np.ones((2, 5, 4))
+    combined, choice = empirical_cob(fwd, bwd, meas, det)
+    assert choice.tolist() == [0.0, 1.0]
+    assert np.all(combined[0] == 0) and np.all(combined[1] == 1)
+
+
+def test_render_modes() -> None:
+    env = KalPoseEnv(render_mode="ansi", **LG)
+    obs, _ = env.reset(seed=0)
+    env.step(obs["measurement"])
+    row = env.render()
+    assert isinstance(row, str) and row.startswith("step   0")
+    env = KalPoseEnv(render_mode="rgb_array", **LG)
+    obs, _ = env.reset(seed=0)
+    env.step(obs["measurement"])
+    img = env.render()
+    assert isinstance(img, np.ndarray) and img.dtype == np.uint8 and img.ndim == 3 and img.shape[2] == 3
+    assert len(np.unique(img.reshape(-1, 3), axis=0)) > 3  # something was drawn
