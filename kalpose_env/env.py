@@ -41,8 +41,8 @@ class KalPoseEnv(gym.Env[ObsType, npt.NDArray[np.float32]]):
     ## Action Space
 
     ``Box(-1000, 1000, (4,), float32)``: the estimate ``[x, y, z, yaw]`` of the current frame
-    (metres, radians; yaw is compared after wrapping, so any real value is allowed). A wrong shape
-    or a non-finite value raises ``ValueError``.
+    (metres, radians; yaw is compared after wrapping). Finite values outside the box are clipped
+    to it (so the reward stays finite); a wrong shape or a non-finite value raises ``ValueError``.
 
     ## Observation Space
 
@@ -237,6 +237,7 @@ class KalPoseEnv(gym.Env[ObsType, npt.NDArray[np.float32]]):
                 )
         if not np.all(np.isfinite(a)):
             raise ValueError(f"action must be finite, got {a.tolist()}")
+        a = np.clip(a, -POSE_BOUND, POSE_BOUND)
         k = self._k
         g = self._gt[k]
         reward = -(abs(a[X] - g[X]) + abs(a[Y] - g[Y]) + abs(a[Z] - g[Z]) + 1.0 - math.cos(a[YAW] - g[YAW]))
