@@ -39,6 +39,12 @@ def _compare(ns: argparse.Namespace) -> int:
     if ns.json:
         path = write_result(result, ns.json)
         print(f"wrote {path}")
+    if ns.out:
+        from train.evaluate import run_full_report
+
+        seeds = tuple(int(s) for s in ns.train_seeds.split(",") if s.strip())
+        run_full_report(args, ns.out, seeds, figures=not ns.no_figures)
+        print(f"wrote {ns.out}/results.json, {ns.out}/results.md and figures")
     return 0
 
 
@@ -131,6 +137,9 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--seed", type=int, default=0, help="data (scene and detector) seed")
     c.add_argument("--kitti-root", default=None, help="KITTI tracking root (or KALPOSE_KITTI_ROOT)")
     c.add_argument("--json", default=None, help="write results JSON here")
+    c.add_argument("--out", default=None, help="write results.json, results.md (tables 2-5) and figures here")
+    c.add_argument("--train-seeds", default="0,1,2", help="training seeds of learned agents (with --out)")
+    c.add_argument("--no-figures", action="store_true", help="skip the PNG figures (with --out)")
     c.set_defaults(func=_compare)
 
     w = sub.add_parser("windows", help="build a windows dataset and print its summary")

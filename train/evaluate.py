@@ -100,6 +100,36 @@ def run_compare(args: CompareArgs) -> dict[str, Any]:
     }
 
 
+def run_full_report(
+    args: CompareArgs, out: str | Path, train_seeds: Sequence[int] = (0, 1, 2), figures: bool = True
+) -> dict[str, Any]:
+    """``kalpose compare --out DIR``: both protocols, seeds of learned agents, tables 2–5, figures."""
+    from rich.console import Console
+
+    from train import report
+
+    console = Console(stderr=True)
+    ds = subsample(scenario_windows(args), args.windows)
+    train_ds = scenario_windows(args, split="subtrain") if any(a != "raw" for a in args.agents) else None
+    kwargs = {"scenario": args.scenario, "train": train_ds, "model": ds.model, "seed": args.seed}
+    runs = report.run_agents(
+        args.agents, ds, kwargs, train_seeds, progress=lambda n: console.print(f"  running {n} …")
+    )
+    out_dir = Path(out)
+    result: dict[str, Any] = {
+        "scenario": args.scenario,
+        "split": args.split or SCENARIOS[args.scenario].split,
+        "n_windows": ds.n_windows,
+        "window": ds.window,
+        "protocols": report.score_runs(runs, ds),
+    }
+    if figures:
+        logs = [Path(p) for r in runs for p in r.extra.get("logs", [])]
+        result["figures"] = report.make_figures(ds, runs, out_dir, logs)
+    report.write_report(result, out_dir)
+    return result
+
+
 HEADLINE = (
     ("ARED %", "ared_pct", "{:.2f}"),
     ("Acc(π/6) %", "acc_pi6_pct", "{:.2f}"),

@@ -1,0 +1,146 @@
+"""Figures of the paper (matplotlib, PNG): trajectories, ARED against distance, error per step, training.
+
+All functions take the arrays of one :class:`~kalpose_env.windows.WindowsDataset` and estimates
+(N, T, 4) in forward time keyed by agent name, and write one PNG atomically.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt
+import numpy as np
+import numpy.typing as npt
+
+from kalpose_env.atomic import atomic_write_bytes
+from kalpose_env.geometry import TRANSLATION, X, Z
+from kalpose_env.metrics import relative_translation_error
+from kalpose_env.windows import WindowsDataset
+
+FloatArray = npt.NDArray[np.float64]
+COLORS = ("#1f77b4", "#d62728", "#2ca02c", "#9467bd", "#ff7f0e", "#8c564b", "#17becf")
+
+
+def _save(fig: plt.Figure, path: Path) -> Path:
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=120, bbox_inches="tight")
+    plt.close(fig)
+    return atomic_write_bytes(path, buf.getvalue())
+
+
+def pick_hard_window(ds: WindowsDataset) -> int:
+    """A far or occluded window with detections: the highest mean depth among those with a frame
+    at occlusion >= 2 (or simply the farthest if none is occluded)."""
+    depth = ds.depth.mean(axis=1)
+    occluded = (ds.occlusion >= 2).any(axis=1) & (ds.detected.sum(axis=1) >= ds.window // 2)
+    cand = np.flatnonzero(occluded) if occluded.any() else np.arange(ds.n_windows)
+    return int(cand[np.argmax(depth[cand])])
+
+
+def birdseye_figure(ds: WindowsDataset, index: int, estimates: Mapping[str, FloatArray], path: Path) -> Path:
+    """Bird's-eye trajectories of one window: GT, raw detections and each agent (paper Fig. 3 right)."""
+    fig, ax = plt.subplots(figsize=(6.0, 5.0))
+    gt = ds.gt[index]
+    det = ds.detected[index]
+    ax.plot(gt[:, X], gt[:, Z], "-", color="black", lw=2.5, label="ground truth")
+    ax.plot(ds.meas[index, det, X], ds.meas[index, det, Z], "x", color="#7f7f7f", ms=7, label="detections")
+    for c, (name, est) in zip(COLORS, estimates.items(), strict=False):
+        ax.plot(est[index, :, X], est[index, :, Z], "o-", color=c, ms=3, lw=1.3, label=name)
+    ids = ds.ids(index)
+    occ = int(ds.occlusion[index].max())
+    ax.set_title(
+        f"{ids['source']} seq {ids['sequence']} track {ids['track']} frames {ids['first_frame']}–"
+        f"{ids['first_frame'] + ds.window - 1}\nmean depth {ds.depth[index].mean():.1f} m, "
+        f"max occlusion {occ}, {int(det.sum())}/{ds.window} detected"
+    )
+    ax.set_xlabel("x (m, right)")
+    ax.set_ylabel("z (m, forward)")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    return _save(fig, path)
+
+
+def ared_vs_distance_figure(
+    ds: WindowsDataset,
+    estimates: Mapping[str, FloatArray],
+    path: Path,
+    mask: npt.NDArray[np.bool_] | None = None,
+    bin_m: float = 5.0,
+) -> Path:
+    """Mean ARED per depth bin with a ±1 std band (paper Fig. 4)."""
+    sel = ds.detected if mask is None else mask
+    depth = ds.depth[sel]
+    edges = np.arange(0.0, max(float(depth.max()), bin_m) + bin_m, bin_m)
+    centres = 0.5 * (edges[:-1] + edges[1:])
+    fig, ax = plt.subplots(figsize=(7.0, 4.2))
+    for c, (name, est) in zip(COLORS, estimates.items(), strict=False):
+        err = 100.0 * relative_translation_error(est, ds.gt)[sel]
+        b = np.digitize(depth, edges) - 1
+        mean = np.array([err[b == k].mean() if (b == k).sum() >= 20 else np.nan for k in range(len(centres))])
+        std = np.array([err[b == k].std() if (b == k).sum() >= 20 else np.nan for k in range(len(centres))])
+        ax.plot(centres, mean, "-", color=c, lw=2, label=name)
+        ax.fill_between(centres, np.maximum(mean - std, 0), mean + std, color=c, alpha=0.15)
+    ax.set_xlabel("ground-truth depth z (m)")
+    ax.set_ylabel("ARED (%)")
+    ax.set_title("relative translation error against distance (mean ± 1 std)")
+    ax.grid(alpha=0.3)
+    ax.legend()
+    return _save(fig, path)
+
+
+def error_per_step_figure(
+    ds: WindowsDataset,
+    branches: Mapping[str, FloatArray],
+    path: Path,
+    mask: npt.NDArray[np.bool_] | None = None,
+) -> Path:
+    """Mean translation error at each step k of the window, e.g. forward vs backward vs COB."""
+    sel = ds.detected if mask is None else mask
+    fig, ax = plt.subplots(figsize=(7.0, 4.2))
+    k = np.arange(ds.window)
+    for c, (name, est) in zip(COLORS, branches.items(), strict=False):
+        err = np.linalg.norm(est[..., TRANSLATION] - ds.gt[..., TRANSLATION], axis=-1)
+        mean = np.array([err[sel[:, j], j].mean() for j in k])
+        ax.plot(k, mean, "o-", color=c, ms=3, label=name)
+    ax.set_xlabel("frame index k inside the window (forward time)")
+    ax.set_ylabel("mean translation error (m)")
+    ax.set_title("error per step: each branch is best near its start")
+    ax.grid(alpha=0.3)
+    ax.legend()
+    return _save(fig, path)
+
+
+def training_curves_figure(logs: Sequence[Path], path: Path) -> Path | None:
+    """Train/validation loss against iteration from CSV logs (columns iteration, train_loss, val_loss)."""
+    series = []
+    for log in logs:
+        if not log.is_file():
+            continue
+        with log.open(newline="") as fh:
+            rows = list(csv.DictReader(fh))
+        if not rows:
+            continue
+        series.append((log, rows))
+    if not series:
+        return None
+    fig, ax = plt.subplots(figsize=(7.0, 4.2))
+    for c, (log, rows) in zip(COLORS, series, strict=False):
+        keys = rows[0].keys()
+        it_key = "iteration" if "iteration" in keys else next(iter(keys))
+        for col, style in (("train_loss", "-"), ("val_loss", "--")):
+            pts = [(float(r[it_key]), float(r[col])) for r in rows if r.get(col) not in (None, "", "nan")]
+            if pts:
+                xs, ys = zip(*pts, strict=True)
+                ax.plot(xs, ys, style, color=c, label=f"{log.stem} {col.replace('_', ' ')}")
+    ax.set_xlabel("iteration")
+    ax.set_ylabel("loss (L1 xyz + 1 − cos yaw)")
+    ax.set_yscale("log")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
+    return _save(fig, path)

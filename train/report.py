@@ -1,0 +1,309 @@
+"""The paper's tables (and figures) for one scenario: ``kalpose compare ... --out DIR``.
+
+Writes ``DIR/results.json`` and ``DIR/results.md`` (and PNG figures) with:
+
+* Table 2 — every agent: ARED, Acc(π/6), Acc(π/18), Mederr; best **bold**, second <u>underlined</u>;
+  ARED relative to ``raw`` and to the tuned model-based KF, ΔAcc(π/6) against raw. Learned agents
+  (those exposing ``train_seeds``) are mean ± std over their training seeds. One table per protocol.
+* Table 3 — by KITTI occlusion level; Table 4 — by depth (0–40 m, 40 m+); Table 5 — the ablation
+  (STFEM on/off × forward/backward/both), when its agents are in the list.
+* On ``linear-gaussian``: the MSE (dB) of every agent and its gap to the true-model KF and RTS.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from agents import agent_names, make_agent
+from kalpose_env.atomic import atomic_write_json, atomic_write_text
+from kalpose_env.metrics import PROTOCOLS, evaluate
+from kalpose_env.windows import WindowsDataset
+
+FloatArray = npt.NDArray[np.float64]
+HEADLINE_KEYS = ("ared_pct", "acc_pi6_pct", "acc_pi18_pct", "mederr_deg", "mse_db")
+LOWER_IS_BETTER = {
+    "ared_pct": True,
+    "acc_pi6_pct": False,
+    "acc_pi18_pct": False,
+    "mederr_deg": True,
+    "mse_db": True,
+}
+COLUMN_TITLES = {
+    "ared_pct": "ARED %",
+    "acc_pi6_pct": "Acc(π/6) %",
+    "acc_pi18_pct": "Acc(π/18) %",
+    "mederr_deg": "Mederr °",
+    "mse_db": "MSE dB",
+}
+OCCLUSION_NAMES = {"0": "0 visible", "1": "1 partly", "2": "2 largely", "3": "3 fully/unknown"}
+TUNED_KF = "kf-cv-tuned"
+ABLATION = (
+    ("edlkf-forward", "forward", "on"),
+    ("edlkf-backward", "backward", "on"),
+    ("deepkalpose", "both (COB)", "on"),
+    ("edlkf-forward-no-stfem", "forward", "off"),
+    ("edlkf-backward-no-stfem", "backward", "off"),
+    ("deepkalpose-no-stfem", "both (COB)", "off"),
+)
+
+
+@dataclass
+class AgentRun:
+    """Estimates of one agent: one array per training seed (one for non-learned agents)."""
+
+    name: str
+    estimates: list[FloatArray]
+    seeds: list[int]
+    seconds: float
+    extra: dict[str, Any] = field(default_factory=dict)
+
+
+def run_agents(
+    names: Sequence[str],
+    ds: WindowsDataset,
+    make_kwargs: Mapping[str, Any],
+    train_seeds: Sequence[int] = (0, 1, 2),
+    progress: Callable[[str], None] | None = None,
+) -> list[AgentRun]:
+    """Run every agent (every training seed of learned ones) batched on the same windows."""
+    import time
+
+    unknown = [a for a in names if a not in agent_names()]
+    if unknown:
+        raise ValueError(f"unknown agent(s) {', '.join(unknown)}; valid agents: {', '.join(agent_names())}")
+    runs = []
+    for name in names:
+        if progress:
+            progress(name)
+        t0 = time.perf_counter()
+        agent = make_agent(name, **make_kwargs)
+        available = list(getattr(agent, "train_seeds", ()) or ())
+        if available:
+            seeds = [s for s in train_seeds if s in available] or available[:1]
+            ests = []
+            for s in seeds:
+                a = (
+                    agent
+                    if s == getattr(agent, "train_seed", None)
+                    else make_agent(name, **make_kwargs, train_seed=s)
+                )
+                ests.append(a.estimate(ds))
+        else:
+            seeds, ests = [], [agent.estimate(ds)]
+        runs.append(AgentRun(name, ests, seeds, time.perf_counter() - t0))
+    return runs
+
+
+def _mean_std(values: list[dict[str, Any]]) -> dict[str, Any]:
+    """Mean of each metric over seeds, with ``<key>_std`` beside it; breakdowns recursively."""
+    out: dict[str, Any] = {}
+    for key, v0 in values[0].items():
+        if isinstance(v0, dict):
+            out[key] = _mean_std([v[key] for v in values])
+        elif isinstance(v0, int | float):
+            arr = np.array([float(v[key]) for v in values])
+            out[key] = float(arr.mean()) if key != "n_frames" else int(v0)
+            if key in HEADLINE_KEYS:
+                out[key + "_std"] = float(arr.std(ddof=1)) if len(arr) > 1 else 0.0
+        else:
+            out[key] = v0
+    return out
+
+
+def score_runs(
+    runs: Sequence[AgentRun], ds: WindowsDataset, protocols: Sequence[str] = PROTOCOLS
+) -> dict[str, Any]:
+    """Metrics per protocol and agent (mean ± std over seeds)."""
+    result: dict[str, Any] = {}
+    for p in protocols:
+        agents: dict[str, Any] = {}
+        for run in runs:
+            per_seed = [evaluate(e, ds.gt, ds.detected, ds.depth, ds.occlusion, p) for e in run.estimates]
+            m = _mean_std(per_seed)
+            m["n_seeds"] = len(run.estimates)
+            m["train_seeds"] = run.seeds
+            m["seconds"] = run.seconds
+            agents[run.name] = m
+        result[p] = agents
+    return result
+
+
+def _fmt(m: Mapping[str, Any], key: str) -> str:
+    v = m.get(key)
+    if v is None or (isinstance(v, float) and math.isnan(v)):
+        return "–"
+    s = f"{v:.2f}"
+    std = m.get(key + "_std")
+    if m.get("n_seeds", 1) > 1 and std is not None:
+        s += f" ± {std:.2f}"
+    return s
+
+
+def _ranked(rows: Mapping[str, Mapping[str, Any]], key: str) -> dict[str, str]:
+    vals = {n: r.get(key) for n, r in rows.items()}
+    finite = {n: float(v) for n, v in vals.items() if v is not None and not math.isnan(float(v))}
+    order = sorted(finite, key=lambda n: finite[n], reverse=not LOWER_IS_BETTER[key])
+    marks = {}
+    if order:
+        marks[order[0]] = "**"
+    if len(order) > 1 and finite[order[1]] != finite[order[0]]:
+        marks[order[1]] = "<u>"
+    return marks
+
+
+def _cell(rows: Mapping[str, Mapping[str, Any]], name: str, key: str, marks: Mapping[str, str]) -> str:
+    s = _fmt(rows[name], key)
+    mark = marks.get(name)
+    if mark == "**":
+        return f"**{s}**"
+    if mark == "<u>":
+        return f"<u>{s}</u>"
+    return s
+
+
+def table_main(rows: Mapping[str, Mapping[str, Any]], keys: Sequence[str] = HEADLINE_KEYS[:4]) -> str:
+    """Table 2: every agent with ranks and ratios to raw and to the tuned KF."""
+    marks = {k: _ranked(rows, k) for k in keys}
+    head = ["agent", *[COLUMN_TITLES[k] for k in keys], "ARED ×raw", f"ARED ×{TUNED_KF}", "ΔAcc(π/6) vs raw"]
+    lines = ["| " + " | ".join(head) + " |", "|---|" + "---:|" * (len(head) - 1)]
+    raw = rows.get("raw")
+    kf = rows.get(TUNED_KF)
+    for name, r in rows.items():
+        cells = [_cell(rows, name, k, marks[k]) for k in keys]
+        cells.append(f"{r['ared_pct'] / raw['ared_pct']:.3f}" if raw else "–")
+        cells.append(f"{r['ared_pct'] / kf['ared_pct']:.3f}" if kf else "–")
+        cells.append(f"{r['acc_pi6_pct'] - raw['acc_pi6_pct']:+.2f}" if raw else "–")
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def table_breakdown(rows: Mapping[str, Mapping[str, Any]], group: str, names: Mapping[str, str]) -> str:
+    """Tables 3 and 4: ARED and Acc(π/6) per bin (occlusion level or depth)."""
+    bins = [b for b in names if any(r[group][b]["n_frames"] for r in rows.values())]
+    head = ["agent"]
+    for b in bins:
+        head += [f"ARED % {names[b]}", f"Acc(π/6) % {names[b]}"]
+    lines = ["| " + " | ".join(head) + " |", "|---|" + "---:|" * (len(head) - 1)]
+    sub = {b: {n: r[group][b] for n, r in rows.items()} for b in bins}
+    for name in rows:
+        cells = []
+        for b in bins:
+            for k in ("ared_pct", "acc_pi6_pct"):
+                cells.append(_cell(sub[b], name, k, _ranked(sub[b], k)))
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    frames = ", ".join(f"{names[b]}: {next(iter(rows.values()))[group][b]['n_frames']}" for b in bins)
+    return "\n".join(lines) + f"\n\nframes per bin: {frames}\n"
+
+
+def table_ablation(rows: Mapping[str, Mapping[str, Any]]) -> str | None:
+    """Table 5: STFEM on/off × forward/backward/both, from whichever ablation agents were run."""
+    present = [(n, d, s) for n, d, s in ABLATION if n in rows]
+    if len(present) < 2:
+        return None
+    keys = HEADLINE_KEYS[:4]
+    sub = {n: rows[n] for n, _, _ in present}
+    marks = {k: _ranked(sub, k) for k in keys}
+    lines = [
+        "| branch | STFEM | " + " | ".join(COLUMN_TITLES[k] for k in keys) + " |",
+        "|---|---|" + "---:|" * len(keys),
+    ]
+    for n, d, s in present:
+        lines.append(f"| {d} | {s} | " + " | ".join(_cell(sub, n, k, marks[k]) for k in keys) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def optimality_section(rows: Mapping[str, Mapping[str, Any]]) -> str | None:
+    """On linear-gaussian: MSE (dB) of each agent and the gap to kf-true / rts-true."""
+    kf, rts = rows.get("kf-true"), rows.get("rts-true")
+    if kf is None and rts is None:
+        return None
+    lines = ["| agent | MSE dB | gap to kf-true dB | gap to rts-true dB |", "|---|---:|---:|---:|"]
+    for name, r in rows.items():
+        g1 = f"{r['mse_db'] - kf['mse_db']:+.3f}" if kf else "–"
+        g2 = f"{r['mse_db'] - rts['mse_db']:+.3f}" if rts else "–"
+        lines.append(f"| {name} | {_fmt(r, 'mse_db')} | {g1} | {g2} |")
+    return "\n".join(lines) + "\n"
+
+
+def format_report(result: Mapping[str, Any]) -> str:
+    """The Markdown of results.md."""
+    head = (
+        f"# {result['scenario']} · split {result['split']} · {result['n_windows']} windows of "
+        f"{result['window']} frames\n\n"
+        "Learned agents: mean ± std over training seeds (n_seeds in results.json). "
+        "Best **bold**, second <u>underlined</u>.\n"
+    )
+    parts = [head]
+    from kalpose_env.metrics import DEPTH_BINS
+
+    depth_names = {b: b for b in ("0-40m", "40m+")}
+    _ = DEPTH_BINS
+    for p, rows in result["protocols"].items():
+        label = "detected frames (paper protocol)" if p == "detected" else "all frames"
+        parts.append(f"\n## Table 2 — all agents, {label}\n\n" + table_main(rows))
+        opt = optimality_section(rows)
+        if opt and p == "detected":
+            parts.append("\n## Physical limit — MSE against the true-model KF / RTS\n\n" + opt)
+        if p == "detected":
+            parts.append(
+                "\n## Table 3 — by occlusion level, detected frames\n\n"
+                + table_breakdown(rows, "by_occlusion", OCCLUSION_NAMES)
+            )
+            parts.append(
+                "\n## Table 4 — by depth, detected frames\n\n"
+                + table_breakdown(rows, "by_depth", depth_names)
+            )
+            abl = table_ablation(rows)
+            if abl:
+                parts.append("\n## Table 5 — ablation, detected frames\n\n" + abl)
+    if result.get("figures"):
+        parts.append(
+            "\n## Figures\n\n"
+            + "\n".join(f"![{Path(f).stem}]({Path(f).name})" for f in result["figures"])
+            + "\n"
+        )
+    return "".join(parts)
+
+
+def write_report(result: Mapping[str, Any], out: Path) -> tuple[Path, Path]:
+    """Write results.json and results.md atomically into ``out``."""
+    j = atomic_write_json(out / "results.json", result)
+    m = atomic_write_text(out / "results.md", format_report(result))
+    return j, m
+
+
+def make_figures(
+    ds: WindowsDataset, runs: Sequence[AgentRun], out: Path, log_paths: Sequence[Path] = ()
+) -> list[str]:
+    """The paper's figures from the runs that exist; returns the PNG paths written."""
+    from kalpose_env.cob import empirical_cob
+    from train import figures
+
+    est = {r.name: r.estimates[0] for r in runs}
+    show = [n for n in ("raw", TUNED_KF, "rts-cv-tuned", "deepkalpose") if n in est] or list(est)[:3]
+    written = []
+    i = figures.pick_hard_window(ds)
+    written.append(figures.birdseye_figure(ds, i, {n: est[n] for n in show}, out / "fig_birdseye.png"))
+    written.append(
+        figures.ared_vs_distance_figure(ds, {n: est[n] for n in show}, out / "fig_ared_vs_depth.png")
+    )
+    if all(n in est for n in ("edlkf-forward", "edlkf-backward", "deepkalpose")):
+        branches = {n: est[n] for n in ("edlkf-forward", "edlkf-backward", "deepkalpose")}
+    else:
+        base = TUNED_KF if TUNED_KF in est else next(iter(est))
+        fwd = est[base]
+        bwd = make_agent(base, scenario=ds.config.source).estimate(ds, "backward") if base != "raw" else fwd
+        comb, _ = empirical_cob(fwd, bwd, ds.meas, ds.detected)
+        branches = {f"{base} forward": fwd, f"{base} backward": bwd, f"{base} COB": comb}
+    written.append(figures.error_per_step_figure(ds, branches, out / "fig_error_per_step.png"))
+    curves = figures.training_curves_figure(list(log_paths), out / "fig_training_curves.png")
+    if curves is not None:
+        written.append(curves)
+    return [str(p) for p in written]
