@@ -82,13 +82,15 @@ def split_sequences(split: str, n_sequences: int = N_SEQUENCES) -> list[int]:
 
 
 def kitti_root(root: str | os.PathLike[str] | None = None) -> Path:
-    """Resolve the KITTI tracking root: argument, else ``$KALPOSE_KITTI_ROOT``, else the default."""
+    """Resolve the KITTI tracking root: argument, else ``$KALPOSE_KITTI_ROOT``, else the default
+    ``../shared/data/kitti_tracking`` relative to the repository root (the folder holding
+    ``kalpose_env/``), so the default works from any working directory."""
     if root is not None:
         return Path(root)
     env = os.environ.get(KITTI_ROOT_ENV)
     if env:
         return Path(env)
-    return Path(DEFAULT_KITTI_ROOT)
+    return (Path(__file__).resolve().parent.parent / DEFAULT_KITTI_ROOT).resolve()
 
 
 @dataclass(frozen=True)
