@@ -1,8 +1,6 @@
 """Agents that turn KalPose measurements into pose estimates; make them with :func:`make_agent`."""
 
-from agents import kalman as _kalman  # noqa: F401
 from agents import raw as _raw  # noqa: F401  (registers "raw")
-from agents import rl_tuned as _rl_tuned  # noqa: F401
 from agents.base import Agent, PolicyPredictor, agent_names, make_agent, register_agent
 
 __all__ = ["Agent", "PolicyPredictor", "agent_names", "make_agent", "register_agent"]
