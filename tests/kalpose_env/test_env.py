@@ -27,7 +27,9 @@ def _quiet() -> Any:
         yield
 
 
-def rollout(env: gym.Env[Any, Any], policy: Any, **reset_kw: Any) -> tuple[np.ndarray, list[float], dict[str, Any]]:
+def rollout(
+    env: gym.Env[Any, Any], policy: Any, **reset_kw: Any
+) -> tuple[np.ndarray, list[float], dict[str, Any]]:
     obs, info = env.reset(**reset_kw)
     acts, rewards = [], []
     state = None
@@ -79,7 +81,7 @@ def test_make_vec_two_envs(mode: str) -> None:
         obs, _ = vec.reset(seed=0)
         assert obs["window"].shape == (2, 20, 4)
         for _ in range(25):  # crosses an autoreset
-            obs, r, term, trunc, _ = vec.step(obs["measurement"])
+            obs, r, _term, _trunc, _ = vec.step(obs["measurement"])
             assert r.shape == (2,) and np.all(np.isfinite(r))
     finally:
         vec.close()
@@ -111,7 +113,7 @@ def test_same_seed_identical_episodes() -> None:
 def test_reward_is_minus_paper_loss_and_info() -> None:
     env = KalPoseEnv(**LG)
     ds = env.dataset
-    obs, info = env.reset(options={"index": 3})
+    _obs, info = env.reset(options={"index": 3})
     assert info["index"] == 3
     a = np.array([1.0, 2.0, 3.0, 0.5], np.float32)
     _, r, term, trunc, info = env.step(a)
@@ -182,7 +184,10 @@ def test_bidirectional_wrapper_applies_cob() -> None:
     _, _, info_b = rollout(env, raw)
     assert info_b["direction"] == "backward" and info_b["index"] == info_f["index"] == 0
     combined, choice = empirical_cob(
-        raw.estimate(ds.subset([0]))[None, 0], raw.estimate(ds.subset([0]), "backward"), ds.meas[:1], ds.detected[:1]
+        raw.estimate(ds.subset([0]))[None, 0],
+        raw.estimate(ds.subset([0]), "backward"),
+        ds.meas[:1],
+        ds.detected[:1],
     )
     np.testing.assert_allclose(info_b["combined"], combined[0], atol=1e-4)
     assert info_b["cob_choice"] == choice[0]

@@ -97,7 +97,9 @@ def test_file_detector_association(kitti_root: Path, tmp_path: Path) -> None:
         np.testing.assert_allclose(meas[det, :3], t.gt[det, :3], atol=0.6)
     # the whole path through build_windows
     shutil.copy(det_dir / f"{seq:04d}.txt", det_dir / "copy.txt")
-    ds = build_windows("kitti", "file", split="all", sequences=[seq], detections=det_dir, kitti_root=kitti_root)
+    ds = build_windows(
+        "kitti", "file", split="all", sequences=[seq], detections=det_dir, kitti_root=kitti_root
+    )
     assert 0.95 < ds.detected.mean() <= 1.0
     bad = tmp_path / "bad"
     bad.mkdir()

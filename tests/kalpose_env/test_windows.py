@@ -52,9 +52,7 @@ def test_deterministic_for_seed_and_arrays_read_only() -> None:
 def test_cut_windows_stride_and_gaps() -> None:
     frames = np.array([0, 1, 2, 3, 4, 5, 7, 8, 9, 10, 11, 12, 13])
     n = len(frames)
-    pieces = split_at_gaps(
-        0, 5, frames, np.ones((n, 4)), np.zeros(n, np.int64), np.zeros(n), np.ones((n, 3))
-    )
+    pieces = split_at_gaps(0, 5, frames, np.ones((n, 4)), np.zeros(n, np.int64), np.zeros(n), np.ones((n, 3)))
     assert [len(p) for p in pieces] == [6, 7]
     dets = GaussianDetector().detect(pieces, seed=0)
     ds = cut_windows(pieces, dets, window=5, stride=1, config=WindowsConfig())

@@ -13,8 +13,9 @@ from train.cli import main
 
 def test_compare_writes_schema(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     out = tmp_path / "r.json"
-    rc = main(["compare", "--scenario", "linear-gaussian", "--agents", "raw", "--windows", "50",
-               "--json", str(out)])
+    rc = main(
+        ["compare", "--scenario", "linear-gaussian", "--agents", "raw", "--windows", "50", "--json", str(out)]
+    )
     assert rc == 0
     printed = capsys.readouterr().out
     assert "| raw |" in printed and "ARED %" in printed
