@@ -1,0 +1,5 @@
+"""``python -m agents.kalman SCENARIO [--models cv ca] ...``: refit and store the KF noise."""
+
+from agents.kalman.fit import main
+
+raise SystemExit(main())

@@ -1,0 +1,279 @@
+"""Kalman-filter and RTS-smoother agents (registered names below), batched and step by step.
+
+=================== =========================================================================
+``kf-cv``           KF, constant velocity (state [x y z yaw vx vy vz]), generic noise
+``kf-ca``           KF, constant acceleration (+ [ax ay az]), generic noise
+``rts-cv``          RTS smoother, CV, generic noise
+``kf-cv-tuned``     KF, CV, noise fitted on the scenario's subtrain split (stored, or fitted
+                    on the fly from ``train=``); ``objective`` "paper-kf" (default) or "ml"
+``rts-cv-tuned``    RTS, CV, fitted noise; ``objective`` "paper-rts" (default) or "ml"
+``kf-true``         KF with the linear-gaussian source's true F, H, Q, R, m0, P0 (``model=``)
+``rts-true``        RTS with the true model: with the KF, the exact MMSE estimators
+=================== =========================================================================
+
+Factory keyword arguments (all optional, unknown ones ignored): ``scenario`` (e.g.
+``"linear-gaussian"``, ``"synthetic-mono"``), ``train`` (a training WindowsDataset), ``model``
+(a LinearGaussianModel), ``noise`` (a :class:`KFNoise` or its dict), ``wrap_yaw``,
+``heading_flip``, ``flip_mode``, ``depth_dependent``, ``yaw_order``, ``objective``,
+``params_path``. Scenario defaults: linear-gaussian → no wrap, no flip correction, fixed R;
+every real-detector scenario → wrap, AB3DMOT flip correction, depth-dependent R.
+
+Frames before a track's first valid measurement (no estimate yet) output that first valid
+measurement (batched: from the window; step by step: from the observation's ``window`` where
+``window_mask``, so both agree whenever the env shows the whole window), and a window without
+any valid measurement outputs ``H m0`` (kf-true) or zeros. The RTS agents instead give those
+frames the smoother's backward prediction from the first valid frame.
+"""
+
+from __future__ import annotations
+
+import warnings
+from dataclasses import replace
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from agents.base import (
+    OBS_DETECTED,
+    OBS_MEASUREMENT,
+    OBS_WINDOW,
+    OBS_WINDOW_MASK,
+    Agent,
+    BoolArray,
+    FloatArray,
+    ObsDict,
+    register_agent,
+)
+from agents.kalman.core import (
+    FilterResult,
+    KFSpec,
+    KFState,
+    SmoothResult,
+    backfill_poses,
+    kf_filter,
+    pose_fallback,
+    rts_smooth,
+    spec_step,
+)
+from agents.kalman.fit import (
+    PARAMS_PATH,
+    FitSettings,
+    default_settings,
+    fit_noise,
+    load_tuned,
+)
+from agents.kalman.models import FIXED_NOISE, MONO_NOISE, KFNoise, make_spec, spec_from_linear_gaussian
+from kalpose_env.geometry import POSE_DIM
+
+
+class KalmanAgent(Agent):
+    """A batched linear KF (``smoother=False``) or RTS smoother over a :class:`KFSpec`.
+
+    ``estimate_arrays(meas (N, T, 4), detected (N, T)) -> (N, T, 4)`` filters all windows at
+    once; :meth:`filter` / :meth:`smooth` give the full results (covariances, innovations,
+    log-likelihoods). The KF overrides :meth:`predict` with a true one-step recursion carried
+    in ``state`` (a :class:`KFState`); the smoother uses the base class's window-based predict.
+    """
+
+    name = "kf"
+
+    def __init__(self, spec: KFSpec, *, smoother: bool = False) -> None:
+        if spec.meas_dim != POSE_DIM:
+            raise ValueError(f"the agent measures the pose ({POSE_DIM},), H has {spec.meas_dim} rows")
+        self.spec = spec
+        self.smoother = smoother
+
+    def filter(self, meas: FloatArray, detected: BoolArray) -> FilterResult:
+        return kf_filter(meas, detected, self.spec)
+
+    def smooth(self, meas: FloatArray, detected: BoolArray) -> SmoothResult:
+        return rts_smooth(self.filter(meas, detected), self.spec)
+
+    def estimate_arrays(self, meas: FloatArray, detected: BoolArray) -> FloatArray:
+        r = self.filter(meas, detected)
+        fb = pose_fallback(self.spec)
+        if self.smoother:
+            x = rts_smooth(r, self.spec).x
+            have = np.repeat(np.any(r.started, axis=1, keepdims=True), r.started.shape[1], axis=1)
+            return backfill_poses(x, have, self.spec, fb)
+        return backfill_poses(r.x, r.started, self.spec, fb)
+
+    def predict(
+        self,
+        observation: ObsDict,
+        state: Any = None,
+        episode_start: npt.NDArray[np.bool_] | None = None,
+        deterministic: bool = False,
+    ) -> tuple[npt.NDArray[np.float32], Any]:
+        """One KF step per call: predict, update with ``measurement`` where ``detected``.
+
+        ``state`` is the :class:`KFState` returned by the previous call (None: start new
+        tracks); ``episode_start`` (n_envs,) resets the tracks whose episode begins with this
+        observation. Returns the filtered pose (4,) or (n_envs, 4), float32, and the new state.
+        """
+        if self.smoother:
+            return super().predict(observation, state, episode_start, deterministic)
+        z = np.asarray(observation[OBS_MEASUREMENT], dtype=np.float64)
+        single = z.ndim == 1
+        z = z.reshape(-1, POSE_DIM)
+        n = len(z)
+        det = np.asarray(observation[OBS_DETECTED]).reshape(n) > 0.5
+        spec = self.spec
+        if not isinstance(state, KFState) or len(state.x) != n or len(state.P) != n:
+            st = spec.reset(n)
+        else:
+            st = KFState(state.x.copy(), state.P.copy(), state.started.copy(), state.fresh.copy())
+            if episode_start is not None:
+                st.reset_where(np.asarray(episode_start, dtype=bool).reshape(n), spec)
+        spec_step(spec, st, z, det)
+        pose = spec.pose(st.x)
+        if not st.started.all():
+            pose[~st.started] = self._pre_start(observation, n)[~st.started]
+        out = pose.astype(np.float32)
+        return (out[0] if single else out), st
+
+    def _pre_start(self, observation: ObsDict, n: int) -> FloatArray:
+        """First valid measurement of the observed window per env (fallback if none)."""
+        out = np.tile(pose_fallback(self.spec), (n, 1))
+        if OBS_WINDOW not in observation or OBS_WINDOW_MASK not in observation:
+            return out
+        w = np.asarray(observation[OBS_WINDOW], dtype=np.float64).reshape(n, -1, POSE_DIM)
+        m = np.asarray(observation[OBS_WINDOW_MASK]).reshape(n, -1) > 0.5
+        m &= np.all(np.isfinite(w), axis=-1)
+        has = m.any(axis=1)
+        first = np.argmax(m, axis=1)
+        out[has] = w[np.arange(n), first][has]
+        return out
+
+
+# --------------------------------------------------------------------------------------------
+# factories
+# --------------------------------------------------------------------------------------------
+
+
+def resolve_scenario(scenario: str | None = None, train: Any = None, model: Any = None) -> str | None:
+    """The scenario name from ``scenario``, else the training windows' source, else the model."""
+    if scenario is not None:
+        return scenario
+    cfg = getattr(train, "config", None)
+    if cfg is not None:
+        from kalpose_env.windows import SCENARIOS
+
+        for name, sc in SCENARIOS.items():
+            if sc.source == cfg.source and sc.detector == cfg.detector:
+                return name
+        return "linear-gaussian" if cfg.source == "linear-gaussian" else None
+    if model is not None:
+        return "linear-gaussian"
+    return None
+
+
+def _noise_arg(noise: Any) -> KFNoise | None:
+    if noise is None or isinstance(noise, KFNoise):
+        return noise
+    return KFNoise.from_dict(dict(noise))
+
+
+def _settings(scenario: str | None, model_name: str, kw: dict[str, Any]) -> FitSettings:
+    s = default_settings(scenario, model_name, int(kw.get("yaw_order", 0)))
+    over = {k: kw[k] for k in ("wrap_yaw", "heading_flip", "flip_mode", "depth_dependent")}
+    return replace(s, **{k: v for k, v in over.items() if v is not None})
+
+
+def _spec(noise: KFNoise, s: FitSettings) -> KFSpec:
+    return make_spec(
+        s.motion(),
+        noise,
+        wrap_yaw=s.wrap_yaw,
+        heading_flip=s.heading_flip,
+        flip_mode=s.flip_mode,
+        depth_dependent=s.depth_dependent,
+    )
+
+
+def make_model_based(
+    model_name: str = "cv",
+    *,
+    smoother: bool = False,
+    scenario: str | None = None,
+    train: Any = None,
+    model: Any = None,
+    noise: Any = None,
+    wrap_yaw: bool | None = None,
+    heading_flip: bool | None = None,
+    flip_mode: str | None = None,
+    depth_dependent: bool | None = None,
+    yaw_order: int = 0,
+    **_: Any,
+) -> KalmanAgent:
+    """A model-based KF / RTS agent with generic (or given) noise (``kf-cv``, ``kf-ca``, …)."""
+    sc = resolve_scenario(scenario, train, model)
+    kw = dict(
+        wrap_yaw=wrap_yaw,
+        heading_flip=heading_flip,
+        flip_mode=flip_mode,
+        depth_dependent=depth_dependent,
+        yaw_order=yaw_order,
+    )
+    s = _settings(sc, model_name, kw)
+    nz = _noise_arg(noise) or (MONO_NOISE if s.depth_dependent else FIXED_NOISE)
+    return KalmanAgent(_spec(nz, s), smoother=smoother)
+
+
+def make_tuned(
+    model_name: str = "cv",
+    *,
+    smoother: bool = False,
+    objective: str | None = None,
+    scenario: str | None = None,
+    train: Any = None,
+    model: Any = None,
+    params_path: str | None = None,
+    maxiter: int = 200,
+    **kw: Any,
+) -> KalmanAgent:
+    """A KF / RTS agent with fitted noise: stored values for a known scenario, else a fit on
+    ``train`` (ML, then the paper loss of the filter/smoother), else generic noise (warning)."""
+    obj = objective or ("paper-rts" if smoother else "paper-kf")
+    sc = resolve_scenario(scenario, train, model)
+    stored = load_tuned(sc, model_name, obj, params_path or PARAMS_PATH)
+    if stored is not None:
+        nz, s = stored
+        return KalmanAgent(_spec(nz, s), smoother=smoother)
+    full = {k: kw.get(k) for k in ("wrap_yaw", "heading_flip", "flip_mode", "depth_dependent")}
+    full["yaw_order"] = kw.get("yaw_order", 0)
+    s = _settings(sc, model_name, full)
+    if train is not None:
+        fit = fit_noise(train.meas, train.detected, train.gt, s, objective=obj, maxiter=maxiter)
+        return KalmanAgent(_spec(fit.noise, s), smoother=smoother)
+    warnings.warn(
+        f"no stored {model_name}/{obj} noise for scenario {sc!r} and no train= windows: "
+        "using the generic noise (run agents.kalman.fit.fit_and_store)",
+        stacklevel=2,
+    )
+    nz = MONO_NOISE if s.depth_dependent else FIXED_NOISE
+    return KalmanAgent(_spec(nz, s), smoother=smoother)
+
+
+def make_true(*, smoother: bool = False, model: Any = None, **_: Any) -> KalmanAgent:
+    """KF / RTS with the linear-gaussian source's true model (default: the source's default
+    ``LinearGaussianModel()``, which ``build_windows("linear-gaussian")`` uses)."""
+    if model is None:
+        from kalpose_env.linear_gaussian import LinearGaussianModel
+
+        model = LinearGaussianModel()
+    return KalmanAgent(spec_from_linear_gaussian(model), smoother=smoother)
+
+
+def _register() -> None:
+    register_agent("kf-cv", lambda **kw: make_model_based("cv", **kw))
+    register_agent("kf-ca", lambda **kw: make_model_based("ca", **kw))
+    register_agent("rts-cv", lambda **kw: make_model_based("cv", smoother=True, **kw))
+    register_agent("kf-cv-tuned", lambda **kw: make_tuned("cv", **kw))
+    register_agent("rts-cv-tuned", lambda **kw: make_tuned("cv", smoother=True, **kw))
+    register_agent("kf-true", lambda **kw: make_true(**kw))
+    register_agent("rts-true", lambda **kw: make_true(smoother=True, **kw))
+
+
+_register()
