@@ -123,6 +123,8 @@ class WindowsDataset:
     config: WindowsConfig = field(default_factory=WindowsConfig)
     model: LinearGaussianModel | None = None
     reversed_time: bool = False
+    #: Free-form notes from the build, e.g. ``{"association": "..."}`` for the file detector.
+    notes: dict[str, str] = field(default_factory=dict)
 
     @property
     def source(self) -> str:
@@ -337,6 +339,9 @@ def build_windows(
     det = make_detector(detector, source, model, **options)
     detections = det.detect(tracks, seed)
     ds = cut_windows(tracks, detections, window, stride, key, model)
+    stats = getattr(det, "stats", None)
+    if stats is not None and hasattr(stats, "summary"):
+        ds.notes["association"] = str(stats.summary())
     for name in _PER_WINDOW:
         getattr(ds, name).setflags(write=False)
     if len(_CACHE) >= _CACHE_MAX:

@@ -78,6 +78,8 @@ def run_compare(args: CompareArgs) -> dict[str, Any]:
     if unknown:
         raise ValueError(f"unknown agent(s) {', '.join(unknown)}; valid agents: {', '.join(agent_names())}")
     ds = subsample(scenario_windows(args), args.windows)
+    if "association" in ds.notes:
+        print(ds.notes["association"])
     train_split = "subtrain"
     train_ds: WindowsDataset | None = None
     results: dict[str, Any] = {}
