@@ -117,6 +117,12 @@ def _demo(ns: argparse.Namespace) -> int:
     return 0
 
 
+def _fit_kf(ns: argparse.Namespace, rest: Sequence[str]) -> int:
+    from agents.kalman.fit import main as fit_main
+
+    return int(fit_main([ns.scenario, *rest]))
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="kalpose", description=__doc__)
     sub = p.add_subparsers(dest="command", required=True)
@@ -157,6 +163,14 @@ def build_parser() -> argparse.ArgumentParser:
     k.add_argument("--seed", type=int, default=0)
     k.add_argument("--kitti-root", default=None)
     k.set_defaults(func=_calibrate)
+    f = sub.add_parser(
+        "fit-kf",
+        help="fit the model-based KF/RTS noise on subtrain and store it (agents/params/kf_tuned.json)",
+        description="Extra options go to agents.kalman.fit (see python -m agents.kalman --help).",
+    )
+    f.add_argument("scenario", help="synthetic-mono, kitti-mono or linear-gaussian")
+    f.set_defaults(func=_fit_kf, passthrough=True)
+
     d = sub.add_parser("demo", help="the main job on the embedded synthetic default")
     d.add_argument("--out", default="runs/demo")
     d.add_argument("--seed", type=int, default=0)
@@ -166,8 +180,12 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
-    ns = parser.parse_args(argv)
+    ns, rest = parser.parse_known_args(argv)
+    if rest and not getattr(ns, "passthrough", False):
+        parser.error(f"unrecognized arguments: {' '.join(rest)}")
     try:
+        if getattr(ns, "passthrough", False):
+            return int(ns.func(ns, rest))
         return int(ns.func(ns))
     except (ValueError, FileNotFoundError) as exc:
         Console(stderr=True).print(f"[bold red]error:[/] {exc}")
