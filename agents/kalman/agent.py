@@ -99,6 +99,28 @@ class KalmanAgent(Agent):
             return backfill_poses(x, have, self.spec, fb)
         return backfill_poses(r.x, r.started, self.spec, fb)
 
+    def trace_arrays(self, meas: FloatArray, detected: BoolArray) -> dict[str, npt.NDArray[Any]]:
+        """Base trace plus ``prior`` H x⁻, ``innovation`` y, ``gain`` (pose block of
+        K = P⁻ Hᵀ S⁻¹, 0 where no update), ``covariance`` (pose block of P; of the smoothed P
+        for the RTS agent) and ``flipped`` (a heading flip was corrected)."""
+        tr = super().trace_arrays(meas, detected)
+        r = self.filter(meas, detected)
+        H = self.spec.H
+        P_prior = np.nan_to_num(r.P_prior)
+        S = r.S
+        HP = np.einsum("md,ntde->ntme", H, P_prior)  # H P⁻ (N,T,m,d)
+        S_safe = np.where(r.updated[..., None, None], S, np.eye(S.shape[-1]))
+        Kt = np.linalg.solve(S_safe, HP)  # Kᵀ = S⁻¹ H P⁻ (S symmetric), (N,T,m,d)
+        K_pose = np.einsum("md,ntkd->ntmk", H, Kt)  # H K, (N,T,m,m)
+        K_pose = np.where(r.updated[..., None, None], K_pose, 0.0)
+        tr["prior"] = np.einsum("md,ntd->ntm", H, np.nan_to_num(r.x_prior))
+        tr["innovation"] = r.y
+        tr["gain"] = K_pose
+        P = rts_smooth(r, self.spec).P if self.smoother else r.P
+        tr["covariance"] = np.einsum("md,ntde,ke->ntmk", H, np.nan_to_num(P), H)
+        tr["flipped"] = r.flipped
+        return tr
+
     def predict(
         self,
         observation: ObsDict,
