@@ -41,40 +41,6 @@ OBS_STEP: Final = "step"
 class PolicyPredictor(Protocol):
     """SB3's predictor protocol: what ``evaluate_policy`` needs."""
 
-    def trace_arrays(self, meas: FloatArray, detected: BoolArray) -> dict[str, npt.NDArray[Any]]:
-        """Per-step internals over whole windows, in the given time order.
-
-        Always ``measurement`` (N, T, 4), ``detected`` (N, T) and ``posterior`` (N, T, 4) (the
-        estimate). Filters add what they have: ``prior`` (N, T, 4), ``innovation`` (N, T, 4),
-        ``gain`` (N, T, 4, 4) (the pose block of K), ``covariance`` (N, T, 4, 4) (the pose block
-        of the posterior P). Subclasses extend this; the default has no internals.
-        """
-        return {
-            "measurement": np.asarray(meas, dtype=np.float64),
-            "detected": np.asarray(detected, dtype=bool),
-            "posterior": self.estimate_arrays(meas, detected),
-        }
-
-    def trace(self, ds: WindowsDataset, direction: Direction = "forward") -> dict[str, npt.NDArray[Any]]:
-        """:meth:`trace_arrays` on a dataset plus ``gt`` and ``error`` (posterior − gt, yaw wrapped).
-
-        Returned in *stream* order of ``direction`` (for ``backward``, step 0 is the last frame),
-        with ``frame`` (T,) giving the forward-time index of each step.
-        """
-        from kalpose_env.metrics import pose_errors
-
-        if direction not in ("forward", "backward"):
-            raise ValueError(f"unknown direction {direction!r}; valid: forward, backward")
-        order = np.arange(ds.window) if direction == "forward" else np.arange(ds.window)[::-1]
-        meas = np.ascontiguousarray(ds.meas[:, order])
-        det = np.ascontiguousarray(ds.detected[:, order])
-        tr = self.trace_arrays(meas, det)
-        gt = np.asarray(ds.gt[:, order])
-        tr["gt"] = gt
-        tr["error"] = pose_errors(tr["posterior"], gt)
-        tr["frame"] = order
-        return tr
-
     def predict(
         self,
         observation: ObsDict,
