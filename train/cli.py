@@ -117,6 +117,21 @@ def _demo(ns: argparse.Namespace) -> int:
     return 0
 
 
+def _debug(ns: argparse.Namespace) -> int:
+    from train.debug import debug_window
+    from train.evaluate import CompareArgs, scenario_windows
+
+    args = CompareArgs(
+        scenario=ns.scenario, split=ns.split, detections=ns.detections, seed=ns.seed, kitti_root=ns.kitti_root
+    )
+    ds = scenario_windows(args)
+    train = scenario_windows(args, split="subtrain") if ns.agent != "raw" else None
+    debug_window(
+        ds, ns.window, ns.agent, ns.plot, scenario=ns.scenario, train=train, model=ds.model, seed=ns.seed
+    )
+    return 0
+
+
 def _fit_kf(ns: argparse.Namespace, rest: Sequence[str]) -> int:
     from agents.kalman.fit import main as fit_main
 
@@ -163,6 +178,17 @@ def build_parser() -> argparse.ArgumentParser:
     k.add_argument("--seed", type=int, default=0)
     k.add_argument("--kitti-root", default=None)
     k.set_defaults(func=_calibrate)
+    g = sub.add_parser("debug", help="step-by-step table of one window for both branches (+ --plot)")
+    g.add_argument("--scenario", default="synthetic-mono")
+    g.add_argument("--window", type=int, default=0, help="window index in the scenario's split")
+    g.add_argument("--agent", default="kf-cv-tuned")
+    g.add_argument("--split", default=None)
+    g.add_argument("--detections", default=None)
+    g.add_argument("--seed", type=int, default=0)
+    g.add_argument("--kitti-root", default=None)
+    g.add_argument("--plot", default=None, help="write a PNG of the window here")
+    g.set_defaults(func=_debug)
+
     f = sub.add_parser(
         "fit-kf",
         help="fit the model-based KF/RTS noise on subtrain and store it (agents/params/kf_tuned.json)",
