@@ -1,5 +1,6 @@
 """Agents that turn KalPose measurements into pose estimates; make them with :func:`make_agent`."""
 
+from agents import deepkalpose as _deepkalpose  # noqa: F401
 from agents import kalman as _kalman  # noqa: F401
 from agents import raw as _raw  # noqa: F401  (registers "raw")
 from agents.base import Agent, PolicyPredictor, agent_names, make_agent, register_agent

@@ -201,6 +201,9 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--out", default="runs/demo")
     d.add_argument("--seed", type=int, default=0)
     d.set_defaults(func=_demo)
+    from train.supervised import add_cli
+
+    add_cli(sub)
     return p
 
 

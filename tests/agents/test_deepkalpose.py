@@ -1,0 +1,159 @@
+"""DeepKalPose agents: batched equals stepping KalPose-v0, the COB wrapper, SB3 evaluate_policy."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+import torch
+
+from agents import make_agent
+from agents.checkpoint import CheckpointError
+from agents.deepkalpose import WEIGHTS_DIR, CobConfig, DeepKalPoseAgent, EDLKFAgent, LearnedCOB, save_cob
+from agents.edlkf import EDLKF, EDLKFConfig, Normalisation, save_edlkf
+from kalpose_env.env import BidirectionalEpisodes, KalPoseEnv
+from kalpose_env.metrics import paper_loss
+from kalpose_env.windows import build_windows
+
+TINY = {"hidden": 8, "sfem_hidden": 8, "stfem_channels": 8, "stfem_dilations": (1, 2), "sem_hidden": 4}
+
+
+@pytest.fixture(scope="module")
+def ds() -> Any:
+    """Linear-gaussian windows with some detections dropped (missed frames on the env too)."""
+    base = build_windows("linear-gaussian", split="subval", n_tracks=12)
+    rng = np.random.default_rng(1)
+    det = rng.random(base.detected.shape) > 0.25
+    from dataclasses import replace
+
+    return replace(base, detected=det, meas=np.where(det[..., None], base.meas, 0.0))
+
+
+def model(ds: Any, seed: int, **kw: Any) -> EDLKF:
+    m = EDLKF(EDLKFConfig(**{**TINY, **kw}), Normalisation.fit(ds.meas, ds.detected))
+    m.reset_parameters(torch.Generator().manual_seed(seed))
+    return m.eval()
+
+
+def cob(ds: Any) -> LearnedCOB:
+    c = LearnedCOB(CobConfig(channels=4), Normalisation.fit(ds.meas, ds.detected))
+    c.reset_parameters(torch.Generator().manual_seed(9))
+    return c.eval()
+
+
+def rollout(env: Any, agent: Any, state: Any = None) -> tuple[np.ndarray, Any, dict[str, Any]]:
+    obs, _ = env.reset()
+    start = np.array([True])
+    acts, done, info = [], False, {}
+    while not done:
+        a, state = agent.predict(obs, state, start, deterministic=True)
+        start = np.array([False])
+        obs, _, term, trunc, info = env.step(a)
+        acts.append(a)
+        done = term or trunc
+    return np.asarray(acts), state, info
+
+
+@pytest.mark.parametrize(
+    ("direction", "context"), [("forward", "window"), ("backward", "window"), ("forward", "causal")]
+)
+def test_edlkf_agent_steps_like_batched(ds: Any, direction: str, context: str) -> None:
+    agent = EDLKFAgent(model(ds, 1, context=context), branch=direction)  # type: ignore[arg-type]
+    env = KalPoseEnv(dataset=ds, direction=direction, context=context)
+    batched = agent.estimate(ds, direction)  # type: ignore[arg-type]
+    state = None
+    for i in range(3):
+        _, state, info = rollout(env, agent, state)
+        np.testing.assert_allclose(info["estimates"], batched[i], atol=1e-4)
+
+
+@pytest.mark.parametrize("learned", [False, True])
+def test_deepkalpose_on_bidirectional_episodes(ds: Any, learned: bool) -> None:
+    agent = DeepKalPoseAgent(model(ds, 1), model(ds, 2), cob(ds) if learned else None)
+    env = BidirectionalEpisodes(KalPoseEnv(dataset=ds), cob=agent.cob)
+    batched = agent.estimate_arrays(ds.meas, ds.detected)
+    fwd, bwd = agent.branches(ds.meas, ds.detected)
+    state = None
+    for i in range(2):
+        _, state, info_f = rollout(env, agent, state)
+        np.testing.assert_allclose(info_f["estimates"], fwd[i], atol=1e-4)
+        _, state, info = rollout(env, agent, state)
+        np.testing.assert_allclose(info["backward"], bwd[i], atol=1e-4)
+        np.testing.assert_allclose(info["combined"], batched[i], atol=1e-4)
+
+
+def test_sb3_evaluate_policy_unchanged(ds: Any) -> None:
+    from stable_baselines3.common.evaluation import evaluate_policy
+    from stable_baselines3.common.monitor import Monitor
+
+    agent = DeepKalPoseAgent(model(ds, 1), model(ds, 2))
+    env = Monitor(BidirectionalEpisodes(KalPoseEnv(dataset=ds)))
+    rewards, _ = evaluate_policy(
+        agent, env, n_eval_episodes=4, deterministic=True, return_episode_rewards=True
+    )
+    fwd, bwd = agent.branches(ds.meas, ds.detected)
+    expected = []
+    for i in range(2):
+        expected += [-paper_loss(fwd[i], ds.gt[i]).sum(), -paper_loss(bwd[i], ds.gt[i]).sum()]
+    np.testing.assert_allclose(rewards, expected, rtol=1e-4, atol=1e-3)
+
+
+def test_learned_cob_blends_between_branches(ds: Any) -> None:
+    c = cob(ds)
+    f = torch.tensor(ds.gt, dtype=torch.float32)
+    b = f + 1.0
+    comb, w = c(f, b, torch.tensor(ds.meas, dtype=torch.float32), torch.tensor(ds.detected))
+    assert w.shape == f.shape[:2] and ((w > 0) & (w < 1)).all()
+    torch.testing.assert_close(comb[..., :3], f[..., :3] + w.unsqueeze(-1))
+    per_window = LearnedCOB(CobConfig(channels=4, per="window"), c.norm)
+    _, ww = per_window(f, b, torch.tensor(ds.meas, dtype=torch.float32), torch.tensor(ds.detected))
+    torch.testing.assert_close(ww, ww[:, :1].expand_as(ww))
+
+
+def test_factories_load_a_run_directory(ds: Any, tmp_path: Path) -> None:
+    for role, seed in (("forward", 1), ("backward", 2), ("online", 3)):
+        save_edlkf(tmp_path / role, model(ds, seed, context="causal" if role == "online" else "window"))
+    save_cob(tmp_path / "cob", cob(ds))
+    pair = make_agent("deepkalpose", checkpoint=tmp_path)
+    learned = make_agent("deepkalpose-learned-cob", checkpoint=tmp_path)
+    online = make_agent("edlkf-online", checkpoint=tmp_path)
+    back = make_agent("edlkf-backward", checkpoint=tmp_path / "backward.json")
+    assert isinstance(online, EDLKFAgent) and online.model.causal
+    est = {a.name: a.estimate(ds) for a in (pair, learned, online, back)}
+    assert all(e.shape == ds.gt.shape and np.isfinite(e).all() for e in est.values())
+    expected = DeepKalPoseAgent(model(ds, 1), model(ds, 2)).estimate_arrays(ds.meas, ds.detected)
+    np.testing.assert_allclose(est["deepkalpose"], expected, atol=1e-6)
+    with pytest.raises(CheckpointError, match="no checkpoint for 'forward-no-stfem'"):
+        make_agent("deepkalpose-no-stfem", checkpoint=tmp_path)
+
+
+def test_missing_shipped_weights_say_how_to_make_them() -> None:
+    with pytest.raises(CheckpointError, match="kalpose train --scenario nowhere"):
+        make_agent("deepkalpose", scenario="nowhere")
+
+
+@pytest.mark.parametrize("scenario", ["kitti-mono", "synthetic-mono"])
+def test_shipped_weights_load(scenario: str) -> None:
+    if not (WEIGHTS_DIR / f"{scenario}_forward.json").is_file():
+        pytest.skip(f"no shipped weights for {scenario} yet")
+    needs = {
+        "edlkf-forward": "forward",
+        "edlkf-backward": "backward",
+        "deepkalpose": "backward",
+        "deepkalpose-learned-cob": "cob",
+        "edlkf-online": "online",
+    }
+    for name, role in needs.items():
+        if not (WEIGHTS_DIR / f"{scenario}_{role}.json").is_file():
+            continue  # not shipped (yet): make_agent says how to make it
+        agent = make_agent(name, scenario=scenario)
+        m = np.zeros((2, 20, 4))
+        m[..., 2] = 20.0
+        assert agent.estimate_arrays(m, np.ones((2, 20), bool)).shape == (2, 20, 4)
+
+
+def test_shipped_weights_are_small() -> None:
+    total = sum(p.stat().st_size for p in WEIGHTS_DIR.glob("*") if p.suffix in (".json", ".safetensors"))
+    assert total < 5 * 1024 * 1024
