@@ -257,6 +257,18 @@ class EDLKFAgent(Agent):
         return super().estimate(ds, direction or self.branch)
 
     @torch.no_grad()
+    def trace_arrays(self, meas: FloatArray, detected: BoolArray) -> dict[str, npt.NDArray[Any]]:
+        """Base trace plus the EDLKF's ``prior`` (FSP output), ``innovation`` and gain ``K``."""
+        m, det = check_inputs(meas, detected)
+        tr = self.model.forward_trace(torch.as_tensor(m, dtype=torch.float32), torch.as_tensor(det))
+        out: dict[str, npt.NDArray[Any]] = {
+            "measurement": m,
+            "detected": det,
+            **{k: v.double().numpy() for k, v in tr.items()},
+        }
+        return out
+
+    @torch.no_grad()
     def predict(
         self,
         observation: ObsDict,
@@ -286,6 +298,10 @@ class DeepKalPoseAgent(Agent):
         self.backward_model = backward.eval()
         self.cob_model = cob.eval() if cob is not None else None
         self.cob: CobFn = cob.as_cob() if cob is not None else empirical_cob
+
+    def debug_branches(self) -> tuple[Agent, Agent, CobFn]:
+        """``(forward agent, backward agent, COB)`` for ``kalpose debug``."""
+        return EDLKFAgent(self.forward_model), EDLKFAgent(self.backward_model, "backward"), self.cob
 
     def branches(self, meas: FloatArray, detected: BoolArray) -> tuple[FloatArray, FloatArray]:
         """``(forward, backward)`` estimates (N, T, 4), both in forward time."""

@@ -305,6 +305,7 @@ class EDLKF(nn.Module):
 
     def __init__(self, config: EDLKFConfig | None = None, norm: Normalisation | None = None) -> None:
         super().__init__()
+        self._trace: list[tuple[Tensor, Tensor, Tensor]] | None = None
         self.config = cfg = config or EDLKFConfig()
         self.norm = norm or Normalisation()
         self.register_buffer("norm_mean", torch.tensor(self.norm.mean, dtype=torch.float32))
@@ -457,8 +458,32 @@ class EDLKF(nn.Module):
         h_b = self.gru_b(torch.cat([self.features(innov), h_a], dim=-1), c.h_b, gb_pre)
         k = self.gain(torch.cat([h_a, h_b], dim=-1)).view(-1, POSE_DIM, POSE_DIM)
         x = prior + (k * innov.unsqueeze(1)).sum(dim=-1)
+        if self._trace is not None:
+            self._trace.append((prior, innov, k))
         f34 = self.features(torch.stack([x - x_prev, x - prior], dim=1)).flatten(1)
         return x, Carry(x, f34, h_a, h_b)
+
+    @torch.no_grad()
+    def forward_trace(self, meas: Tensor, detected: Tensor) -> dict[str, Tensor]:
+        """:meth:`forward` plus its internals per step, in physical units.
+
+        Returns ``posterior``, ``prior`` (B, T, 4) in metres / radians, ``innovation`` (B, T, 4)
+        (r_k − x̂⁻_k, yaw wrapped, metres / radians) and ``gain`` (B, T, 4, 4): K_k expressed in
+        physical units, D K_k D⁻¹ with D = diag(std_x, std_y, std_z, 1) the input normalisation.
+        """
+        self._trace = []
+        try:
+            post = self.forward(meas, detected)
+            priors, innovs, gains = (torch.stack(v, dim=1) for v in zip(*self._trace, strict=True))
+        finally:
+            self._trace = None
+        d = torch.cat([self.norm_std, torch.ones(1, dtype=self.norm_std.dtype)])
+        return {
+            "posterior": post,
+            "prior": self.denormalise(priors),
+            "innovation": innovs * d,
+            "gain": gains * d.view(-1, 1) / d.view(1, -1),
+        }
 
     def sem_weight(self) -> Tensor:
         """The block-diagonal SEM output weight (computed once per pass)."""

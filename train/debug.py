@@ -4,7 +4,7 @@ Prints a per-step table (measurement, prior, innovation, gain diagonal, posterio
 error) for each branch, says which branch the COB kept and why, and optionally writes one figure
 of the window: bird's-eye view, error per step, gain magnitudes.
 
-Bidirectional agents expose ``branches() -> (forward_agent, backward_agent, cob)``; any other
+Bidirectional agents expose ``debug_branches() -> (forward_agent, backward_agent, cob)``; any other
 agent is run as its own forward and backward branch and combined with the paper's empirical COB.
 """
 
@@ -30,7 +30,7 @@ Trace = dict[str, npt.NDArray[Any]]
 
 def branch_traces(agent: Agent, ds: WindowsDataset) -> tuple[Trace, Trace, CobFn]:
     """Traces of the forward and backward branch (stream order) and the COB that combines them."""
-    branches = getattr(agent, "branches", None)
+    branches = getattr(agent, "debug_branches", None)
     if callable(branches):
         fwd_agent, bwd_agent, cob = branches()
     else:

@@ -51,3 +51,24 @@ def test_every_agent_has_base_trace_keys(lg, name: str) -> None:
     for key in ("measurement", "detected", "posterior", "gt", "error", "frame"):
         assert key in tr
     assert tr["posterior"].shape == lg.gt.shape
+
+
+def test_edlkf_trace_reconstructs_update() -> None:
+    """x̂ = x̂⁻ + K (r − x̂⁻) in physical units, and the posterior equals the batched estimate."""
+    ds = build_windows("kitti", "mono", split="subval").subset(np.arange(0, 3000, 300))
+    agent = make_agent("edlkf-forward", scenario="kitti-mono")
+    tr = agent.trace(ds)
+    np.testing.assert_allclose(tr["posterior"], agent.estimate(ds, "forward"), atol=1e-4)
+    upd = tr["prior"] + np.einsum("ntij,ntj->nti", tr["gain"], tr["innovation"])
+    err = np.abs(upd[..., :3] - tr["posterior"][..., :3])
+    assert err.max() < 1e-2  # float32 network, metres
+    assert tr["gain"].shape == (10, 20, 4, 4)
+
+
+def test_deepkalpose_debug_branches() -> None:
+    from train.debug import branch_traces
+
+    ds = build_windows("kitti", "mono", split="subval").subset([0, 1])
+    fwd, bwd, cob = branch_traces(make_agent("deepkalpose", scenario="kitti-mono"), ds)
+    assert "gain" in fwd and "gain" in bwd
+    assert bwd["frame"][0] == ds.window - 1
