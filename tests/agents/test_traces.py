@@ -69,6 +69,6 @@ def test_deepkalpose_debug_branches() -> None:
     from train.debug import branch_traces
 
     ds = build_windows("kitti", "mono", split="subval").subset([0, 1])
-    fwd, bwd, cob = branch_traces(make_agent("deepkalpose", scenario="kitti-mono"), ds)
+    fwd, bwd, _cob = branch_traces(make_agent("deepkalpose", scenario="kitti-mono"), ds)
     assert "gain" in fwd and "gain" in bwd
     assert bwd["frame"][0] == ds.window - 1
