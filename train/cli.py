@@ -97,23 +97,61 @@ DEMO_AGENTS = (
 )
 
 
+#: RL-tuned agents of issue #6, appended to the demo when registered.
+DEMO_RL_AGENTS = ("rl-ppo", "rl-recurrent-ppo", "rl-torchrl-ppo")
+
+
 def _demo(ns: argparse.Namespace) -> int:
+    """The main job: every available agent on synthetic-mono, tables 2-5 and figures in ``--out``."""
+    import subprocess
     from pathlib import Path
 
-    from agents import agent_names
-    from kalpose_env.atomic import atomic_write_text
-    from train.evaluate import CompareArgs, format_table, run_compare, write_result
+    from agents import agent_names, make_agent
+    from train.evaluate import CompareArgs, run_full_report, scenario_windows
 
-    names = tuple(a for a in DEMO_AGENTS if a in agent_names())
     console = Console()
-    console.print(f"[bold]KalPose demo[/]: synthetic-mono, agents {', '.join(names)}")
-    result = run_compare(CompareArgs(scenario="synthetic-mono", agents=names, seed=ns.seed))
-    table = format_table(result)
-    print(table)
     out = Path(ns.out)
-    write_result(result, out / "results.json")
-    atomic_write_text(out / "results.md", table)
-    console.print(f"wrote {out / 'results.json'} and {out / 'results.md'}")
+    scenario = "synthetic-mono"
+    extra: dict[str, str] = {}
+    if ns.retrain:
+        run_dir = out / "train"
+        console.print(f"[bold]retraining[/] the EDLKF branches quickly ({ns.retrain_iterations} iterations)")
+        cmd = [
+            sys.executable,
+            "-m",
+            "train.supervised",
+            "--scenario",
+            scenario,
+            "--roles",
+            "forward,backward,online,cob",
+            "--iterations",
+            str(ns.retrain_iterations),
+            "--cob-iterations",
+            str(max(ns.retrain_iterations // 4, 50)),
+            "--out",
+            str(run_dir),
+        ]
+        subprocess.run(cmd, check=True)
+        extra["checkpoint"] = str(run_dir)
+    args = CompareArgs(scenario=scenario, seed=ns.seed, windows=ns.windows)
+    train = scenario_windows(args, split="subtrain")
+    names = []
+    for name in (*DEMO_AGENTS, *DEMO_RL_AGENTS):
+        if name not in agent_names():
+            continue
+        try:
+            make_agent(name, scenario=scenario, train=train, seed=ns.seed, **extra)
+        except (FileNotFoundError, ValueError) as exc:
+            console.print(f"[yellow]skipping {name}[/]: {exc}")
+            continue
+        names.append(name)
+    console.print(f"[bold]KalPose demo[/]: {scenario}, agents {', '.join(names)}")
+    args = CompareArgs(scenario=scenario, agents=tuple(names), seed=ns.seed, windows=ns.windows)
+    run_full_report(args, out, train_seeds=(0, 1, 2), figures=True, agent_kwargs=extra)
+    text = (out / "results.md").read_text()
+    table2 = text.split("## Table 2")[1].split("\n## ")[0]
+    print("## Table 2" + table2)
+    console.print(f"wrote {out / 'results.json'}, {out / 'results.md'} and figures in {out}/")
     return 0
 
 
@@ -200,6 +238,9 @@ def build_parser() -> argparse.ArgumentParser:
     d = sub.add_parser("demo", help="the main job on the embedded synthetic default")
     d.add_argument("--out", default="runs/demo")
     d.add_argument("--seed", type=int, default=0)
+    d.add_argument("--windows", type=int, default=None, help="score N evenly spread windows (default all)")
+    d.add_argument("--retrain", action="store_true", help="retrain the EDLKF branches quickly first")
+    d.add_argument("--retrain-iterations", type=int, default=300)
     d.set_defaults(func=_demo)
     from train.supervised import add_cli
 

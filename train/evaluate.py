@@ -103,7 +103,11 @@ def run_compare(args: CompareArgs) -> dict[str, Any]:
 
 
 def run_full_report(
-    args: CompareArgs, out: str | Path, train_seeds: Sequence[int] = (0, 1, 2), figures: bool = True
+    args: CompareArgs,
+    out: str | Path,
+    train_seeds: Sequence[int] = (0, 1, 2),
+    figures: bool = True,
+    agent_kwargs: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
     """``kalpose compare --out DIR``: both protocols, seeds of learned agents, tables 2–5, figures."""
     from rich.console import Console
@@ -114,6 +118,7 @@ def run_full_report(
     ds = subsample(scenario_windows(args), args.windows)
     train_ds = scenario_windows(args, split="subtrain") if any(a != "raw" for a in args.agents) else None
     kwargs = {"scenario": args.scenario, "train": train_ds, "model": ds.model, "seed": args.seed}
+    kwargs.update(agent_kwargs or {})
     runs = report.run_agents(
         args.agents, ds, kwargs, train_seeds, progress=lambda n: console.print(f"  running {n} …")
     )
@@ -127,7 +132,7 @@ def run_full_report(
     }
     if figures:
         logs = [Path(p) for r in runs for p in r.extra.get("logs", [])]
-        result["figures"] = report.make_figures(ds, runs, out_dir, logs)
+        result["figures"] = report.make_figures(ds, runs, out_dir, logs, kwargs)
     report.write_report(result, out_dir)
     return result
 

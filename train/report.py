@@ -280,7 +280,11 @@ def write_report(result: Mapping[str, Any], out: Path) -> tuple[Path, Path]:
 
 
 def make_figures(
-    ds: WindowsDataset, runs: Sequence[AgentRun], out: Path, log_paths: Sequence[Path] = ()
+    ds: WindowsDataset,
+    runs: Sequence[AgentRun],
+    out: Path,
+    log_paths: Sequence[Path] = (),
+    make_kwargs: Mapping[str, Any] | None = None,
 ) -> list[str]:
     """The paper's figures from the runs that exist; returns the PNG paths written."""
     from kalpose_env.cob import empirical_cob
@@ -299,7 +303,7 @@ def make_figures(
     else:
         base = TUNED_KF if TUNED_KF in est else next(iter(est))
         fwd = est[base]
-        bwd = make_agent(base, scenario=ds.config.source).estimate(ds, "backward") if base != "raw" else fwd
+        bwd = make_agent(base, **(make_kwargs or {})).estimate(ds, "backward") if base != "raw" else fwd
         comb, _ = empirical_cob(fwd, bwd, ds.meas, ds.detected)
         branches = {f"{base} forward": fwd, f"{base} backward": bwd, f"{base} COB": comb}
     written.append(figures.error_per_step_figure(ds, branches, out / "fig_error_per_step.png"))
