@@ -131,7 +131,8 @@ def run_full_report(
         "protocols": report.score_runs(runs, ds),
     }
     if figures:
-        logs = [Path(p) for r in runs for p in r.extra.get("logs", [])]
+        weights = Path(__file__).resolve().parent.parent / "agents" / "weights"
+        logs = sorted(weights.glob(f"{args.scenario}_*.log.csv"))  # shipped training logs
         result["figures"] = report.make_figures(ds, runs, out_dir, logs, kwargs)
     report.write_report(result, out_dir)
     return result

@@ -137,7 +137,8 @@ def training_curves_figure(logs: Sequence[Path], path: Path) -> Path | None:
             pts = [(float(r[it_key]), float(r[col])) for r in rows if r.get(col) not in (None, "", "nan")]
             if pts:
                 xs, ys = zip(*pts, strict=True)
-                ax.plot(xs, ys, style, color=c, label=f"{log.stem} {col.replace('_', ' ')}")
+                run = log.name.removesuffix(".log.csv")
+                ax.plot(xs, ys, style, color=c, label=f"{run} {col.replace('_', ' ')}")
     ax.set_xlabel("iteration")
     ax.set_ylabel("loss (L1 xyz + 1 − cos yaw)")
     ax.set_yscale("log")
