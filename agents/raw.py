@@ -1,6 +1,6 @@
 """The ``raw`` agent: returns the detector's measurement (the baseline every filter must beat).
 
-Missed frames get the paper's mean substitution: the mean of the window's valid measurements
+Missed (or non-finite) frames get the paper's mean substitution: the mean of the window's valid measurements
 (of the visible part of the window when stepping with causal context).
 """
 
@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from agents.base import Agent, BoolArray, FloatArray, register_agent
+from agents.base import Agent, BoolArray, FloatArray, check_measurements, register_agent
 from kalpose_env.windows import mean_substitute
 
 
@@ -18,7 +18,7 @@ class RawAgent(Agent):
     name = "raw"
 
     def estimate_arrays(self, meas: FloatArray, detected: BoolArray) -> FloatArray:
-        return mean_substitute(meas, detected)
+        return mean_substitute(*check_measurements(meas, detected))
 
 
 def _make_raw(**_: Any) -> Agent:
