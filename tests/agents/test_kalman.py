@@ -558,3 +558,14 @@ def test_paper_loss_fit_not_worse_than_ml_on_train():
 
     l_ml = mean_paper_loss(ml.noise, s, ds.meas, ds.detected, ds.gt, smoother=False)
     assert pl.value <= l_ml + 1e-12
+
+
+def test_tuned_agent_honours_explicit_flip_option() -> None:
+    """Stored tuned noise must not override an explicit heading_flip=False."""
+    from agents import make_agent
+    from agents.kalman.agent import KalmanAgent
+
+    on = make_agent("kf-cv-tuned", scenario="kitti-mono")
+    off = make_agent("kf-cv-tuned", scenario="kitti-mono", heading_flip=False)
+    assert isinstance(on, KalmanAgent) and isinstance(off, KalmanAgent)
+    assert on.spec.heading_flip and not off.spec.heading_flip
