@@ -348,3 +348,46 @@ class BidirectionalEpisodes(gym.Wrapper[ObsType, npt.NDArray[np.float32], ObsTyp
                 self._pending = None
                 self._phase = "forward"
         return obs, reward, terminated, truncated, info
+
+
+class StepTrace(gym.Wrapper[ObsType, npt.NDArray[np.float32], ObsType, npt.NDArray[np.float32]]):
+    """Put an agent's per-step internals into ``info["trace"]`` while stepping (for debugging).
+
+    ``agent`` is any object with ``trace_arrays(meas (1, T, 4), detected (1, T)) -> dict`` (every
+    KalPose agent has it). After each step, ``info["trace"]`` holds the row of the current step:
+    ``measurement``, ``detected``, ``posterior`` and what the agent has of ``prior``,
+    ``innovation``, ``gain``, ``covariance``, plus ``gt`` and ``error`` (posterior − gt, yaw wrapped)
+    — computed from the part of the window the observation shows, exactly what the agent's own
+    step saw. Costs one batched pass per step: a debugging tool, not for training.
+    """
+
+    def __init__(self, env: gym.Env[ObsType, npt.NDArray[np.float32]], agent: Any) -> None:
+        super().__init__(env)
+        self.agent = agent
+        self._obs: ObsType | None = None
+
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[ObsType, dict[str, Any]]:
+        obs, info = self.env.reset(seed=seed, options=options)
+        self._obs = obs
+        return obs, info
+
+    def step(
+        self, action: npt.NDArray[np.float32]
+    ) -> tuple[ObsType, SupportsFloat, bool, bool, dict[str, Any]]:
+        from kalpose_env.metrics import pose_errors
+
+        assert self._obs is not None, "call reset() first"
+        seen = self._obs
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        k = int(seen["step"][0])
+        mask = seen["window_mask"][None] > 0.5
+        window = np.where(mask[..., None], seen["window"][None].astype(np.float64), 0.0)
+        tr = self.agent.trace_arrays(window, mask)
+        row = {key: np.asarray(v)[0, k] for key, v in tr.items()}
+        row["gt"] = info["gt"]
+        row["error"] = pose_errors(row["posterior"], info["gt"])
+        info["trace"] = row
+        self._obs = obs
+        return obs, reward, terminated, truncated, info
