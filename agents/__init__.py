@@ -3,6 +3,7 @@
 from agents import deepkalpose as _deepkalpose  # noqa: F401
 from agents import kalman as _kalman  # noqa: F401
 from agents import raw as _raw  # noqa: F401  (registers "raw")
+from agents import rl_tuned as _rl_tuned  # noqa: F401
 from agents.base import Agent, PolicyPredictor, agent_names, make_agent, register_agent
 
 __all__ = ["Agent", "PolicyPredictor", "agent_names", "make_agent", "register_agent"]

@@ -245,6 +245,9 @@ def build_parser() -> argparse.ArgumentParser:
     from train.supervised import add_cli
 
     add_cli(sub)
+    from train.rl_sb3 import add_cli as add_rl_cli
+
+    add_rl_cli(sub)
     return p
 
 

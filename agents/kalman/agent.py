@@ -260,7 +260,9 @@ def make_tuned(
     obj = objective or ("paper-rts" if smoother else "paper-kf")
     sc = resolve_scenario(scenario, train, model)
     stored = load_tuned(sc, model_name, obj, params_path or PARAMS_PATH)
-    over = {k: kw.get(k) for k in ("wrap_yaw", "heading_flip", "flip_mode") if kw.get(k) is not None}
+    over: dict[str, Any] = {
+        k: kw[k] for k in ("wrap_yaw", "heading_flip", "flip_mode") if kw.get(k) is not None
+    }
     if stored is not None:
         nz, s = stored
         return KalmanAgent(_spec(nz, replace(s, **over)), smoother=smoother)  # explicit options win

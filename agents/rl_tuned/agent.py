@@ -1,0 +1,206 @@
+"""RL-tuned Kalman filter agents: ``rl-ppo``, ``rl-recurrent-ppo``, ``rl-torchrl-ppo``.
+
+Each agent wraps its own :class:`~agents.rl_tuned.tuner.NoiseTuner` (the base KF the policy was
+trained on, read from the model's JSON) and a :class:`~agents.rl_tuned.policies.NoisePolicy`.
+
+* batched — :meth:`RLTunedAgent.estimate_arrays` runs the N windows in lock-step: per frame one
+  probe, one policy call on the (N, OBS_DIM) batch, one scaled KF step. O(T) policy calls.
+* step by step — :meth:`RLTunedAgent.predict` on KalPose-v0 observations (single or vectorised):
+  the state is an :class:`RLState` (filter state + policy state). On ``KalPoseTuning-v0``
+  observations (arrays) it returns the policy's noise action instead, so the agent is also a
+  policy of the tuning env.
+
+Frames before a window's first valid detection output that first detection (as ``kf-cv-tuned``),
+windows without any detection output zeros.
+
+Factory keywords: ``scenario`` (selects the shipped model), ``model_dir`` (a directory of trained
+models, e.g. ``kalpose tune-rl --out DIR``), others ignored.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from agents.base import (
+    OBS_DETECTED,
+    OBS_MEASUREMENT,
+    OBS_STEP,
+    OBS_WINDOW,
+    OBS_WINDOW_MASK,
+    Agent,
+    BoolArray,
+    FloatArray,
+    ObsDict,
+    register_agent,
+)
+from agents.kalman.core import KFSpec, KFState
+from agents.rl_tuned.policies import (
+    ALGOS,
+    MODELS_DIR,
+    NoisePolicy,
+    ZeroPolicy,
+    load_policy,
+    model_stem,
+    read_meta,
+)
+from agents.rl_tuned.tuner import NoiseTuner, TunerConfig, first_valid, spec_from_dict
+from kalpose_env.geometry import POSE_DIM
+
+
+@dataclass
+class RLState:
+    """Step-by-step state of n envs: the filter's :class:`KFState` and the policy's state."""
+
+    kf: KFState
+    policy: Any
+
+
+class RLTunedAgent(Agent):
+    """A KF whose noise a policy sets frame by frame (see the module docstring)."""
+
+    name = "rl-tuned"
+
+    def __init__(self, spec: KFSpec, policy: NoisePolicy, config: TunerConfig | None = None) -> None:
+        self.tuner = NoiseTuner(spec, config)
+        self.policy = policy
+
+    @property
+    def spec(self) -> KFSpec:
+        return self.tuner.spec
+
+    def run(self, meas: FloatArray, detected: BoolArray) -> tuple[FloatArray, npt.NDArray[np.float32]]:
+        """Estimates (N, T, 4) and the actions taken (N, T, A), batched over windows."""
+        z = np.asarray(meas, dtype=np.float64)
+        d = np.asarray(detected, dtype=bool)
+        if z.ndim != 3 or z.shape[-1] != POSE_DIM or d.shape != z.shape[:2]:
+            raise ValueError(f"meas must be (N, T, {POSE_DIM}) and detected (N, T), got {z.shape}, {d.shape}")
+        n, t, _ = z.shape
+        kf = self.tuner.reset(n)
+        pstate: Any = None
+        est = np.zeros((n, t, POSE_DIM))
+        started = np.zeros((n, t), dtype=bool)
+        actions = np.zeros((n, t, self.tuner.action_dim), np.float32)
+        start = np.ones(n, dtype=bool)
+        for k in range(t):
+            probe = self.tuner.probe(kf, z[:, k], d[:, k])
+            obs = self.tuner.features(kf, probe, k, t)
+            act, pstate = self.policy.act(obs, pstate, start)
+            start = np.zeros(n, dtype=bool)
+            est[:, k] = self.tuner.step(kf, probe, act)
+            started[:, k] = kf.started
+            actions[:, k] = act
+        return _backfill(est, started), actions
+
+    def estimate_arrays(self, meas: FloatArray, detected: BoolArray) -> FloatArray:
+        return self.run(meas, detected)[0]
+
+    def predict(
+        self,
+        observation: ObsDict | npt.NDArray[np.float32],
+        state: Any = None,
+        episode_start: npt.NDArray[np.bool_] | None = None,
+        deterministic: bool = False,
+    ) -> tuple[npt.NDArray[np.float32], Any]:
+        """One step on a KalPose-v0 observation (→ pose) or a tuning observation (→ noise action).
+
+        ``state`` is the :class:`RLState` of the previous call (None: new tracks);
+        ``episode_start`` (n_envs,) restarts the filter and the policy of those envs.
+        """
+        if not isinstance(observation, dict):
+            obs = np.asarray(observation, np.float32)
+            single = obs.ndim == 1
+            obs2 = obs.reshape(-1, obs.shape[-1])
+            start = _starts(episode_start, len(obs2), state is None)
+            act, new = self.policy.act(obs2, state, start)
+            return (act[0] if single else act), new
+        z = np.asarray(observation[OBS_MEASUREMENT], dtype=np.float64)
+        single = z.ndim == 1
+        z = z.reshape(-1, POSE_DIM)
+        n = len(z)
+        det = np.asarray(observation[OBS_DETECTED]).reshape(n) > 0.5
+        window = np.asarray(observation[OBS_WINDOW], dtype=np.float64).reshape(n, -1, POSE_DIM)
+        t = window.shape[1]
+        k = np.asarray(observation[OBS_STEP], dtype=np.float64).reshape(n)
+        fresh = not isinstance(state, RLState) or len(state.kf.x) != n
+        start = _starts(episode_start, n, fresh)
+        if fresh:
+            kf, pstate = self.tuner.reset(n), None
+        else:
+            assert isinstance(state, RLState)
+            old = state.kf
+            kf = KFState(old.x.copy(), old.P.copy(), old.started.copy(), old.fresh.copy())
+            kf.reset_where(start, self.tuner.spec)
+            pstate = state.policy
+        probe = self.tuner.probe(kf, z, det)
+        obs = self.tuner.features(kf, probe, k, t)
+        act, pstate = self.policy.act(obs, pstate, start)
+        pose = self.tuner.step(kf, probe, act)
+        if not kf.started.all():
+            mask = np.asarray(observation[OBS_WINDOW_MASK]).reshape(n, -1) > 0.5
+            pre, _ = first_valid(window, mask)
+            pose[~kf.started] = pre[~kf.started]
+        out = pose.astype(np.float32)
+        return (out[0] if single else out), RLState(kf, pstate)
+
+
+def _starts(episode_start: npt.NDArray[np.bool_] | None, n: int, fresh: bool) -> npt.NDArray[np.bool_]:
+    if fresh:
+        return np.ones(n, dtype=bool)
+    if episode_start is None:
+        return np.zeros(n, dtype=bool)
+    return np.asarray(episode_start, dtype=bool).reshape(n)
+
+
+def _backfill(est: FloatArray, started: BoolArray) -> FloatArray:
+    """Frames before a track starts get the pose of its first started frame (its first valid
+    detection); windows that never start stay 0 — as ``KalmanAgent``'s batched output."""
+    n, t = started.shape
+    has: BoolArray = np.asarray(started.any(axis=1))
+    first = np.argmax(started, axis=1)
+    first_pose = est[np.arange(n), first]
+    pre = (np.arange(t)[None, :] < first[:, None]) & has[:, None]
+    out = np.where(pre[..., None], first_pose[:, None, :], est)
+    out[~has] = 0.0
+    return np.asarray(out)
+
+
+# --------------------------------------------------------------------------------------------
+# factories
+# --------------------------------------------------------------------------------------------
+
+
+def load_rl_agent(algo: str, scenario: str, model_dir: str | Path | None = None) -> RLTunedAgent:
+    """The trained agent of ``algo`` for ``scenario`` from ``model_dir`` (default: shipped)."""
+    stem = model_stem(algo, scenario, model_dir or MODELS_DIR)
+    meta = read_meta(stem)
+    spec = spec_from_dict(meta["base_spec"])
+    config = TunerConfig.from_dict(meta["tuner"])
+    agent = RLTunedAgent(spec, load_policy(algo, stem, meta), config)
+    agent.name = ALGOS[algo]
+    return agent
+
+
+def zero_agent(spec: KFSpec, config: TunerConfig | None = None) -> RLTunedAgent:
+    """The tuner with the all-zero policy: must equal the base filter exactly."""
+    cfg = config or TunerConfig()
+    return RLTunedAgent(spec, ZeroPolicy(cfg.action_dim), cfg)
+
+
+def _factory(algo: str) -> Any:
+    def make(*, scenario: str | None = None, model_dir: str | None = None, **_: Any) -> Agent:
+        if scenario is None:
+            raise ValueError(f"{ALGOS[algo]} needs scenario= (its trained model is per scenario)")
+        return load_rl_agent(algo, scenario, model_dir)
+
+    return make
+
+
+def register() -> None:
+    """Register ``rl-ppo``, ``rl-recurrent-ppo`` and ``rl-torchrl-ppo`` (repeat-safe)."""
+    for algo, name in ALGOS.items():
+        register_agent(name, _factory(algo))

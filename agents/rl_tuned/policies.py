@@ -1,0 +1,235 @@
+"""Noise policies behind the RL-tuned agents, and their model files (shipped or trained).
+
+A :class:`NoisePolicy` maps tuning observations (N, OBS_DIM) to actions (N, A) for N tracks at
+once, carrying a recurrent state between frames. Three kinds, one per training algorithm:
+
+* :class:`SB3Policy` — a stable-baselines3 ``PPO`` (``MlpPolicy``) or sb3-contrib ``RecurrentPPO``
+  (``MlpLstmPolicy``) model, loaded from SB3's zip with :func:`load_sb3` (SB3's own loader; the
+  learning-rate and clip schedules are replaced by constants so that no pickled callable is read).
+* :class:`TorchPolicy` — the torchrl-trained recurrent actor :class:`RecurrentActor`, plain torch
+  (no torchrl needed at inference), loaded from ``safetensors`` weights + a JSON config: loading
+  never unpickles anything.
+* :class:`ZeroPolicy` — always 0: the base filter (``kf-cv-tuned``) exactly.
+
+Every model file has a JSON sidecar ``<stem>.json`` with the tuner config, the base filter spec it
+was trained on and the training summary, so the agent rebuilds exactly the filter the policy saw.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Final, Protocol
+
+import numpy as np
+import numpy.typing as npt
+import torch
+from torch import Tensor, nn
+
+from agents.rl_tuned.tuner import OBS_DIM
+
+#: Directory of the shipped trained models: ``<algo>-<scenario>.{zip,safetensors}`` + ``.json``.
+MODELS_DIR: Final[Path] = Path(__file__).resolve().parent.parent / "rl_models"
+#: Algorithm names (CLI ``--algo``) → agent names.
+ALGOS: Final[dict[str, str]] = {
+    "ppo": "rl-ppo",
+    "recurrent-ppo": "rl-recurrent-ppo",
+    "torchrl-ppo": "rl-torchrl-ppo",
+}
+RNN_KINDS: Final[tuple[str, ...]] = ("gru", "lstm")
+ObsBatch = npt.NDArray[np.float32]
+ActBatch = npt.NDArray[np.float32]
+
+
+class NoisePolicy(Protocol):
+    """``act(obs (N, D), state, episode_start (N,)) -> (actions (N, A), state)``, deterministic."""
+
+    def act(
+        self, obs: ObsBatch, state: Any, episode_start: npt.NDArray[np.bool_]
+    ) -> tuple[ActBatch, Any]: ...
+
+
+class ZeroPolicy:
+    """The all-zero action: the tuner's base filter unchanged."""
+
+    def __init__(self, action_dim: int) -> None:
+        self.action_dim = action_dim
+
+    def act(self, obs: ObsBatch, state: Any, episode_start: npt.NDArray[np.bool_]) -> tuple[ActBatch, Any]:
+        return np.zeros((len(obs), self.action_dim), np.float32), state
+
+
+class SB3Policy:
+    """An SB3 model's deterministic ``predict`` (its LSTM state handled by SB3 itself)."""
+
+    def __init__(self, model: Any) -> None:
+        self.model = model
+
+    def act(self, obs: ObsBatch, state: Any, episode_start: npt.NDArray[np.bool_]) -> tuple[ActBatch, Any]:
+        action, new_state = self.model.predict(
+            np.asarray(obs, np.float32), state=state, episode_start=episode_start, deterministic=True
+        )
+        return np.asarray(action, np.float32).reshape(len(obs), -1), new_state
+
+
+# --------------------------------------------------------------------------------------------
+# the torchrl-trained recurrent actor (plain torch)
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class ActorConfig:
+    """Shape of :class:`RecurrentActor`: ``rnn`` "gru" or "lstm", widths, in/out sizes."""
+
+    obs_dim: int = OBS_DIM
+    action_dim: int = 4
+    hidden: int = 32
+    rnn: str = "gru"
+
+    def __post_init__(self) -> None:
+        if self.rnn not in RNN_KINDS:
+            raise ValueError(f"unknown rnn {self.rnn!r}; valid: {', '.join(RNN_KINDS)}")
+
+    def to_dict(self) -> dict[str, Any]:
+        return dict(self.__dict__)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> ActorConfig:
+        return cls(int(d["obs_dim"]), int(d["action_dim"]), int(d["hidden"]), str(d["rnn"]))
+
+
+class RecurrentActor(nn.Module):
+    """obs → ``embed`` (Linear + tanh) → ``rnn`` (GRU/LSTM, batch first) → ``head`` → [loc, scale].
+
+    The head outputs ``2 A`` numbers: the location of a TanhNormal over [-1, 1]^A and its raw
+    scale. The deterministic action is ``tanh(loc)`` (torchrl's TanhNormal deterministic sample).
+    The three parts are separate attributes so that torchrl can wrap them as TensorDict modules
+    (``train/rl_torchrl.py``) while inference here needs only torch.
+    """
+
+    def __init__(self, config: ActorConfig) -> None:
+        super().__init__()
+        self.config = config
+        h = config.hidden
+        self.embed = nn.Sequential(nn.Linear(config.obs_dim, h), nn.Tanh())
+        rnn_cls = nn.GRU if config.rnn == "gru" else nn.LSTM
+        self.rnn = rnn_cls(h, h, batch_first=True)
+        self.head = nn.Sequential(nn.Linear(h, h), nn.Tanh(), nn.Linear(h, 2 * config.action_dim))
+
+    def initial_state(self, n: int) -> tuple[Tensor, ...]:
+        """Zero recurrent state for n tracks: ``(h,)`` for a GRU, ``(h, c)`` for an LSTM, (1, n, H)."""
+        z = torch.zeros(1, n, self.config.hidden)
+        return (z,) if self.config.rnn == "gru" else (z, z.clone())
+
+    def forward(self, obs: Tensor, state: tuple[Tensor, ...]) -> tuple[Tensor, tuple[Tensor, ...]]:
+        """One step: obs (n, D) → deterministic action (n, A) and the next state."""
+        e = self.embed(obs)[:, None, :]
+        if self.config.rnn == "gru":
+            out, h = self.rnn(e, state[0])
+            new: tuple[Tensor, ...] = (h,)
+        else:
+            out, (h, c) = self.rnn(e, (state[0], state[1]))
+            new = (h, c)
+        loc = self.head(out[:, 0])[:, : self.config.action_dim]
+        return torch.tanh(loc), new
+
+
+class TorchPolicy:
+    """:class:`RecurrentActor` as a :class:`NoisePolicy` (state: a tuple of (1, N, H) tensors)."""
+
+    def __init__(self, actor: RecurrentActor) -> None:
+        self.actor = actor.eval()
+
+    def act(self, obs: ObsBatch, state: Any, episode_start: npt.NDArray[np.bool_]) -> tuple[ActBatch, Any]:
+        n = len(obs)
+        with torch.no_grad():
+            if state is None or state[0].shape[1] != n:
+                state = self.actor.initial_state(n)
+            start = torch.as_tensor(np.asarray(episode_start, dtype=bool).reshape(n))
+            if bool(start.any()):
+                keep = (~start).to(torch.float32)[None, :, None]
+                state = tuple(s * keep for s in state)
+            action, new = self.actor(torch.as_tensor(np.asarray(obs, np.float32)), state)
+        return action.numpy().astype(np.float32), new
+
+
+# --------------------------------------------------------------------------------------------
+# model files
+# --------------------------------------------------------------------------------------------
+
+
+def model_stem(algo: str, scenario: str, directory: str | Path = MODELS_DIR) -> Path:
+    """``DIR/<algo>-<scenario>`` (add ``.zip`` / ``.safetensors`` / ``.json``)."""
+    if algo not in ALGOS:
+        raise ValueError(f"unknown algo {algo!r}; valid: {', '.join(ALGOS)}")
+    return Path(directory) / f"{algo}-{scenario}"
+
+
+def read_meta(stem: Path) -> dict[str, Any]:
+    """The JSON sidecar of a model (tuner config, base spec, training summary)."""
+    path = stem.with_suffix(".json")
+    if not path.exists():
+        raise FileNotFoundError(f"no RL-tuned model at {path} (train one: kalpose tune-rl ...)")
+    with path.open() as fh:
+        meta: dict[str, Any] = json.load(fh)
+    return meta
+
+
+def load_sb3(algo: str, path: str | Path, action_dim: int | None = None) -> Any:
+    """Load an SB3 zip for ``algo`` "ppo" or "recurrent-ppo" on CPU (SB3's own loader).
+
+    The entries SB3 stores as pickled objects that inference does not need or that are known
+    here — the learning-rate and clip schedules and (given ``action_dim``) the observation and
+    action spaces — are passed as ``custom_objects``, so SB3 does not unpickle them.
+    """
+    from gymnasium import spaces
+
+    from agents.rl_tuned.tuner import OBS_CLIP
+
+    const: dict[str, Any] = {"learning_rate": 0.0, "lr_schedule": _zero, "clip_range": _zero}
+    if action_dim is not None:
+        const["observation_space"] = spaces.Box(-OBS_CLIP, OBS_CLIP, (OBS_DIM,), np.float32)
+        const["action_space"] = spaces.Box(-1.0, 1.0, (action_dim,), np.float32)
+    if algo == "ppo":
+        from stable_baselines3 import PPO
+
+        return PPO.load(str(path), device="cpu", custom_objects=const)
+    if algo == "recurrent-ppo":
+        from sb3_contrib import RecurrentPPO
+
+        return RecurrentPPO.load(str(path), device="cpu", custom_objects=const)
+    raise ValueError(f"{algo!r} is not an SB3 algorithm")
+
+
+def _zero(_: float) -> float:
+    return 0.0
+
+
+def save_torch_actor(actor: RecurrentActor, stem: Path) -> Path:
+    """Write the actor's weights to ``<stem>.safetensors`` atomically; returns the path."""
+    from safetensors.torch import save
+
+    from kalpose_env.atomic import atomic_write_bytes
+
+    tensors = {k: v.detach().cpu().contiguous() for k, v in actor.state_dict().items()}
+    return atomic_write_bytes(stem.with_suffix(".safetensors"), save(tensors))
+
+
+def load_torch_actor(stem: Path, config: ActorConfig) -> RecurrentActor:
+    """A :class:`RecurrentActor` with the weights of ``<stem>.safetensors`` (no pickle)."""
+    from safetensors.torch import load_file
+
+    actor = RecurrentActor(config)
+    actor.load_state_dict(load_file(str(stem.with_suffix(".safetensors"))))
+    return actor.eval()
+
+
+def load_policy(algo: str, stem: Path, meta: dict[str, Any]) -> NoisePolicy:
+    """The :class:`NoisePolicy` stored at ``stem`` for ``algo``."""
+    if algo == "torchrl-ppo":
+        return TorchPolicy(load_torch_actor(stem, ActorConfig.from_dict(meta["actor"])))
+    from agents.rl_tuned.tuner import TunerConfig
+
+    action_dim = TunerConfig.from_dict(meta["tuner"]).action_dim
+    return SB3Policy(load_sb3(algo, stem.with_suffix(".zip"), action_dim))
