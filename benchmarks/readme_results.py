@@ -56,14 +56,17 @@ def main() -> int:
     ns = p.parse_args()
     path = Path(ns.readme)
     readme = path.read_text()
-    new = readme
+    parts: list[str] = []
+    pos = 0
     stale = []
     for m in blocks(readme):
         agents = tuple(m["agents"].split(","))
         body = render(m["scenario"], agents)
         if body != m["body"]:
             stale.append(m["scenario"])
-        new = new.replace(m.group(0), m.group(0).replace(m["body"], body))
+        parts += [readme[pos : m.start("body")], body]
+        pos = m.end("body")
+    new = "".join([*parts, readme[pos:]])
     if ns.check:
         if stale:
             print(f"README tables out of date: {', '.join(stale)}")
