@@ -30,6 +30,7 @@ applies this agent's COB.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any, Final
@@ -345,12 +346,25 @@ class DeepKalPoseAgent(Agent):
 
 
 # ============================================================================ weights and factories
-def role_path(role: str, scenario: str | None, checkpoint: str | Path | None) -> Path:
+def seed_dir(train_seed: int) -> Path:
+    """Shipped weights of training seed 0 live in ``agents/weights/``, seed k in ``weights/seedK/``."""
+    return WEIGHTS_DIR if train_seed == 0 else WEIGHTS_DIR / f"seed{train_seed}"
+
+
+def shipped_seeds(scenario: str | None, roles: Sequence[str]) -> list[int]:
+    """Training seeds with shipped weights for every one of ``roles`` of ``scenario``."""
+    if scenario is None:
+        return []
+    seeds = [0, *sorted(int(p.name[4:]) for p in WEIGHTS_DIR.glob("seed*") if p.name[4:].isdigit())]
+    return [s for s in seeds if all(exists(seed_dir(s) / f"{scenario}_{r}") for r in roles)]
+
+
+def role_path(role: str, scenario: str | None, checkpoint: str | Path | None, train_seed: int = 0) -> Path:
     """Where the checkpoint of ``role`` lives.
 
     ``checkpoint`` may be a training-run directory (``DIR/ROLE.json`` or ``DIR/SCENARIO_ROLE.json``)
     or, for a single network, that checkpoint itself; otherwise the shipped
-    ``agents/weights/SCENARIO_ROLE.json``.
+    ``agents/weights/SCENARIO_ROLE.json`` (training seed 0) or ``agents/weights/seedK/...``.
     """
     if checkpoint is not None:
         c = Path(checkpoint)
@@ -364,37 +378,52 @@ def role_path(role: str, scenario: str | None, checkpoint: str | Path | None) ->
         raise CheckpointError(
             "EDLKF agents need scenario=... (shipped weights) or checkpoint=PATH (a training run)"
         )
-    p = WEIGHTS_DIR / f"{scenario}_{role}"
+    p = seed_dir(train_seed) / f"{scenario}_{role}"
     if not exists(p):
         raise CheckpointError(
-            f"no shipped {role!r} weights for scenario {scenario!r} ({p}.json); make them with "
+            f"no shipped {role!r} weights for scenario {scenario!r}, training seed {train_seed} "
+            f"({p}.json); make them with "
             f"`kalpose train --scenario {scenario} --roles {role} --ship` or pass checkpoint=RUN_DIR"
         )
     return p
 
 
-def _load(role: str, scenario: str | None, checkpoint: str | Path | None) -> EDLKF:
-    model, _ = load_edlkf(role_path(role, scenario, checkpoint))
+def _load(role: str, scenario: str | None, checkpoint: str | Path | None, train_seed: int = 0) -> EDLKF:
+    model, _ = load_edlkf(role_path(role, scenario, checkpoint, train_seed))
     return model
+
+
+def _with_seeds(
+    agent: Agent, scenario: str | None, checkpoint: Any, roles: Sequence[str], seed: int
+) -> Agent:
+    """Record which training seed this is and which seeds are shipped (for mean ± std tables)."""
+    agent.train_seed = seed  # type: ignore[attr-defined]
+    agent.train_seeds = [] if checkpoint is not None else shipped_seeds(scenario, roles)  # type: ignore[attr-defined]
+    return agent
 
 
 def _single(role: str, branch: Direction) -> Any:
     def factory(
-        scenario: str | None = None, checkpoint: str | Path | None = None, **_: Any
+        scenario: str | None = None, checkpoint: str | Path | None = None, train_seed: int = 0, **_: Any
     ) -> Agent:  # train=, model=, seed= are accepted and unused: the weights are trained offline
-        path = role_path(role, scenario, checkpoint)
+        path = role_path(role, scenario, checkpoint, train_seed)
         model, _meta = load_edlkf(path)
-        return EDLKFAgent(model, branch, source=str(path))
+        return _with_seeds(
+            EDLKFAgent(model, branch, source=str(path)), scenario, checkpoint, [role], train_seed
+        )
 
     return factory
 
 
 def _pair(suffix: str, learned: bool) -> Any:
-    def factory(scenario: str | None = None, checkpoint: str | Path | None = None, **_: Any) -> Agent:
-        fwd = _load("forward" + suffix, scenario, checkpoint)
-        bwd = _load("backward" + suffix, scenario, checkpoint)
-        cob = load_cob(role_path("cob" + suffix, scenario, checkpoint))[0] if learned else None
-        return DeepKalPoseAgent(fwd, bwd, cob)
+    def factory(
+        scenario: str | None = None, checkpoint: str | Path | None = None, train_seed: int = 0, **_: Any
+    ) -> Agent:
+        roles = ["forward" + suffix, "backward" + suffix] + (["cob" + suffix] if learned else [])
+        fwd = _load(roles[0], scenario, checkpoint, train_seed)
+        bwd = _load(roles[1], scenario, checkpoint, train_seed)
+        cob = load_cob(role_path(roles[2], scenario, checkpoint, train_seed))[0] if learned else None
+        return _with_seeds(DeepKalPoseAgent(fwd, bwd, cob), scenario, checkpoint, roles, train_seed)
 
     return factory
 

@@ -157,3 +157,26 @@ def test_shipped_weights_load(scenario: str) -> None:
 def test_shipped_weights_are_small() -> None:
     total = sum(p.stat().st_size for p in WEIGHTS_DIR.glob("*") if p.suffix in (".json", ".safetensors"))
     assert total < 5 * 1024 * 1024
+
+
+def test_training_seeds_are_found_and_loaded(tmp_path, monkeypatch) -> None:
+    """Seed 0 lives in weights/, seed k in weights/seedK/; agents report the seeds shipped for them."""
+    import shutil
+
+    import agents.deepkalpose as dk
+    from agents import make_agent
+
+    for name in ("kitti-mono_forward.json", "kitti-mono_forward.safetensors"):
+        shutil.copy(dk.WEIGHTS_DIR / name, tmp_path / name)
+    (tmp_path / "seed2").mkdir()
+    for name in ("kitti-mono_forward.json", "kitti-mono_forward.safetensors"):
+        shutil.copy(dk.WEIGHTS_DIR / name, tmp_path / "seed2" / name)
+    monkeypatch.setattr(dk, "WEIGHTS_DIR", tmp_path)
+    a = make_agent("edlkf-forward", scenario="kitti-mono")
+    assert a.train_seed == 0 and a.train_seeds == [0, 2]
+    b = make_agent("edlkf-forward", scenario="kitti-mono", train_seed=2)
+    assert b.train_seed == 2
+    import pytest
+
+    with pytest.raises(Exception, match="training seed 1"):
+        make_agent("edlkf-forward", scenario="kitti-mono", train_seed=1)
