@@ -170,3 +170,25 @@ def test_cli_parses(tmp_path: Path) -> None:
 
     a = args_from_namespace(ns)
     assert a.roles == ALL_ROLES and dict(a.edlkf) == {"init": "first", "hidden": 8}
+
+
+def test_same_seed_same_weights_different_seed_different(tmp_path: Path) -> None:
+    run_training(args(tmp_path / "a", seed=3))
+    run_training(args(tmp_path / "b", seed=3))
+    run_training(args(tmp_path / "c", seed=4))
+    a, b, c = (load_tensors(tmp_path / d / "forward.state")[0] for d in ("a", "b", "c"))
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    assert any(not torch.equal(a[k], c[k]) for k in a if a[k].is_floating_point())
+
+
+@pytest.mark.slow
+def test_no_nan_over_five_seeds(tmp_path: Path) -> None:
+    """NaN-free training over 5 seeds (the paper's optimiser and loss, short runs on linear-gaussian)."""
+    for seed in range(5):
+        summary = run_training(
+            args(tmp_path / f"s{seed}", seed=seed, iterations=40, roles=("forward", "backward"))
+        )
+        for role in ("forward", "backward"):
+            assert np.isfinite(summary["roles"][role]["best_val"])
+            weights = load_tensors(tmp_path / f"s{seed}" / f"{role}.state")[0]
+            assert all(torch.isfinite(w).all() for w in weights.values() if w.is_floating_point())
