@@ -31,7 +31,7 @@ import numpy as np
 import numpy.typing as npt
 
 from kalpose_env.detectors import Detector, GaussianDetector
-from kalpose_env.geometry import POSE_DIM, Z
+from kalpose_env.geometry import Z
 from kalpose_env.linear_gaussian import LinearGaussianModel, linear_gaussian_tracks
 from kalpose_env.tracks import Track
 
@@ -361,8 +361,3 @@ def _freeze(options: dict[str, Any]) -> tuple[tuple[str, Any], ...]:
         return v
 
     return tuple(sorted((k, freeze(v)) for k, v in options.items() if v is not None))
-
-
-def pose_dim() -> int:
-    """Number of pose components (4)."""
-    return POSE_DIM
