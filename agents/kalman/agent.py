@@ -62,8 +62,9 @@ from agents.kalman.fit import (
     default_settings,
     fit_noise,
     load_tuned,
+    spec_for,
 )
-from agents.kalman.models import FIXED_NOISE, MONO_NOISE, KFNoise, make_spec, spec_from_linear_gaussian
+from agents.kalman.models import FIXED_NOISE, MONO_NOISE, KFNoise, spec_from_linear_gaussian
 from kalpose_env.geometry import POSE_DIM
 
 
@@ -203,17 +204,6 @@ def _settings(scenario: str | None, model_name: str, kw: dict[str, Any]) -> FitS
     return replace(s, **{k: v for k, v in over.items() if v is not None})
 
 
-def _spec(noise: KFNoise, s: FitSettings) -> KFSpec:
-    return make_spec(
-        s.motion(),
-        noise,
-        wrap_yaw=s.wrap_yaw,
-        heading_flip=s.heading_flip,
-        flip_mode=s.flip_mode,
-        depth_dependent=s.depth_dependent,
-    )
-
-
 def make_model_based(
     model_name: str = "cv",
     *,
@@ -240,7 +230,7 @@ def make_model_based(
     )
     s = _settings(sc, model_name, kw)
     nz = _noise_arg(noise) or (MONO_NOISE if s.depth_dependent else FIXED_NOISE)
-    return KalmanAgent(_spec(nz, s), smoother=smoother)
+    return KalmanAgent(spec_for(nz, s), smoother=smoother)
 
 
 def make_tuned(
@@ -265,20 +255,20 @@ def make_tuned(
     }
     if stored is not None:
         nz, s = stored
-        return KalmanAgent(_spec(nz, replace(s, **over)), smoother=smoother)  # explicit options win
+        return KalmanAgent(spec_for(nz, replace(s, **over)), smoother=smoother)  # explicit options win
     full = {k: kw.get(k) for k in ("wrap_yaw", "heading_flip", "flip_mode", "depth_dependent")}
     full["yaw_order"] = kw.get("yaw_order", 0)
     s = _settings(sc, model_name, full)
     if train is not None:
         fit = fit_noise(train.meas, train.detected, train.gt, s, objective=obj, maxiter=maxiter)
-        return KalmanAgent(_spec(fit.noise, s), smoother=smoother)
+        return KalmanAgent(spec_for(fit.noise, s), smoother=smoother)
     warnings.warn(
         f"no stored {model_name}/{obj} noise for scenario {sc!r} and no train= windows: "
         "using the generic noise (run agents.kalman.fit.fit_and_store)",
         stacklevel=2,
     )
     nz = MONO_NOISE if s.depth_dependent else FIXED_NOISE
-    return KalmanAgent(_spec(nz, s), smoother=smoother)
+    return KalmanAgent(spec_for(nz, s), smoother=smoother)
 
 
 def make_true(*, smoother: bool = False, model: Any = None, **_: Any) -> KalmanAgent:

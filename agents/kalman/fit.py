@@ -36,7 +36,7 @@ import numpy as np
 import numpy.typing as npt
 from scipy import optimize
 
-from agents.kalman.core import FlipMode, kf_filter
+from agents.kalman.core import FlipMode, KFSpec, kf_filter
 from agents.kalman.models import KFNoise, MotionModel, make_spec
 from kalpose_env.geometry import POSE_DIM
 from kalpose_env.metrics import paper_loss
@@ -122,7 +122,8 @@ def theta_to_noise(theta: FloatArray, settings: FitSettings, base: KFNoise, *, f
     )
 
 
-def _spec(noise: KFNoise, settings: FitSettings) -> Any:
+def spec_for(noise: KFNoise, settings: FitSettings) -> KFSpec:
+    """The filter spec of ``noise`` under ``settings`` (motion model, wrap / flip / depth options)."""
     return make_spec(
         settings.motion(),
         noise,
@@ -137,7 +138,7 @@ def negative_loglik(
     noise: KFNoise, settings: FitSettings, meas: FloatArray, detected: npt.NDArray[np.bool_]
 ) -> float:
     """Mean negative innovation log-likelihood per updated frame."""
-    r = kf_filter(meas, detected, _spec(noise, settings))
+    r = kf_filter(meas, detected, spec_for(noise, settings))
     n = max(int(r.updated.sum()), 1)
     return float(-r.loglik.sum() / n)
 
@@ -155,7 +156,7 @@ def mean_paper_loss(
     """Mean paper loss of the filter (or smoother) output over ``mask`` (default: detected)."""
     from agents.kalman.agent import KalmanAgent
 
-    agent = KalmanAgent(_spec(noise, settings), smoother=smoother)
+    agent = KalmanAgent(spec_for(noise, settings), smoother=smoother)
     est = agent.estimate_arrays(meas, detected)
     loss = paper_loss(est, gt)
     sel = np.asarray(detected, dtype=bool) if mask is None else mask
