@@ -13,8 +13,11 @@ trained on, read from the model's JSON) and a :class:`~agents.rl_tuned.policies.
 Frames before a window's first valid detection output that first detection (as ``kf-cv-tuned``),
 windows without any detection output zeros.
 
-Factory keywords: ``scenario`` (selects the shipped model), ``model_dir`` (a directory of trained
-models, e.g. ``kalpose tune-rl --out DIR``), others ignored.
+Factory keywords: ``scenario`` (selects the shipped model), ``train_seed`` (which shipped training
+seed: 0 in ``agents/rl_models/``, K > 0 in ``agents/rl_models/seedK/``), ``model_dir`` (a directory
+of trained models, e.g. ``kalpose tune-rl --out DIR``; overrides ``train_seed``), others ignored.
+Agents loaded from the shipped models expose ``train_seeds`` (every shipped seed of that algorithm
+and scenario), so ``kalpose compare`` reports them as mean ± std over seeds like the EDLKF agents.
 """
 
 from __future__ import annotations
@@ -68,10 +71,24 @@ class RLTunedAgent(Agent):
     def __init__(self, spec: KFSpec, policy: NoisePolicy, config: TunerConfig | None = None) -> None:
         self.tuner = NoiseTuner(spec, config)
         self.policy = policy
+        #: Training seed of the loaded model, every shipped seed (empty: not a shipped model) and
+        #: the training summary of its JSON sidecar (env_steps, wall_s, eval losses).
+        self.train_seed: int = 0
+        self.train_seeds: list[int] = []
+        self.train_summary: dict[str, Any] = {}
 
     @property
     def spec(self) -> KFSpec:
         return self.tuner.spec
+
+    def training_cost(self) -> dict[str, Any]:
+        """Training wall time and environment steps of the loaded model (its JSON sidecar)."""
+        s = self.train_summary
+        return {
+            "wall_s": float(s["wall_s"]) if "wall_s" in s else None,
+            "frames": int(s["env_steps"]) if "env_steps" in s else None,
+            "parts": {},
+        }
 
     def run(self, meas: FloatArray, detected: BoolArray) -> tuple[FloatArray, npt.NDArray[np.float32]]:
         """Estimates (N, T, 4) and the actions taken (N, T, A), batched over windows."""
@@ -174,14 +191,34 @@ def _backfill(est: FloatArray, started: BoolArray) -> FloatArray:
 # --------------------------------------------------------------------------------------------
 
 
-def load_rl_agent(algo: str, scenario: str, model_dir: str | Path | None = None) -> RLTunedAgent:
-    """The trained agent of ``algo`` for ``scenario`` from ``model_dir`` (default: shipped)."""
-    stem = model_stem(algo, scenario, model_dir or MODELS_DIR)
+def seed_model_dir(train_seed: int) -> Path:
+    """Directory of the shipped models of one training seed (0: ``rl_models/``, K: ``seedK/``)."""
+    if train_seed < 0:
+        raise ValueError(f"train_seed must be >= 0, got {train_seed}")
+    return MODELS_DIR if train_seed == 0 else MODELS_DIR / f"seed{train_seed}"
+
+
+def shipped_rl_seeds(algo: str, scenario: str) -> list[int]:
+    """Training seeds with a shipped model of ``algo`` for ``scenario`` (sorted)."""
+    found = (int(d.name[4:]) for d in MODELS_DIR.glob("seed*") if d.is_dir() and d.name[4:].isdigit())
+    seeds = [0, *sorted(found)]
+    return [s for s in seeds if model_stem(algo, scenario, seed_model_dir(s)).with_suffix(".json").exists()]
+
+
+def load_rl_agent(
+    algo: str, scenario: str, model_dir: str | Path | None = None, train_seed: int = 0
+) -> RLTunedAgent:
+    """The trained agent of ``algo`` for ``scenario`` from ``model_dir`` (default: the shipped
+    model of training seed ``train_seed``)."""
+    stem = model_stem(algo, scenario, model_dir or seed_model_dir(train_seed))
     meta = read_meta(stem)
     spec = spec_from_dict(meta["base_spec"])
     config = TunerConfig.from_dict(meta["tuner"])
     agent = RLTunedAgent(spec, load_policy(algo, stem, meta), config)
     agent.name = ALGOS[algo]
+    agent.train_seed = train_seed if model_dir is None else int(meta["args"].get("seed", 0))
+    agent.train_seeds = [] if model_dir is not None else shipped_rl_seeds(algo, scenario)
+    agent.train_summary = dict(meta.get("train", {}))
     return agent
 
 
@@ -192,10 +229,12 @@ def zero_agent(spec: KFSpec, config: TunerConfig | None = None) -> RLTunedAgent:
 
 
 def _factory(algo: str) -> Any:
-    def make(*, scenario: str | None = None, model_dir: str | None = None, **_: Any) -> Agent:
+    def make(
+        *, scenario: str | None = None, model_dir: str | None = None, train_seed: int = 0, **_: Any
+    ) -> Agent:
         if scenario is None:
             raise ValueError(f"{ALGOS[algo]} needs scenario= (its trained model is per scenario)")
-        return load_rl_agent(algo, scenario, model_dir)
+        return load_rl_agent(algo, scenario, model_dir, train_seed)
 
     return make
 

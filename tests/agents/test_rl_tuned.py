@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import warnings
 
 import gymnasium as gym
@@ -193,17 +194,43 @@ def _check_step_equals_batched(agent, ds, n_envs: int = 4):
 @pytest.mark.parametrize("scenario", SHIPPED)
 def test_shipped_models_load_and_step_equals_batched(algo, scenario, val):
     stem = model_stem(algo, scenario)
-    if not stem.with_suffix(".json").exists():
-        pytest.skip(f"{stem}.json not trained yet")
+    assert stem.with_suffix(".json").exists(), f"{stem}.json is not shipped"
     agent = make_agent(ALGOS[algo], scenario=scenario)
     assert agent.name == ALGOS[algo]
     _check_step_equals_batched(agent, val.subset(np.arange(40)))
 
 
+@pytest.mark.parametrize("algo", list(ALGOS))
+@pytest.mark.parametrize("scenario", SHIPPED)
+def test_three_shipped_training_seeds_per_rl_agent(algo, scenario, val):
+    """Seeds 0, 1, 2 are shipped, load by ``train_seed``, record their seed and are different
+    policies (each a valid filter: finite, and step by step equal to batched)."""
+    from agents.rl_tuned.agent import seed_model_dir, shipped_rl_seeds
+
+    assert shipped_rl_seeds(algo, scenario)[:3] == [0, 1, 2]
+    sub = val.subset(np.arange(40))
+    actions = []
+    for s in (0, 1, 2):
+        agent = make_agent(ALGOS[algo], scenario=scenario, train_seed=s)
+        assert agent.train_seed == s and agent.train_seeds[:3] == [0, 1, 2]
+        meta = json.loads(model_stem(algo, scenario, seed_model_dir(s)).with_suffix(".json").read_text())
+        assert meta["args"]["seed"] == s and meta["train"]["env_steps"] > 0
+        cost = agent.training_cost()
+        assert cost["frames"] == meta["train"]["env_steps"] and cost["wall_s"] > 0
+        est, act = agent.run(sub.meas, sub.detected)
+        assert np.isfinite(est).all()
+        actions.append(act)
+        if s > 0:
+            _check_step_equals_batched(agent, sub)
+    assert not np.allclose(actions[0], actions[1]) and not np.allclose(actions[1], actions[2])
+    with pytest.raises(FileNotFoundError, match="tune-rl"):
+        make_agent(ALGOS[algo], scenario=scenario, train_seed=99)
+
+
 def test_shipped_models_are_small():
     from agents.rl_tuned.policies import MODELS_DIR
 
-    total = sum(p.stat().st_size for p in MODELS_DIR.glob("*") if p.is_file())
+    total = sum(p.stat().st_size for p in MODELS_DIR.rglob("*") if p.is_file())
     assert total < 3_000_000
 
 
