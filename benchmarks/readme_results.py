@@ -42,6 +42,9 @@ def render(scenario: str, agents: tuple[str, ...], out: Path | None = None) -> s
     opt = report.optimality_section(rows)
     if opt:
         text += "\n" + opt
+    cost = report.table_training(rows)
+    if cost:
+        text += "\nTraining cost (shipped files; wall time on this project's loaded 2-core CPU):\n\n" + cost
     return text
 
 

@@ -87,7 +87,7 @@ def run_agents(
         available = list(getattr(agent, "train_seeds", ()) or ())
         if available:
             seeds = [s for s in train_seeds if s in available] or available[:1]
-            ests = []
+            ests, costs = [], []
             for s in seeds:
                 a = (
                     agent
@@ -95,10 +95,29 @@ def run_agents(
                     else make_agent(name, **make_kwargs, train_seed=s)
                 )
                 ests.append(a.estimate(ds))
+                costs.append(_training_cost(a))
         else:
-            seeds, ests = [], [agent.estimate(ds)]
-        runs.append(AgentRun(name, ests, seeds, time.perf_counter() - t0))
+            seeds, ests, costs = [], [agent.estimate(ds)], [_training_cost(agent)]
+        extra = {"training": costs} if all(c is not None for c in costs) else {}
+        runs.append(AgentRun(name, ests, seeds, time.perf_counter() - t0, extra))
     return runs
+
+
+def _training_cost(agent: Any) -> dict[str, Any] | None:
+    """``agent.training_cost()`` (wall_s, frames) for trained agents, None for the others."""
+    fn = getattr(agent, "training_cost", None)
+    return fn() if callable(fn) else None
+
+
+def summarise_training(costs: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
+    """Mean / std over seeds of training wall time and frames (env steps); None where unknown."""
+    out: dict[str, Any] = {"n_seeds": len(costs), "per_seed": [dict(c) for c in costs]}
+    for key in ("wall_s", "frames"):
+        vals = [c.get(key) for c in costs]
+        known = np.array([float(v) for v in vals if v is not None])
+        out[key] = float(known.mean()) if len(known) == len(vals) and len(known) else None
+        out[key + "_std"] = float(known.std(ddof=1)) if len(known) == len(vals) and len(known) > 1 else None
+    return out
 
 
 def _mean_std(values: list[dict[str, Any]]) -> dict[str, Any]:
@@ -130,6 +149,8 @@ def score_runs(
             m["n_seeds"] = len(run.estimates)
             m["train_seeds"] = run.seeds
             m["seconds"] = run.seconds
+            if "training" in run.extra:
+                m["training"] = summarise_training(run.extra["training"])
             agents[run.name] = m
         result[p] = agents
     return result
@@ -232,6 +253,24 @@ def optimality_section(rows: Mapping[str, Mapping[str, Any]]) -> str | None:
     return "\n".join(lines) + "\n"
 
 
+def table_training(rows: Mapping[str, Mapping[str, Any]]) -> str | None:
+    """Training cost of the trained agents: seeds, wall time and frames / environment steps."""
+    trained = {n: r["training"] for n, r in rows.items() if "training" in r}
+    if not trained:
+        return None
+    lines = [
+        "| agent | seeds | training wall s | frames / env steps per seed |",
+        "|---|---:|---:|---:|",
+    ]
+    for name, t in trained.items():
+        wall = "not logged" if t["wall_s"] is None else f"{t['wall_s']:.0f}"
+        if t["wall_s"] is not None and t["n_seeds"] > 1 and t["wall_s_std"] is not None:
+            wall += f" ± {t['wall_s_std']:.0f}"
+        frames = "–" if t["frames"] is None else f"{t['frames']:,.0f}"
+        lines.append(f"| {name} | {t['n_seeds']} | {wall} | {frames} |")
+    return "\n".join(lines) + "\n"
+
+
 def format_report(result: Mapping[str, Any]) -> str:
     """The Markdown of results.md."""
     head = (
@@ -263,6 +302,14 @@ def format_report(result: Mapping[str, Any]) -> str:
             abl = table_ablation(rows)
             if abl:
                 parts.append("\n## Table 5 — ablation, detected frames\n\n" + abl)
+            cost = table_training(rows)
+            if cost:
+                parts.append(
+                    "\n## Training cost\n\nWall time on the machine that trained the shipped files "
+                    "(a 2-core CPU, often shared by other jobs, so seed-to-seed spread is mostly load). "
+                    "Frames: iterations × batch × T for the EDLKF networks (summed over the networks "
+                    "an agent uses: forward, backward, COB); environment steps for the RL tuners.\n\n" + cost
+                )
     if result.get("figures"):
         parts.append(
             "\n## Figures\n\n"

@@ -340,7 +340,12 @@ def train_edlkf(
         dynamic_ncols=True,
         leave=True,
     )
-    meta_common = {"role": role, "scenario": args.scenario, "direction": spec.direction}
+    meta_common = {
+        "role": role,
+        "scenario": args.scenario,
+        "direction": spec.direction,
+        "training": {"batch_size": args.batch_size, "window": args.window, "seed": args.seed},
+    }
     t0 = time.perf_counter() - elapsed
     for it in range(start, args.iterations):
         epoch, pos = divmod(it, steps_per_epoch)
@@ -463,8 +468,17 @@ def train_cob(args: TrainArgs, train_ds: WindowsDataset, val_ds: WindowsDataset)
                         scenario=args.scenario,
                         iteration=done,
                         val_loss=val,
+                        training={"batch_size": bs, "window": args.window, "seed": args.seed},
                     )
-            rows.append({"iteration": done, "train_loss": loss.item(), "val_loss": val, "best_val": best})
+            rows.append(
+                {
+                    "iteration": done,
+                    "train_loss": loss.item(),
+                    "val_loss": val,
+                    "best_val": best,
+                    "seconds": time.perf_counter() - t0,
+                }
+            )
     if rank == 0:
         _write_log(out / f"{COB_ROLE}.log.csv", rows)
     with torch.no_grad():

@@ -47,3 +47,42 @@ def test_figures_are_pngs(tmp_path: Path) -> None:
         figures.error_per_step_figure(ds, est, tmp_path / "c.png"),
     ):
         assert path.read_bytes()[:4] == b"\x89PNG"
+
+
+def test_training_cost_summary_and_table() -> None:
+    ds = build_windows("linear-gaussian", split="subval", n_tracks=10)
+    costs = [{"wall_s": 100.0, "frames": 640}, {"wall_s": 300.0, "frames": 640}]
+    runs = [
+        report.AgentRun("raw", [np.asarray(ds.meas)], [], 0.0),
+        report.AgentRun("rl-x", [np.asarray(ds.meas)] * 2, [0, 1], 0.0, {"training": costs}),
+        report.AgentRun(
+            "cob-x", [np.asarray(ds.meas)], [], 0.0, {"training": [{"wall_s": None, "frames": 5}]}
+        ),
+    ]
+    rows = report.score_runs(runs, ds)["detected"]
+    t = rows["rl-x"]["training"]
+    assert t["wall_s"] == 200.0 and t["wall_s_std"] == pytest.approx(np.std([100, 300], ddof=1))
+    assert t["frames"] == 640 and t["n_seeds"] == 2
+    assert "training" not in rows["raw"]
+    assert rows["cob-x"]["training"]["wall_s"] is None
+    table = report.table_training(rows)
+    assert table is not None
+    lines = table.splitlines()
+    assert len(lines) == 4  # header, rule, the two trained agents
+    assert lines[2] == "| rl-x | 2 | 200 ± 141 | 640 |"
+    assert lines[3] == "| cob-x | 1 | not logged | 5 |"
+    assert report.table_training({"raw": rows["raw"]}) is None
+
+
+def test_rl_curves_figure_from_shipped_curves(tmp_path: Path) -> None:
+    """The RL learning-curve figure reads the shipped tuner curves of every seed (and none → None)."""
+    from train import figures
+    from train.evaluate import rl_curves
+
+    path = rl_curves("kitti-mono", ["rl-ppo", "rl-torchrl-ppo"], tmp_path / "rl.png")
+    assert path is not None and path.read_bytes()[:4] == b"\x89PNG"
+    assert rl_curves("kitti-mono", ["raw"], tmp_path / "none.png") is None
+    log = tmp_path / "x_forward-rl.log.csv"
+    log.write_text("iteration,train_loss,val_loss,best_val,seconds\n0,,1.5,1.5,0\n100,,1.4,1.4,2\n")
+    out = figures.rl_curves_figure({}, {"forward branch": [log]}, tmp_path / "ft.png")
+    assert out is not None and out.read_bytes()[:4] == b"\x89PNG"

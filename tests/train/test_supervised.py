@@ -126,6 +126,23 @@ def test_training_logs_and_no_nan(tmp_path: Path) -> None:
         assert np.isfinite(summary["roles"][role]["best_val"])
     _, meta = load_edlkf(tmp_path / "forward")
     assert meta["iteration"] == summary["roles"]["forward"]["best_iteration"]
+    assert meta["training"] == {"batch_size": 16, "window": 20, "seed": 0}
+
+
+def test_training_cost_of_an_agent_from_its_logs(tmp_path: Path) -> None:
+    """wall time = the logs' last ``seconds``; frames = iterations × batch × T, summed per network."""
+    from agents import make_agent
+
+    run_training(args(tmp_path, roles=("forward", "backward", "cob")))
+    agent = make_agent("deepkalpose-learned-cob", checkpoint=str(tmp_path))
+    cost = agent.training_cost()  # type: ignore[attr-defined]
+    assert set(cost["parts"]) == {"forward", "backward", "cob"}
+    assert cost["parts"]["forward"]["frames"] == 12 * 16 * 20
+    assert cost["parts"]["cob"]["frames"] == 8 * 16 * 20
+    assert cost["frames"] == (12 + 12 + 8) * 16 * 20
+    logs = [list(csv.DictReader((tmp_path / f"{r}.log.csv").open())) for r in cost["parts"]]
+    logged = [float(rows[-1]["seconds"]) for rows in logs]
+    assert cost["wall_s"] == pytest.approx(sum(logged)) and all(w > 0 for w in logged)
 
 
 def test_resume_ends_with_the_same_weights(tmp_path: Path) -> None:
