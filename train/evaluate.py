@@ -132,10 +132,43 @@ def run_full_report(
     }
     if figures:
         weights = Path(__file__).resolve().parent.parent / "agents" / "weights"
-        logs = sorted(weights.glob(f"{args.scenario}_*.log.csv"))  # shipped training logs
+        logs = sorted(  # shipped supervised training logs (RL fine-tuning is plotted apart)
+            p for p in weights.glob(f"{args.scenario}_*.log.csv") if not p.name.endswith("-rl.log.csv")
+        )
         result["figures"] = report.make_figures(ds, runs, out_dir, logs, kwargs)
+        rl_fig = rl_curves(args.scenario, args.agents, out_dir / "fig_rl_curves.png")
+        if rl_fig is not None:
+            result["figures"].append(str(rl_fig))
     report.write_report(result, out_dir)
     return result
+
+
+def rl_curves(scenario: str, agents: Sequence[str], path: Path) -> Path | None:
+    """The RL learning-curve figure for the RL agents among ``agents`` (every shipped seed)."""
+    from agents.deepkalpose import seed_dir, shipped_seeds
+    from agents.rl_tuned.agent import seed_model_dir, shipped_rl_seeds
+    from agents.rl_tuned.policies import ALGOS, model_stem
+    from train import figures
+
+    tuners = {
+        name: [
+            model_stem(algo, scenario, seed_model_dir(s)).with_name(f"{algo}-{scenario}-curve.csv")
+            for s in shipped_rl_seeds(algo, scenario)
+        ]
+        for algo, name in ALGOS.items()
+        if name in agents
+    }
+    fine = {
+        f"{role} branch": [
+            seed_dir(s) / f"{scenario}_{role}-rl.log.csv" for s in shipped_seeds(scenario, [f"{role}-rl"])
+        ]
+        for role, names in (
+            ("forward", ("edlkf-forward-rl", "deepkalpose-rl")),
+            ("backward", ("edlkf-backward-rl", "deepkalpose-rl")),
+        )
+        if any(n in agents for n in names)
+    }
+    return figures.rl_curves_figure(tuners, fine, path)
 
 
 HEADLINE = (

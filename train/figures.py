@@ -145,3 +145,45 @@ def training_curves_figure(logs: Sequence[Path], path: Path) -> Path | None:
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7)
     return _save(fig, path)
+
+
+def _read_rows(path: Path) -> list[dict[str, str]]:
+    with path.open(newline="") as fh:
+        return list(csv.DictReader(fh))
+
+
+def rl_curves_figure(
+    tuner_curves: Mapping[str, Sequence[Path]], finetune_logs: Mapping[str, Sequence[Path]], path: Path
+) -> Path | None:
+    """RL learning curves against environment steps, one line per training seed.
+
+    Left: the noise tuners (``<algo>-<scenario>-curve.csv``): deterministic eval loss relative to
+    the base ``kf-cv-tuned`` filter on the same windows, in % (below 0 = better than the tuned KF).
+    Right: RL fine-tuning of the EDLKF (``SCENARIO_ROLE-rl.log.csv``): held-out validation loss
+    relative to the supervised start, in %. Labels are the keys (algorithm / branch).
+    """
+    panels = [p for p in (tuner_curves, finetune_logs) if any(f.is_file() for fs in p.values() for f in fs)]
+    if not panels:
+        return None
+    fig, axes = plt.subplots(1, len(panels), figsize=(6.0 * len(panels), 4.0), squeeze=False)
+    for ax, curves in zip(axes[0], panels, strict=True):
+        tuner = curves is tuner_curves
+        for c, (label, files) in zip(COLORS, curves.items(), strict=False):
+            for j, f in enumerate(fs for fs in files if fs.is_file()):
+                rows = _read_rows(f)
+                x_key = "env_steps" if tuner else "iteration"
+                y_key = "eval_loss" if tuner else "val_loss"
+                pts = [(float(r[x_key]), r) for r in rows if r.get(y_key) not in (None, "", "nan")]
+                if not pts:
+                    continue
+                base = float(pts[0][1]["base_eval_loss"]) if tuner else float(pts[0][1][y_key])
+                xs = [x for x, _ in pts]
+                ys = [100.0 * (float(r[y_key]) / base - 1.0) for _, r in pts]
+                ax.plot(xs, ys, "-", color=c, alpha=0.85, label=label if j == 0 else None)
+        ax.axhline(0.0, color="k", lw=0.8)
+        ax.set_xlabel("environment steps")
+        ax.set_ylabel("eval loss vs kf-cv-tuned, %" if tuner else "held-out val loss vs supervised start, %")
+        ax.set_title("RL noise tuners (one line per seed)" if tuner else "EDLKF RL fine-tuning (per seed)")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    return _save(fig, path)
