@@ -19,7 +19,13 @@ single-branch agents, one checkpoint):
 ``deepkalpose-learned-cob`` forward + backward + the learned confidence network
 ``*-no-stfem``              the ablation without the STFEM (``edlkf-forward-no-stfem``,
                             ``edlkf-backward-no-stfem``, ``deepkalpose-no-stfem``)
+``*-rl``                    the supervised branches fine-tuned with torchrl PPO on the
+                            KalPose-v0 reward (``train/rl_finetune.py``): ``edlkf-forward-rl``,
+                            ``edlkf-backward-rl``, ``deepkalpose-rl`` (empirical COB)
 =========================== ===================================================================
+
+Trained agents also expose ``train_seed``, ``train_seeds`` (the shipped seeds, for mean ± std
+tables) and ``training_cost()`` (wall time and frames, read from the logs beside the weights).
 
 Each is batched (``estimate_arrays``) and a recurrent SB3-style policy (``predict``) that steps on
 KalPose-v0; the two give the same numbers. A bidirectional agent steps the forward episode with
@@ -393,12 +399,65 @@ def _load(role: str, scenario: str | None, checkpoint: str | Path | None, train_
     return model
 
 
+#: Batch size and window length of the paper recipe, which the shipped weights were trained with
+#: (checkpoints written since record their own under ``meta["training"]``).
+RECIPE_BATCH: Final[int] = 128
+RECIPE_WINDOW: Final[int] = 20
+
+
+def training_cost(paths: Sequence[Path]) -> dict[str, Any]:
+    """Training wall time and frames seen by the networks of ``paths`` (checkpoint stems).
+
+    Read from each checkpoint's ``.log.csv`` beside it (``SCENARIO_ROLE.log.csv`` shipped,
+    ``ROLE.log.csv`` in a run directory): its last row's ``iteration`` and ``seconds``. Frames =
+    iterations × batch × T (every iteration runs a batch of T-frame windows), summed over the
+    networks. ``wall_s`` is None when a log lacks ``seconds`` (COB logs written before it was
+    recorded); ``parts`` gives each network's own figures.
+    """
+    import csv
+
+    parts: dict[str, dict[str, Any]] = {}
+    for p in paths:
+        log = p.parent / f"{p.name}.log.csv"
+        if not log.is_file():
+            parts[p.name] = {"iterations": None, "frames": None, "wall_s": None}
+            continue
+        with log.open(newline="") as fh:
+            rows = list(csv.DictReader(fh))
+        last = rows[-1] if rows else {}
+        _, meta = load_tensors(p)
+        train = meta.get("training", {}) if isinstance(meta.get("training"), dict) else {}
+        its = int(float(last.get("iteration") or 0))
+        secs = last.get("seconds")
+        wall = float(secs) if secs else None
+        if train.get("kind") == "rl-finetune":
+            # RL fine-tuning logs environment steps in the iteration column; the supervised
+            # network it started from is part of its cost.
+            src = seed_dir(int(train.get("from_seed", 0))) / str(train["from"])
+            base = training_cost([src])
+            parts.update(base["parts"])
+            parts[p.name] = {"iterations": None, "frames": its, "wall_s": wall}
+            continue
+        frames = its * int(train.get("batch_size", RECIPE_BATCH)) * int(train.get("window", RECIPE_WINDOW))
+        parts[p.name] = {"iterations": its, "frames": frames, "wall_s": wall}
+    walls = [v["wall_s"] for v in parts.values()]
+    frames_all = [v["frames"] for v in parts.values()]
+    return {
+        "wall_s": None if any(w is None for w in walls) else float(sum(walls)),
+        "frames": None if any(f is None for f in frames_all) else int(sum(frames_all)),
+        "parts": parts,
+    }
+
+
 def _with_seeds(
     agent: Agent, scenario: str | None, checkpoint: Any, roles: Sequence[str], seed: int
 ) -> Agent:
-    """Record which training seed this is and which seeds are shipped (for mean ± std tables)."""
+    """Record which training seed this is, which seeds are shipped (for mean ± std tables) and
+    what training the loaded networks cost (:func:`training_cost`)."""
     agent.train_seed = seed  # type: ignore[attr-defined]
     agent.train_seeds = [] if checkpoint is not None else shipped_seeds(scenario, roles)  # type: ignore[attr-defined]
+    paths = [role_path(r, scenario, checkpoint, seed) for r in roles]
+    agent.training_cost = lambda: training_cost(paths)  # type: ignore[attr-defined]
     return agent
 
 
@@ -437,6 +496,10 @@ AGENTS: Final[dict[str, Any]] = {
     "deepkalpose": _pair("", learned=False),
     "deepkalpose-learned-cob": _pair("", learned=True),
     "deepkalpose-no-stfem": _pair("-no-stfem", learned=False),
+    # supervised weights fine-tuned with torchrl PPO (train/rl_finetune.py), empirical COB
+    "edlkf-forward-rl": _single("forward-rl", "forward"),
+    "edlkf-backward-rl": _single("backward-rl", "backward"),
+    "deepkalpose-rl": _pair("-rl", learned=False),
 }
 for _name, _factory in AGENTS.items():
     register_agent(_name, _factory)

@@ -248,6 +248,9 @@ def build_parser() -> argparse.ArgumentParser:
     from train.rl_sb3 import add_cli as add_rl_cli
 
     add_rl_cli(sub)
+    from train.rl_finetune import add_cli as add_finetune_cli
+
+    add_finetune_cli(sub)
     return p
 
 
