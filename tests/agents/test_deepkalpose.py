@@ -136,27 +136,37 @@ def test_missing_shipped_weights_say_how_to_make_them() -> None:
 
 @pytest.mark.parametrize("scenario", ["kitti-mono", "synthetic-mono"])
 def test_shipped_weights_load(scenario: str) -> None:
-    if not (WEIGHTS_DIR / f"{scenario}_forward.json").is_file():
-        pytest.skip(f"no shipped weights for {scenario} yet")
-    needs = {
-        "edlkf-forward": "forward",
-        "edlkf-backward": "backward",
-        "deepkalpose": "backward",
-        "deepkalpose-learned-cob": "cob",
-        "edlkf-online": "online",
+    """Every learned agent is shipped for both mono scenarios (3 training seeds where the README
+    reports mean ± std) and records its training cost."""
+    from agents.deepkalpose import shipped_seeds
+
+    seeds = {
+        "edlkf-forward": ["forward"],
+        "edlkf-backward": ["backward"],
+        "deepkalpose": ["forward", "backward"],
+        "deepkalpose-learned-cob": ["forward", "backward", "cob"],
+        "edlkf-forward-rl": ["forward-rl"],
+        "edlkf-backward-rl": ["backward-rl"],
+        "deepkalpose-rl": ["forward-rl", "backward-rl"],
     }
-    for name, role in needs.items():
-        if not (WEIGHTS_DIR / f"{scenario}_{role}.json").is_file():
-            continue  # not shipped (yet): make_agent says how to make it
-        agent = make_agent(name, scenario=scenario)
-        m = np.zeros((2, 20, 4))
-        m[..., 2] = 20.0
-        assert agent.estimate_arrays(m, np.ones((2, 20), bool)).shape == (2, 20, 4)
+    m = np.zeros((2, 20, 4))
+    m[..., 2] = 20.0
+    for name, roles in seeds.items():
+        assert shipped_seeds(scenario, roles) == [0, 1, 2], name
+        for s in (0, 1, 2):
+            agent = make_agent(name, scenario=scenario, train_seed=s)
+            assert agent.estimate_arrays(m, np.ones((2, 20), bool)).shape == (2, 20, 4)
+            cost = agent.training_cost()  # type: ignore[attr-defined]
+            assert cost["frames"] > 0
+            if name.endswith("-rl"):  # the supervised start is part of the cost
+                assert any(p.endswith("-rl") for p in cost["parts"]) and len(cost["parts"]) == 2 * len(roles)
+    for name in ("edlkf-online", "edlkf-forward-no-stfem", "deepkalpose-no-stfem"):
+        assert make_agent(name, scenario=scenario).train_seeds == [0], name
 
 
 def test_shipped_weights_are_small() -> None:
-    total = sum(p.stat().st_size for p in WEIGHTS_DIR.glob("*") if p.suffix in (".json", ".safetensors"))
-    assert total < 5 * 1024 * 1024
+    files = [p for p in WEIGHTS_DIR.rglob("*") if p.suffix in (".json", ".safetensors", ".csv")]
+    assert sum(p.stat().st_size for p in files) < 8 * 1024 * 1024
 
 
 def test_training_seeds_are_found_and_loaded(tmp_path, monkeypatch) -> None:
