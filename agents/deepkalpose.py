@@ -406,13 +406,15 @@ RECIPE_WINDOW: Final[int] = 20
 
 
 def training_cost(paths: Sequence[Path]) -> dict[str, Any]:
-    """Training wall time and frames seen by the networks of ``paths`` (checkpoint stems).
+    """Training wall time, supervised frames and RL environment steps of the networks of
+    ``paths`` (checkpoint stems).
 
     Read from each checkpoint's ``.log.csv`` beside it (``SCENARIO_ROLE.log.csv`` shipped,
-    ``ROLE.log.csv`` in a run directory): its last row's ``iteration`` and ``seconds``. Frames =
-    iterations × batch × T (every iteration runs a batch of T-frame windows), summed over the
-    networks. ``wall_s`` is None when a log lacks ``seconds`` (COB logs written before it was
-    recorded); ``parts`` gives each network's own figures.
+    ``ROLE.log.csv`` in a run directory): its last row's ``iteration`` and ``seconds``.
+    ``frames`` = iterations × batch × T (every iteration runs a batch of T-frame windows);
+    ``env_steps`` = the environment steps of RL fine-tuning (whose supervised start is included
+    as a part of its own). Sums over the networks; ``wall_s`` is None when a log lacks
+    ``seconds``; ``parts`` gives each network's own figures.
     """
     import csv
 
@@ -420,7 +422,7 @@ def training_cost(paths: Sequence[Path]) -> dict[str, Any]:
     for p in paths:
         log = p.parent / f"{p.name}.log.csv"
         if not log.is_file():
-            parts[p.name] = {"iterations": None, "frames": None, "wall_s": None}
+            parts[p.name] = {"iterations": None, "frames": None, "env_steps": 0, "wall_s": None}
             continue
         with log.open(newline="") as fh:
             rows = list(csv.DictReader(fh))
@@ -436,15 +438,20 @@ def training_cost(paths: Sequence[Path]) -> dict[str, Any]:
             src = seed_dir(int(train.get("from_seed", 0))) / str(train["from"])
             base = training_cost([src])
             parts.update(base["parts"])
-            parts[p.name] = {"iterations": None, "frames": its, "wall_s": wall}
+            parts[p.name] = {"iterations": None, "frames": 0, "env_steps": its, "wall_s": wall}
             continue
         frames = its * int(train.get("batch_size", RECIPE_BATCH)) * int(train.get("window", RECIPE_WINDOW))
-        parts[p.name] = {"iterations": its, "frames": frames, "wall_s": wall}
-    walls = [v["wall_s"] for v in parts.values()]
-    frames_all = [v["frames"] for v in parts.values()]
+        parts[p.name] = {"iterations": its, "frames": frames, "env_steps": 0, "wall_s": wall}
+
+    def total(key: str) -> Any:
+        vals = [v[key] for v in parts.values()]
+        return None if any(x is None for x in vals) else sum(vals)
+
+    wall_total = total("wall_s")
     return {
-        "wall_s": None if any(w is None for w in walls) else float(sum(walls)),
-        "frames": None if any(f is None for f in frames_all) else int(sum(frames_all)),
+        "wall_s": None if wall_total is None else float(wall_total),
+        "frames": total("frames"),
+        "env_steps": total("env_steps"),
         "parts": parts,
     }
 

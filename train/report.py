@@ -112,8 +112,8 @@ def _training_cost(agent: Any) -> dict[str, Any] | None:
 def summarise_training(costs: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
     """Mean / std over seeds of training wall time and frames (env steps); None where unknown."""
     out: dict[str, Any] = {"n_seeds": len(costs), "per_seed": [dict(c) for c in costs]}
-    for key in ("wall_s", "frames"):
-        vals = [c.get(key) for c in costs]
+    for key in ("wall_s", "frames", "env_steps"):
+        vals = [c.get(key, 0) for c in costs]
         known = np.array([float(v) for v in vals if v is not None])
         out[key] = float(known.mean()) if len(known) == len(vals) and len(known) else None
         out[key + "_std"] = float(known.std(ddof=1)) if len(known) == len(vals) and len(known) > 1 else None
@@ -254,20 +254,23 @@ def optimality_section(rows: Mapping[str, Mapping[str, Any]]) -> str | None:
 
 
 def table_training(rows: Mapping[str, Mapping[str, Any]]) -> str | None:
-    """Training cost of the trained agents: seeds, wall time and frames / environment steps."""
+    """Training cost of the trained agents: seeds, wall time, supervised frames, RL env steps."""
     trained = {n: r["training"] for n, r in rows.items() if "training" in r}
     if not trained:
         return None
     lines = [
-        "| agent | seeds | training wall s | frames / env steps per seed |",
-        "|---|---:|---:|---:|",
+        "| agent | seeds | training wall s | supervised frames | RL env steps |",
+        "|---|---:|---:|---:|---:|",
     ]
+
+    def count(v: Any) -> str:
+        return "–" if v is None else f"{v:,.0f}"
+
     for name, t in trained.items():
         wall = "not logged" if t["wall_s"] is None else f"{t['wall_s']:.0f}"
         if t["wall_s"] is not None and t["n_seeds"] > 1 and t["wall_s_std"] is not None:
             wall += f" ± {t['wall_s_std']:.0f}"
-        frames = "–" if t["frames"] is None else f"{t['frames']:,.0f}"
-        lines.append(f"| {name} | {t['n_seeds']} | {wall} | {frames} |")
+        lines.append(f"| {name} | {t['n_seeds']} | {wall} | {count(t['frames'])} | {count(t['env_steps'])} |")
     return "\n".join(lines) + "\n"
 
 

@@ -82,11 +82,13 @@ class RLTunedAgent(Agent):
         return self.tuner.spec
 
     def training_cost(self) -> dict[str, Any]:
-        """Training wall time and environment steps of the loaded model (its JSON sidecar)."""
+        """Training wall time and environment steps of the loaded model (its JSON sidecar); the
+        base filter's ML fit is not counted."""
         s = self.train_summary
         return {
             "wall_s": float(s["wall_s"]) if "wall_s" in s else None,
-            "frames": int(s["env_steps"]) if "env_steps" in s else None,
+            "frames": 0,
+            "env_steps": int(s["env_steps"]) if "env_steps" in s else None,
             "parts": {},
         }
 

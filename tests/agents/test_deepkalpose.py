@@ -157,7 +157,8 @@ def test_shipped_weights_load(scenario: str) -> None:
             agent = make_agent(name, scenario=scenario, train_seed=s)
             assert agent.estimate_arrays(m, np.ones((2, 20), bool)).shape == (2, 20, 4)
             cost = agent.training_cost()  # type: ignore[attr-defined]
-            assert cost["frames"] > 0
+            assert cost["frames"] > 0 and cost["wall_s"] > 0
+            assert (cost["env_steps"] > 0) == name.endswith("-rl")
             if name.endswith("-rl"):  # the supervised start is part of the cost
                 assert any(p.endswith("-rl") for p in cost["parts"]) and len(cost["parts"]) == 2 * len(roles)
     for name in ("edlkf-online", "edlkf-forward-no-stfem", "deepkalpose-no-stfem"):

@@ -216,7 +216,7 @@ def test_three_shipped_training_seeds_per_rl_agent(algo, scenario, val):
         meta = json.loads(model_stem(algo, scenario, seed_model_dir(s)).with_suffix(".json").read_text())
         assert meta["args"]["seed"] == s and meta["train"]["env_steps"] > 0
         cost = agent.training_cost()
-        assert cost["frames"] == meta["train"]["env_steps"] and cost["wall_s"] > 0
+        assert cost["env_steps"] == meta["train"]["env_steps"] and cost["wall_s"] > 0
         est, act = agent.run(sub.meas, sub.detected)
         assert np.isfinite(est).all()
         actions.append(act)

@@ -51,7 +51,10 @@ def test_figures_are_pngs(tmp_path: Path) -> None:
 
 def test_training_cost_summary_and_table() -> None:
     ds = build_windows("linear-gaussian", split="subval", n_tracks=10)
-    costs = [{"wall_s": 100.0, "frames": 640}, {"wall_s": 300.0, "frames": 640}]
+    costs = [
+        {"wall_s": 100.0, "frames": 640, "env_steps": 64},
+        {"wall_s": 300.0, "frames": 640, "env_steps": 64},
+    ]
     runs = [
         report.AgentRun("raw", [np.asarray(ds.meas)], [], 0.0),
         report.AgentRun("rl-x", [np.asarray(ds.meas)] * 2, [0, 1], 0.0, {"training": costs}),
@@ -69,8 +72,8 @@ def test_training_cost_summary_and_table() -> None:
     assert table is not None
     lines = table.splitlines()
     assert len(lines) == 4  # header, rule, the two trained agents
-    assert lines[2] == "| rl-x | 2 | 200 ± 141 | 640 |"
-    assert lines[3] == "| cob-x | 1 | not logged | 5 |"
+    assert lines[2] == "| rl-x | 2 | 200 ± 141 | 640 | 64 |"
+    assert lines[3] == "| cob-x | 1 | not logged | 5 | 0 |"
     assert report.table_training({"raw": rows["raw"]}) is None
 
 
