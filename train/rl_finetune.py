@@ -41,7 +41,6 @@ from __future__ import annotations
 
 import argparse
 import csv
-import io
 import math
 import time
 from dataclasses import asdict, dataclass
@@ -52,7 +51,7 @@ import torch
 from torch import Tensor, nn
 
 from agents.edlkf import EDLKF
-from kalpose_env.atomic import atomic_write_json, atomic_write_text
+from kalpose_env.atomic import atomic_write_csv, atomic_write_json
 from kalpose_env.geometry import POSE_DIM
 from kalpose_env.windows import WindowsDataset
 
@@ -289,12 +288,7 @@ def make_env(args: FinetuneArgs, train: WindowsDataset, edlkf: EDLKF) -> Any:
 
 
 def _write_curve(path: Path, rows: list[dict[str, float]]) -> None:
-    buf = io.StringIO()
-    w = csv.DictWriter(buf, fieldnames=list(CURVE_FIELDS), lineterminator="\n")
-    w.writeheader()
-    for r in rows:
-        w.writerow({k: r.get(k, "") for k in CURVE_FIELDS})
-    atomic_write_text(path, buf.getvalue())
+    atomic_write_csv(path, CURVE_FIELDS, rows)
 
 
 def _episodes(data: Any, t: int) -> Any:
@@ -421,16 +415,16 @@ def finetune(args: FinetuneArgs) -> dict[str, Any]:
     wall = time.perf_counter() - t0
     final_val = next(r["val_loss"] for r in reversed(rows) if "val_loss" in r)
     edlkf.load_state_dict(best[2])
+    meta: dict[str, Any] = {
+        "role": args.out_role,
+        "scenario": args.scenario,
+        "direction": args.role,
+        "iteration": best[1],
+        "val_loss": best[0],
+        "training": {"kind": "rl-finetune", "from": str(src.name), "from_seed": args.train_seed},
+    }
     ckpt = save_edlkf(
-        out / args.out_role,
-        edlkf,
-        role=args.out_role,
-        scenario=args.scenario,
-        direction=args.role,
-        iteration=best[1],
-        val_loss=best[0],
-        training={"kind": "rl-finetune", "from": str(src.name), "from_seed": args.train_seed},
-        finetune={**asdict(args), "init_std": list(args.init_std)},
+        out / args.out_role, edlkf, **meta, finetune={**asdict(args), "init_std": list(args.init_std)}
     )
     summary = {
         "role": args.out_role,
@@ -453,29 +447,27 @@ def finetune(args: FinetuneArgs) -> dict[str, Any]:
         from agents.deepkalpose import WEIGHTS_DIR, seed_dir
 
         dest = seed_dir(args.train_seed) if args.train_seed else WEIGHTS_DIR
-        save_edlkf(
-            dest / f"{args.scenario}_{args.out_role}",
-            edlkf,
-            role=args.out_role,
-            scenario=args.scenario,
-            direction=args.role,
-            iteration=best[1],
-            val_loss=best[0],
-            training={"kind": "rl-finetune", "from": str(src.name), "from_seed": args.train_seed},
-        )
+        save_edlkf(dest / f"{args.scenario}_{args.out_role}", edlkf, **meta)
         _ship_curve(curve, dest / f"{args.scenario}_{args.out_role}.log.csv")
     return summary
 
 
 def _ship_curve(curve: Path, dest: Path) -> None:
     """The shipped ``.log.csv`` in the supervised log's columns (iteration = env steps)."""
+    from train.supervised import LOG_FIELDS
+
     with curve.open(newline="") as fh:
         rows = [r for r in csv.DictReader(fh) if r.get("val_loss")]
-    buf = io.StringIO()
-    buf.write("iteration,train_loss,val_loss,best_val,seconds\n")
-    for r in rows:
-        buf.write(f"{r['env_steps']},,{r['val_loss']},{r['best_val']},{r['wall_s']}\n")
-    atomic_write_text(dest, buf.getvalue())
+    shipped = [
+        {
+            "iteration": r["env_steps"],
+            "val_loss": r["val_loss"],
+            "best_val": r["best_val"],
+            "seconds": r["wall_s"],
+        }
+        for r in rows
+    ]
+    atomic_write_csv(dest, LOG_FIELDS, shipped)
 
 
 # --------------------------------------------------------------------------------------------

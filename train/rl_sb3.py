@@ -20,7 +20,6 @@ Shipped models (``agents/rl_models/``) are made by one command with the defaults
 from __future__ import annotations
 
 import argparse
-import csv
 import io
 import time
 import warnings
@@ -201,13 +200,9 @@ class Curve:
 
     def add(self, **row: float) -> None:
         self.rows.append({k: float(row.get(k, float("nan"))) for k in CURVE_FIELDS})
-        buf = io.StringIO()
-        w = csv.DictWriter(buf, fieldnames=list(CURVE_FIELDS))
-        w.writeheader()
-        w.writerows(self.rows)
-        from kalpose_env.atomic import atomic_write_text
+        from kalpose_env.atomic import atomic_write_csv
 
-        atomic_write_text(self.path, buf.getvalue())
+        atomic_write_csv(self.path, CURVE_FIELDS, self.rows)
 
 
 class Evaluator:

@@ -37,8 +37,6 @@ Ship the weights (the documented commands, one per scenario)::
 from __future__ import annotations
 
 import argparse
-import csv
-import io
 import json
 import math
 import os
@@ -67,7 +65,7 @@ from agents.deepkalpose import (
     save_cob,
 )
 from agents.edlkf import EDLKF, EDLKFConfig, Normalisation, load_edlkf, paper_loss, save_edlkf
-from kalpose_env.atomic import atomic_write_json, atomic_write_text
+from kalpose_env.atomic import atomic_write_csv, atomic_write_json
 from kalpose_env.windows import SCENARIOS, WindowsDataset, build_windows
 
 
@@ -224,12 +222,7 @@ def _role_seed(seed: int, role: str) -> int:
 
 
 def _write_log(path: Path, rows: list[dict[str, float]]) -> None:
-    buf = io.StringIO()
-    w = csv.DictWriter(buf, fieldnames=list(LOG_FIELDS), lineterminator="\n")
-    w.writeheader()
-    for row in rows:
-        w.writerow({k: row.get(k, "") for k in LOG_FIELDS})
-    atomic_write_text(path, buf.getvalue())
+    atomic_write_csv(path, LOG_FIELDS, rows)
 
 
 def save_state(
