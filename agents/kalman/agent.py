@@ -60,6 +60,7 @@ from agents.kalman.fit import (
     PARAMS_PATH,
     FitSettings,
     default_settings,
+    fit_cost,
     fit_noise,
     load_tuned,
     spec_for,
@@ -84,6 +85,12 @@ class KalmanAgent(Agent):
             raise ValueError(f"the agent measures the pose ({POSE_DIM},), H has {spec.meas_dim} rows")
         self.spec = spec
         self.smoother = smoother
+        #: What fitting the noise cost (:func:`agents.kalman.fit.fit_cost`), None if not fitted.
+        self.fit_cost: dict[str, Any] | None = None
+
+    def training_cost(self) -> dict[str, Any] | None:
+        """Wall time and frames of the noise fit behind this filter (None: nothing was fitted)."""
+        return self.fit_cost
 
     def filter(self, meas: FloatArray, detected: BoolArray) -> FilterResult:
         return kf_filter(meas, detected, self.spec)
@@ -255,7 +262,10 @@ def make_tuned(
     }
     if stored is not None:
         nz, s = stored
-        return KalmanAgent(spec_for(nz, replace(s, **over)), smoother=smoother)  # explicit options win
+        agent = KalmanAgent(spec_for(nz, replace(s, **over)), smoother=smoother)  # explicit options win
+        assert sc is not None
+        agent.fit_cost = fit_cost(sc, model_name, obj, params_path or PARAMS_PATH)
+        return agent
     full = {k: kw.get(k) for k in ("wrap_yaw", "heading_flip", "flip_mode", "depth_dependent")}
     full["yaw_order"] = kw.get("yaw_order", 0)
     s = _settings(sc, model_name, full)

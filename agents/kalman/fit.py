@@ -27,6 +27,7 @@ import argparse
 import json
 import os
 import tempfile
+import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -81,6 +82,10 @@ class FitResult:
     value: float
     n_eval: int
     n_windows: int
+    window: int = 20
+    """Frames per window T of the fitting windows."""
+    wall_s: float | None = None
+    """Seconds the fit took (for a paper objective started without ``init``: with its ML fit)."""
 
 
 def _n_vel(settings: FitSettings) -> int:
@@ -185,6 +190,7 @@ def fit_noise(
     """
     if objective not in OBJECTIVES:
         raise ValueError(f"unknown objective {objective!r}; valid: {', '.join(OBJECTIVES)}")
+    t0 = time.perf_counter()
     z = np.asarray(meas, dtype=np.float64)
     det = np.asarray(detected, dtype=bool)
     from agents.kalman.models import FIXED_NOISE, MONO_NOISE
@@ -223,7 +229,8 @@ def fit_noise(
             options={"maxiter": maxiter * 4, "xatol": 1e-3, "fatol": 1e-7, "adaptive": True},
         )
     noise = theta_to_noise(np.asarray(res.x), settings, base, fit_r=objective == "ml")
-    return FitResult(noise, settings, objective, float(res.fun), int(res.nfev), len(z))
+    wall = time.perf_counter() - t0
+    return FitResult(noise, settings, objective, float(res.fun), int(res.nfev), len(z), z.shape[1], wall)
 
 
 # --------------------------------------------------------------------------------------------
@@ -275,6 +282,35 @@ def load_tuned(
     return KFNoise.from_dict(entry["noise"]), FitSettings.from_dict(entry["settings"])
 
 
+def fit_cost(
+    scenario: str, model: str, objective: str, path: str | os.PathLike[str] = PARAMS_PATH
+) -> dict[str, Any] | None:
+    """What the stored fit of ``scenario/model/objective`` cost: its own entry plus the ML fit a
+    paper objective starts from. ``frames`` = objective evaluations × windows × T (each
+    evaluation filters every fitting window); ``wall_s`` None where the entry predates timing."""
+    entries = read_params(path)["entries"].get(scenario, {}).get(model, {})
+    names = ["ml"] if objective == "ml" else ["ml", objective]
+    if any(n not in entries for n in names):
+        return None
+    parts: dict[str, dict[str, Any]] = {}
+    for n in names:
+        e = entries[n]
+        frames = int(e["n_eval"]) * int(e["n_windows"]) * int(e.get("window", 20))
+        wall = e.get("wall_s")
+        parts[f"{model}/{n}"] = {
+            "frames": frames,
+            "env_steps": 0,
+            "wall_s": None if wall is None else float(wall),
+        }
+    walls = [p["wall_s"] for p in parts.values()]
+    return {
+        "wall_s": None if any(w is None for w in walls) else float(sum(walls)),
+        "frames": sum(p["frames"] for p in parts.values()),
+        "env_steps": 0,
+        "parts": parts,
+    }
+
+
 def store_fit(
     scenario: str,
     fit: FitResult,
@@ -292,6 +328,8 @@ def store_fit(
         "value": fit.value,
         "n_eval": fit.n_eval,
         "n_windows": fit.n_windows,
+        "window": fit.window,
+        "wall_s": fit.wall_s,
         "split": split,
         "seed": seed,
     }

@@ -539,6 +539,24 @@ def test_store_and_load_atomic(tmp_path):
     np.testing.assert_allclose(np.diag(a.spec.R), np.asarray(fit.noise.r_std) ** 2)
 
 
+def test_fit_records_its_cost_and_the_tuned_agent_reports_it(tmp_path):
+    """A fit stores its wall time, evaluations, windows and T; the tuned agent's training cost is
+    its fit plus the ML fit it started from (frames = evaluations × windows × T)."""
+    ds = build_windows("linear-gaussian", split="subtrain").subset(np.arange(40))
+    path = tmp_path / "kf.json"
+    s = FitSettings()
+    ml = fit_noise(ds.meas, ds.detected, ds.gt, s, objective="ml", maxiter=5)
+    pk = fit_noise(ds.meas, ds.detected, ds.gt, s, objective="paper-kf", init=ml.noise, maxiter=5)
+    assert ml.wall_s is not None and ml.wall_s > 0 and ml.window == 20
+    for fit in (ml, pk):
+        store_fit("linear-gaussian", fit, split="subtrain", seed=0, path=path)
+    a = make_agent("kf-cv-tuned", scenario="linear-gaussian", params_path=path)
+    cost = a.training_cost()  # type: ignore[attr-defined]
+    assert cost["frames"] == (ml.n_eval + pk.n_eval) * 40 * 20 and cost["env_steps"] == 0
+    assert cost["wall_s"] == pytest.approx(ml.wall_s + pk.wall_s)
+    assert make_agent("kf-cv").training_cost() is None  # type: ignore[attr-defined]
+
+
 def test_tuned_fits_on_the_fly_without_stored_values(tmp_path):
     ds = build_windows("linear-gaussian", split="subtrain").subset(np.arange(100))
     a = make_agent("kf-cv-tuned", train=ds, objective="ml", params_path=tmp_path / "none.json", maxiter=15)
