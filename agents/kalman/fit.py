@@ -86,6 +86,8 @@ class FitResult:
     """Frames per window T of the fitting windows."""
     wall_s: float | None = None
     """Seconds the fit took (for a paper objective started without ``init``: with its ML fit)."""
+    maxiter: int | None = None
+    """The optimiser iteration budget it ran with (reproducing a fit needs the same)."""
 
 
 def _n_vel(settings: FitSettings) -> int:
@@ -230,7 +232,9 @@ def fit_noise(
         )
     noise = theta_to_noise(np.asarray(res.x), settings, base, fit_r=objective == "ml")
     wall = time.perf_counter() - t0
-    return FitResult(noise, settings, objective, float(res.fun), int(res.nfev), len(z), z.shape[1], wall)
+    return FitResult(
+        noise, settings, objective, float(res.fun), int(res.nfev), len(z), z.shape[1], wall, maxiter
+    )
 
 
 # --------------------------------------------------------------------------------------------
@@ -330,6 +334,7 @@ def store_fit(
         "n_windows": fit.n_windows,
         "window": fit.window,
         "wall_s": fit.wall_s,
+        "maxiter": fit.maxiter,
         "split": split,
         "seed": seed,
     }
