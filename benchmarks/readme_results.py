@@ -44,7 +44,10 @@ def render(scenario: str, agents: tuple[str, ...], out: Path | None = None) -> s
         text += "\n" + opt
     cost = report.table_training(rows)
     if cost:
-        text += "\nTraining cost (shipped files; wall time on this project's loaded 2-core CPU):\n\n" + cost
+        text += (
+            "\nTraining cost (shipped files; wall time on this project's 2-core CPU, often shared):\n\n"
+            + cost
+        )
     return text
 
 

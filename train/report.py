@@ -254,12 +254,15 @@ def optimality_section(rows: Mapping[str, Mapping[str, Any]]) -> str | None:
 
 
 def table_training(rows: Mapping[str, Mapping[str, Any]]) -> str | None:
-    """Training cost of the trained agents: seeds, wall time, supervised frames, RL env steps."""
+    """Training cost of the trained agents: seeds, wall time, training frames, RL env steps.
+
+    Training frames: iterations × batch × T for the EDLKF networks, objective evaluations ×
+    windows × T for the KF noise fits (each evaluation filters every fitting window)."""
     trained = {n: r["training"] for n, r in rows.items() if "training" in r}
     if not trained:
         return None
     lines = [
-        "| agent | seeds | training wall s | supervised frames | RL env steps |",
+        "| agent | seeds | training wall s | training frames | RL env steps |",
         "|---|---:|---:|---:|---:|",
     ]
 
@@ -310,8 +313,10 @@ def format_report(result: Mapping[str, Any]) -> str:
                 parts.append(
                     "\n## Training cost\n\nWall time on the machine that trained the shipped files "
                     "(a 2-core CPU, often shared by other jobs, so seed-to-seed spread is mostly load). "
-                    "Frames: iterations × batch × T for the EDLKF networks (summed over the networks "
-                    "an agent uses: forward, backward, COB); environment steps for the RL tuners.\n\n" + cost
+                    "Training frames: iterations × batch × T for the EDLKF networks (summed over the "
+                    "networks an agent uses: forward, backward, COB), objective evaluations × windows "
+                    "× T for the KF noise fits; RL env steps: environment steps of the RL tuners and of "
+                    "RL fine-tuning.\n\n" + cost
                 )
     if result.get("figures"):
         parts.append(
