@@ -269,11 +269,18 @@ def _make_model(args: Args, venv: Any) -> Any:
         from stable_baselines3 import PPO
 
         kw = dict(net_arch=dict(pi=[h, h], vf=[h, h]), log_std_init=args.log_std_init)
-        return PPO("MlpPolicy", venv, policy_kwargs=kw, **common)
-    from sb3_contrib import RecurrentPPO
+        model: Any = PPO("MlpPolicy", venv, policy_kwargs=kw, **common)
+    else:
+        from sb3_contrib import RecurrentPPO
 
-    kw = dict(net_arch=dict(pi=[h], vf=[h]), lstm_hidden_size=h // 2, log_std_init=args.log_std_init)
-    return RecurrentPPO("MlpLstmPolicy", venv, policy_kwargs=kw, **common)
+        kw = dict(net_arch=dict(pi=[h], vf=[h]), lstm_hidden_size=h // 2, log_std_init=args.log_std_init)
+        model = RecurrentPPO("MlpLstmPolicy", venv, policy_kwargs=kw, **common)
+    # Our own curve is the log; without a logger of its own SB3 makes an empty /tmp/SB3-<date>
+    # folder on every learn().
+    from stable_baselines3.common.logger import Logger
+
+    model.set_logger(Logger(folder=None, output_formats=[]))
+    return model
 
 
 def save_sb3_bytes(data: bytes, stem: Path) -> Path:
