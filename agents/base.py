@@ -16,7 +16,7 @@ Every agent offers two forms that must agree (a test checks it through the env):
 
 from __future__ import annotations
 
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any, Final, Literal, Protocol, runtime_checkable
 
 import numpy as np
@@ -88,10 +88,21 @@ class Agent:
     """Base class: subclasses implement :meth:`estimate_arrays` (and may override predict)."""
 
     name: str = "agent"
+    #: Training seed of the loaded weights, and every shipped training seed of this agent (empty:
+    #: nothing shipped per seed, e.g. a model-based filter or weights from a run directory).
+    #: ``kalpose compare`` reports agents with shipped seeds as mean ± std over them.
+    train_seed: int = 0
+    train_seeds: Sequence[int] = ()
 
     def estimate_arrays(self, meas: FloatArray, detected: BoolArray) -> FloatArray:
         """Estimates (N, T, 4) for measurements (N, T, 4) with mask (N, T), in the given order."""
         raise NotImplementedError
+
+    def training_cost(self) -> dict[str, Any] | None:
+        """What training (or fitting) this agent cost: ``wall_s`` (None if not logged),
+        ``frames`` (training frames), ``env_steps`` (RL environment steps) and ``parts`` (per
+        network or fit). None for agents with nothing trained or fitted."""
+        return None
 
     def estimate(self, ds: WindowsDataset, direction: Direction = "forward") -> FloatArray:
         """Batched estimates over a windows dataset, returned in forward time order.

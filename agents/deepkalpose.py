@@ -243,7 +243,17 @@ def _state_from_carry(carry: Carry) -> State:
     return tuple(t.detach().numpy().copy() for t in carry)
 
 
-class EDLKFAgent(Agent):
+class _LoggedTraining(Agent):
+    """An agent whose networks were trained with logs beside their checkpoints."""
+
+    #: Checkpoint stems of the networks this agent runs (set by the factories).
+    cost_paths: Sequence[Path] = ()
+
+    def training_cost(self) -> dict[str, Any] | None:
+        return training_cost(self.cost_paths) if self.cost_paths else None
+
+
+class EDLKFAgent(_LoggedTraining):
     """One EDLKF as an agent: batched over windows and a recurrent one-step policy.
 
     ``estimate_arrays`` runs the network on the windows *in the order given* (stream order), as
@@ -291,7 +301,7 @@ class EDLKFAgent(Agent):
         return (out[0] if single else out), _state_from_carry(carry)
 
 
-class DeepKalPoseAgent(Agent):
+class DeepKalPoseAgent(_LoggedTraining):
     """Forward + backward EDLKF and a COB (``"empirical"`` or a :class:`LearnedCOB`).
 
     ``estimate_arrays(meas, detected)`` (forward time): forward net on the windows, backward net on
@@ -457,14 +467,13 @@ def training_cost(paths: Sequence[Path]) -> dict[str, Any]:
 
 
 def _with_seeds(
-    agent: Agent, scenario: str | None, checkpoint: Any, roles: Sequence[str], seed: int
+    agent: _LoggedTraining, scenario: str | None, checkpoint: Any, roles: Sequence[str], seed: int
 ) -> Agent:
     """Record which training seed this is, which seeds are shipped (for mean ± std tables) and
-    what training the loaded networks cost (:func:`training_cost`)."""
-    agent.train_seed = seed  # type: ignore[attr-defined]
-    agent.train_seeds = [] if checkpoint is not None else shipped_seeds(scenario, roles)  # type: ignore[attr-defined]
-    paths = [role_path(r, scenario, checkpoint, seed) for r in roles]
-    agent.training_cost = lambda: training_cost(paths)  # type: ignore[attr-defined]
+    which checkpoints' logs tell what training cost (:func:`training_cost`)."""
+    agent.train_seed = seed
+    agent.train_seeds = [] if checkpoint is not None else shipped_seeds(scenario, roles)
+    agent.cost_paths = [role_path(r, scenario, checkpoint, seed) for r in roles]
     return agent
 
 

@@ -84,29 +84,19 @@ def run_agents(
             progress(name)
         t0 = time.perf_counter()
         agent = make_agent(name, **make_kwargs)
-        available = list(getattr(agent, "train_seeds", ()) or ())
+        available = list(agent.train_seeds)
         if available:
             seeds = [s for s in train_seeds if s in available] or available[:1]
             ests, costs = [], []
             for s in seeds:
-                a = (
-                    agent
-                    if s == getattr(agent, "train_seed", None)
-                    else make_agent(name, **make_kwargs, train_seed=s)
-                )
+                a = agent if s == agent.train_seed else make_agent(name, **make_kwargs, train_seed=s)
                 ests.append(a.estimate(ds))
-                costs.append(_training_cost(a))
+                costs.append(a.training_cost())
         else:
-            seeds, ests, costs = [], [agent.estimate(ds)], [_training_cost(agent)]
+            seeds, ests, costs = [], [agent.estimate(ds)], [agent.training_cost()]
         extra = {"training": costs} if all(c is not None for c in costs) else {}
         runs.append(AgentRun(name, ests, seeds, time.perf_counter() - t0, extra))
     return runs
-
-
-def _training_cost(agent: Any) -> dict[str, Any] | None:
-    """``agent.training_cost()`` (wall_s, frames) for trained agents, None for the others."""
-    fn = getattr(agent, "training_cost", None)
-    return fn() if callable(fn) else None
 
 
 def summarise_training(costs: Sequence[Mapping[str, Any]]) -> dict[str, Any]:

@@ -71,17 +71,14 @@ class RLTunedAgent(Agent):
     def __init__(self, spec: KFSpec, policy: NoisePolicy, config: TunerConfig | None = None) -> None:
         self.tuner = NoiseTuner(spec, config)
         self.policy = policy
-        #: Training seed of the loaded model, every shipped seed (empty: not a shipped model) and
-        #: the training summary of its JSON sidecar (env_steps, wall_s, eval losses).
-        self.train_seed: int = 0
-        self.train_seeds: list[int] = []
+        #: The training summary of the model's JSON sidecar (env_steps, wall_s, eval losses).
         self.train_summary: dict[str, Any] = {}
 
     @property
     def spec(self) -> KFSpec:
         return self.tuner.spec
 
-    def training_cost(self) -> dict[str, Any]:
+    def training_cost(self) -> dict[str, Any] | None:
         """Training wall time and environment steps of the loaded model (its JSON sidecar); the
         base filter's ML fit is not counted."""
         s = self.train_summary

@@ -156,7 +156,7 @@ def test_shipped_weights_load(scenario: str) -> None:
         for s in (0, 1, 2):
             agent = make_agent(name, scenario=scenario, train_seed=s)
             assert agent.estimate_arrays(m, np.ones((2, 20), bool)).shape == (2, 20, 4)
-            cost = agent.training_cost()  # type: ignore[attr-defined]
+            cost = agent.training_cost()
             assert cost["frames"] > 0 and cost["wall_s"] > 0
             assert (cost["env_steps"] > 0) == name.endswith("-rl")
             if name.endswith("-rl"):  # the supervised start is part of the cost

@@ -551,10 +551,10 @@ def test_fit_records_its_cost_and_the_tuned_agent_reports_it(tmp_path):
     for fit in (ml, pk):
         store_fit("linear-gaussian", fit, split="subtrain", seed=0, path=path)
     a = make_agent("kf-cv-tuned", scenario="linear-gaussian", params_path=path)
-    cost = a.training_cost()  # type: ignore[attr-defined]
+    cost = a.training_cost()
     assert cost["frames"] == (ml.n_eval + pk.n_eval) * 40 * 20 and cost["env_steps"] == 0
     assert cost["wall_s"] == pytest.approx(ml.wall_s + pk.wall_s)
-    assert make_agent("kf-cv").training_cost() is None  # type: ignore[attr-defined]
+    assert make_agent("kf-cv").training_cost() is None
 
 
 def test_tuned_fits_on_the_fly_without_stored_values(tmp_path):

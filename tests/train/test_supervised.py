@@ -135,7 +135,7 @@ def test_training_cost_of_an_agent_from_its_logs(tmp_path: Path) -> None:
 
     run_training(args(tmp_path, roles=("forward", "backward", "cob")))
     agent = make_agent("deepkalpose-learned-cob", checkpoint=str(tmp_path))
-    cost = agent.training_cost()  # type: ignore[attr-defined]
+    cost = agent.training_cost()
     assert set(cost["parts"]) == {"forward", "backward", "cob"}
     assert cost["parts"]["forward"]["frames"] == 12 * 16 * 20
     assert cost["parts"]["cob"]["frames"] == 8 * 16 * 20
