@@ -158,6 +158,15 @@ class WindowsDataset:
             **{name: getattr(self, name)[idx] for name in _PER_WINDOW},
         )
 
+    def spread(self, n: int | None) -> WindowsDataset:
+        """``n`` windows evenly spread over the dataset, deterministic (all if ``n`` is None or
+        not smaller than the number of windows)."""
+        if n is None or n >= self.n_windows:
+            return self
+        if n <= 0:
+            raise ValueError(f"the number of windows must be positive, got {n}")
+        return self.subset(np.unique(np.linspace(0, self.n_windows - 1, n).round().astype(np.int64)))
+
     def reversed(self) -> WindowsDataset:
         """Time-reversed windows (the paper's backward input S^b): frame k ↔ frame T-1-k."""
         rev = {name: getattr(self, name)[:, ::-1].copy() for name in _PER_FRAME}
@@ -297,6 +306,29 @@ def make_detector(name: str, source: str, model: LinearGaussianModel | None, **o
         score_threshold=float(options.get("score_threshold", 0.0)),
         **kwargs,
     )
+
+
+def scenario_windows(
+    scenario: str,
+    split: str | None = None,
+    *,
+    window: int = 20,
+    seed: int = 0,
+    detections: str | os.PathLike[str] | None = None,
+    **options: Any,
+) -> WindowsDataset:
+    """The windows of a named scenario (:data:`SCENARIOS`): its source and detector, ``split``
+    (default: the scenario's evaluation split), stride 1 — what the trainers, the tuners and the
+    evaluation read. ``detections`` (a directory of KITTI result files) is used by the ``file``
+    detector only and required by it; ``options`` go to :func:`build_windows`."""
+    if scenario not in SCENARIOS:
+        raise ValueError(f"unknown scenario {scenario!r}; valid: {', '.join(SCENARIOS)}")
+    sc = SCENARIOS[scenario]
+    if sc.detector == "file":
+        if detections is None:
+            raise ValueError(f"scenario {scenario!r} needs --detections DIR (KITTI result files)")
+        options["detections"] = detections
+    return build_windows(sc.source, sc.detector, window, 1, split or sc.split, seed, **options)
 
 
 _CACHE: dict[WindowsConfig, WindowsDataset] = {}

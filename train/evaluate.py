@@ -12,12 +12,11 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from agents import agent_names, make_agent
+from kalpose_env import windows
 from kalpose_env.atomic import atomic_write_json
 from kalpose_env.metrics import PROTOCOLS, evaluate
-from kalpose_env.windows import SCENARIOS, WindowsDataset, build_windows
+from kalpose_env.windows import SCENARIOS, WindowsDataset
 
 
 @dataclass(frozen=True)
@@ -38,36 +37,26 @@ class CompareArgs:
 
 def scenario_windows(args: CompareArgs, split: str | None = None) -> WindowsDataset:
     """The windows dataset of a scenario and split (default: the scenario's evaluation split)."""
-    if args.scenario not in SCENARIOS:
-        raise ValueError(f"unknown scenario {args.scenario!r}; valid: {', '.join(SCENARIOS)}")
-    sc = SCENARIOS[args.scenario]
     options: dict[str, Any] = {}
     if args.kitti_root is not None:
         options["kitti_root"] = args.kitti_root
     if args.sequences:
         options["sequences"] = list(args.sequences)
-    if sc.detector == "file":
-        if args.detections is None:
-            raise ValueError("scenario 'kitti-file' needs --detections DIR (KITTI result files)")
-        options["detections"] = args.detections
-    return build_windows(
-        sc.source,
-        sc.detector,
-        args.window,
-        1,
-        split or args.split or sc.split,
-        args.seed,
+    return windows.scenario_windows(
+        args.scenario,
+        split or args.split,
+        window=args.window,
+        seed=args.seed,
+        detections=args.detections,
         **options,
     )
 
 
 def subsample(ds: WindowsDataset, n: int | None) -> WindowsDataset:
     """``n`` windows evenly spread over the dataset (all of them if n is None or too large)."""
-    if n is None or n >= ds.n_windows:
-        return ds
-    if n <= 0:
+    if n is not None and n <= 0:
         raise ValueError(f"--windows must be positive, got {n}")
-    return ds.subset(np.unique(np.linspace(0, ds.n_windows - 1, n).round().astype(np.int64)))
+    return ds.spread(n)
 
 
 def run_compare(args: CompareArgs) -> dict[str, Any]:

@@ -127,17 +127,9 @@ def check_args(args: Args) -> None:
 
 def train_windows(scenario: str) -> WindowsDataset:
     """The scenario's ``subtrain`` windows (the only split training touches)."""
-    from kalpose_env.windows import SCENARIOS, build_windows
+    from kalpose_env.windows import scenario_windows
 
-    sc = SCENARIOS[scenario]
-    return build_windows(sc.source, sc.detector, split="subtrain")
-
-
-def spread(ds: WindowsDataset, n: int) -> WindowsDataset:
-    """``n`` windows evenly spread over ``ds`` (deterministic)."""
-    if n >= ds.n_windows:
-        return ds
-    return ds.subset(np.unique(np.linspace(0, ds.n_windows - 1, n).round().astype(np.int64)))
+    return scenario_windows(scenario, "subtrain")
 
 
 def base_spec(args: Args, train: WindowsDataset) -> tuple[KFSpec, str]:
@@ -165,7 +157,7 @@ def base_spec(args: Args, train: WindowsDataset) -> tuple[KFSpec, str]:
         "subtrain windows (store it with `python -m agents.kalman SCENARIO` to share it)",
         stacklevel=2,
     )
-    spec = make_tuned("cv", scenario=args.scenario, train=spread(train, args.max_fit_windows)).spec
+    spec = make_tuned("cv", scenario=args.scenario, train=train.spread(args.max_fit_windows)).spec
     atomic_write_json(cache, spec_to_dict(spec))
     return spec, "fitted"
 
@@ -214,7 +206,7 @@ class Evaluator:
 
         self.spec = spec
         self.config = TunerConfig(args.action_scale, args.flip_gate)
-        self.windows = spread(train, args.eval_windows)
+        self.windows = train.spread(args.eval_windows)
         self.base_loss = mean_eval_loss(zero_agent(spec, self.config), self.windows)
 
     def __call__(self, policy: NoisePolicy) -> float:

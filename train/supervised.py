@@ -66,7 +66,7 @@ from agents.deepkalpose import (
 )
 from agents.edlkf import EDLKF, EDLKFConfig, Normalisation, load_edlkf, paper_loss, save_edlkf
 from kalpose_env.atomic import atomic_write_csv, atomic_write_json
-from kalpose_env.windows import SCENARIOS, WindowsDataset, build_windows
+from kalpose_env.windows import WindowsDataset, scenario_windows
 
 
 @dataclass(frozen=True)
@@ -155,13 +155,10 @@ class TrainArgs:
 # ----------------------------------------------------------------------------------- data
 def training_windows(args: TrainArgs) -> WindowsDataset:
     """The scenario's ``subtrain`` windows (optionally the first ``max_windows``)."""
-    if args.scenario not in SCENARIOS:
-        raise ValueError(f"unknown scenario {args.scenario!r}; valid: {', '.join(SCENARIOS)}")
-    sc = SCENARIOS[args.scenario]
     options: dict[str, Any] = {}
     if args.n_tracks is not None:
         options["n_tracks"] = args.n_tracks
-    ds = build_windows(sc.source, sc.detector, args.window, 1, "subtrain", args.data_seed, **options)
+    ds = scenario_windows(args.scenario, "subtrain", window=args.window, seed=args.data_seed, **options)
     if args.max_windows is not None and args.max_windows < ds.n_windows:
         ds = ds.subset(np.arange(args.max_windows))
     return ds

@@ -372,16 +372,10 @@ def fit_and_store(
     ``max_windows`` subsamples the training windows (evenly, deterministic) to bound the time;
     ``options`` go to ``build_windows``.
     """
-    from kalpose_env.windows import SCENARIOS, build_windows
+    from kalpose_env.windows import scenario_windows
 
-    if scenario not in SCENARIOS:
-        raise ValueError(f"unknown scenario {scenario!r}; valid: {', '.join(SCENARIOS)}")
-    sc = SCENARIOS[scenario]
-    ds = build_windows(sc.source, sc.detector, split="subtrain", seed=seed, **options)
-    idx = np.arange(len(ds))
-    if max_windows is not None and len(ds) > max_windows:
-        idx = np.linspace(0, len(ds) - 1, max_windows).round().astype(np.int64)
-    meas, det, gt = ds.meas[idx], ds.detected[idx], ds.gt[idx]
+    ds = scenario_windows(scenario, "subtrain", seed=seed, **options).spread(max_windows)
+    meas, det, gt = ds.meas, ds.detected, ds.gt
     out: dict[str, dict[str, FitResult]] = {}
     for model in models:
         settings = default_settings(scenario, model)
