@@ -256,7 +256,7 @@ def load_source_tracks(source: str, seed: int, kitti_root: str | Path | None = N
 
         return load_kitti_tracks(resolve_root(kitti_root), range(N_SEQUENCES))
     if source == "synthetic":
-        from kalpose_env.scenes import synthetic_tracks  # written separately; import lazily
+        from kalpose_env.scenes import synthetic_tracks  # only the chosen source is loaded
 
         return list(synthetic_tracks(range(21), seed=seed))
     raise ValueError(f"unknown calibration source {source!r}; valid: kitti, synthetic")

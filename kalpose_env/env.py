@@ -13,6 +13,7 @@ from gymnasium import spaces
 from kalpose_env.cob import CobFn, empirical_cob
 from kalpose_env.geometry import POSE_DIM, POSE_FIELDS, YAW, X, Y, Z
 from kalpose_env.metrics import summarize
+from kalpose_env.render import EpisodeView, ansi_row, birdseye
 from kalpose_env.windows import WindowsDataset, build_windows
 
 DIRECTIONS: Final[tuple[str, ...]] = ("forward", "backward")
@@ -277,14 +278,21 @@ class KalPoseEnv(gym.Env[ObsType, npt.NDArray[np.float32]]):
 
     # ------------------------------------------------------------------ rendering
     def render(self) -> str | npt.NDArray[np.uint8] | None:  # type: ignore[override]
-        from kalpose_env import render
-
+        """The last step as an ANSI text row (``ansi``) or the episode so far as a bird's-eye view
+        (``rgb_array``); the renderer is handed a copy of what it draws (:class:`EpisodeView`)."""
         if self.render_mode is None:
             gym.logger.warn("render() called without a render_mode; pass render_mode=...")
             return None
+        view = EpisodeView(
+            gt=self._gt.copy(),
+            meas=self._meas.copy(),
+            detected=self._det > 0,
+            estimates=self._est.copy(),
+            steps=self._k,
+        )
         if self.render_mode == "ansi":
-            return render.ansi_row(self)
-        return render.birdseye(self)
+            return ansi_row(view)
+        return birdseye(view)
 
 
 class BidirectionalEpisodes(gym.Wrapper[ObsType, npt.NDArray[np.float32], ObsType, npt.NDArray[np.float32]]):

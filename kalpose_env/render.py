@@ -1,21 +1,42 @@
 """Rendering of KalPose-v0: an ANSI text row per step and an RGB bird's-eye view.
 
-The bird's-eye view looks down on the camera's x–z plane (x right, z forward/up in the image):
-ground truth in green, detections in red, the agent's estimates so far in blue. It is drawn
-with numpy only (no plotting library), so ``rgb_array`` is cheap enough for video recording.
+The renderer is handed what it draws, an :class:`EpisodeView` (the env builds one in
+``KalPoseEnv.render``); it knows nothing of the env. The bird's-eye view looks down on the
+camera's x–z plane (x right, z forward/up in the image): ground truth in green, detections in red,
+the agent's estimates so far in blue. It is drawn with numpy only (no plotting library), so
+``rgb_array`` is cheap enough for video recording.
 """
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Final
+from dataclasses import dataclass
+from typing import Final
 
 import numpy as np
 import numpy.typing as npt
 
 from kalpose_env.geometry import YAW, X, Z, angle_diff
 
-if TYPE_CHECKING:
-    from kalpose_env.env import KalPoseEnv
+
+@dataclass(frozen=True)
+class EpisodeView:
+    """One episode as far as it has run, in stream order (``T`` frames; reversed for a backward
+    episode).
+
+    Attributes:
+        gt: (T, 4) ground-truth poses [x, y, z, yaw].
+        meas: (T, 4) measurements, 0 where the detector missed the car.
+        detected: (T,) bool, the detector saw the car.
+        estimates: (T, 4) the agent's estimates; rows from ``steps`` on are not yet estimated.
+        steps: number of frames estimated so far, 0 … T.
+    """
+
+    gt: npt.NDArray[np.float64]
+    meas: npt.NDArray[np.floating]
+    detected: npt.NDArray[np.bool_]
+    estimates: npt.NDArray[np.float64]
+    steps: int
+
 
 IMAGE_SIZE: Final[int] = 256
 GT_COLOR: Final[tuple[int, int, int]] = (40, 170, 60)
@@ -27,13 +48,13 @@ def _fmt(v: npt.NDArray[np.floating]) -> str:
     return "[" + ", ".join(f"{float(x):7.2f}" for x in v) + "]"
 
 
-def ansi_row(env: KalPoseEnv) -> str:
+def ansi_row(view: EpisodeView) -> str:
     """The row of the last estimated step: step, measurement, estimate, ground truth, error."""
-    k = max(env._k - 1, 0)
-    est = env._est[k]
-    gt = env._gt[k]
-    det = "det " if env._det[k] > 0 else "miss"
-    meas = _fmt(env._meas[k]) if env._det[k] > 0 else "[" + " " * 34 + "]"
+    k = max(view.steps - 1, 0)
+    est = view.estimates[k]
+    gt = view.gt[k]
+    det = "det " if view.detected[k] else "miss"
+    meas = _fmt(view.meas[k]) if view.detected[k] else "[" + " " * 34 + "]"
     err_t = float(np.linalg.norm(est[:3] - gt[:3]))
     err_yaw = float(np.degrees(abs(angle_diff(est[YAW], gt[YAW]))))
     return (
@@ -58,13 +79,13 @@ def _draw(
             img[y[ok], x[ok]] = color
 
 
-def birdseye(env: KalPoseEnv, size: int = IMAGE_SIZE) -> npt.NDArray[np.uint8]:
-    """(size, size, 3) uint8 bird's-eye view of the current episode so far."""
+def birdseye(view: EpisodeView, size: int = IMAGE_SIZE) -> npt.NDArray[np.uint8]:
+    """(size, size, 3) uint8 bird's-eye view of the episode so far."""
     img = np.full((size, size, 3), 250, dtype=np.uint8)
-    gt = env._gt
-    det = env._det > 0
-    shown = max(env._k, 1)
-    pts: list[npt.NDArray[np.float64]] = [gt[:, [X, Z]], env._meas[det][:, [X, Z]].astype(np.float64)]
+    gt = view.gt
+    det = view.detected
+    shown = max(view.steps, 1)
+    pts: list[npt.NDArray[np.float64]] = [gt[:, [X, Z]], view.meas[det][:, [X, Z]].astype(np.float64)]
     allp = np.concatenate([p for p in pts if p.shape[0]], axis=0)
     centre = allp.mean(axis=0)
     half = max(float(np.abs(allp - centre).max()) * 1.2, 5.0)
@@ -87,7 +108,7 @@ def birdseye(env: KalPoseEnv, size: int = IMAGE_SIZE) -> npt.NDArray[np.uint8]:
     seen = det.copy()
     seen[shown:] = False
     if seen.any():
-        _draw(img, *to_px(env._meas[seen][:, [X, Z]]), DET_COLOR, 2)
-    if env._k > 0:
-        _draw(img, *to_px(env._est[: env._k][:, [X, Z]]), EST_COLOR, 1)
+        _draw(img, *to_px(view.meas[seen][:, [X, Z]]), DET_COLOR, 2)
+    if view.steps > 0:
+        _draw(img, *to_px(view.estimates[: view.steps][:, [X, Z]]), EST_COLOR, 1)
     return img
