@@ -67,23 +67,6 @@ def batch_observation(
     return window, mask, step, single
 
 
-def check_measurements(meas: npt.ArrayLike, detected: npt.ArrayLike) -> tuple[FloatArray, BoolArray]:
-    """Validate batched inputs: ``meas`` (N, T, 4) and ``detected`` (N, T) with N, T ≥ 1.
-
-    A frame with any non-finite component counts as missed (its measurement is set to 0), so
-    NaN or inf never propagates. Raises ValueError naming the wrong shape.
-    """
-    m = np.array(meas, dtype=np.float64)
-    d = np.array(detected, dtype=bool)
-    if m.ndim != 3 or m.shape[-1] != 4 or m.shape[0] < 1 or m.shape[1] < 1:
-        raise ValueError(f"measurements must have shape (N, T, 4) with N, T >= 1, got {m.shape}")
-    if d.shape != m.shape[:2]:
-        raise ValueError(f"detected must have shape {m.shape[:2]} (N, T), got {d.shape}")
-    d &= np.all(np.isfinite(m), axis=-1)
-    m[~d] = 0.0
-    return m, d
-
-
 class Agent:
     """Base class: subclasses implement :meth:`estimate_arrays` (and may override predict)."""
 

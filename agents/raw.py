@@ -8,7 +8,8 @@ from __future__ import annotations
 
 from typing import Any
 
-from agents.base import Agent, BoolArray, FloatArray, check_measurements, register_agent
+from agents.base import Agent, BoolArray, FloatArray, register_agent
+from agents.inputs import check_windows
 from kalpose_env.windows import mean_substitute
 
 
@@ -18,7 +19,7 @@ class RawAgent(Agent):
     name = "raw"
 
     def estimate_arrays(self, meas: FloatArray, detected: BoolArray) -> FloatArray:
-        return mean_substitute(*check_measurements(meas, detected))
+        return mean_substitute(*check_windows(meas, detected))
 
 
 def _make_raw(**_: Any) -> Agent:

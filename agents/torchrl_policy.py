@@ -31,7 +31,8 @@ from tensordict.nn import TensorDictModuleBase
 from torchrl.data import Composite, Unbounded
 from torchrl.envs import TensorDictPrimer
 
-from agents.edlkf import EDLKF, FEAT_DIM, Carry
+from agents.edlkf.config import FEAT_DIM
+from agents.edlkf.network import EDLKF, Carry
 from kalpose_env.geometry import POSE_DIM
 
 # Tensordict keys (KalPose-v0's observation keys, the action, the episode-start marker).

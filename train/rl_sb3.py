@@ -30,7 +30,7 @@ from typing import TYPE_CHECKING, Any, Final
 import numpy as np
 
 if TYPE_CHECKING:  # the CLI parser imports this module: keep torch / SB3 / agents lazy
-    from agents.kalman.core import KFSpec
+    from agents.kalman.spec import KFSpec
     from agents.rl_tuned.agent import RLTunedAgent
     from agents.rl_tuned.policies import NoisePolicy
     from kalpose_env.windows import WindowsDataset
@@ -142,7 +142,7 @@ def base_spec(args: Args, train: WindowsDataset) -> tuple[KFSpec, str]:
     import json
 
     from agents.kalman.agent import make_tuned
-    from agents.kalman.fit import load_tuned
+    from agents.kalman.params import load_tuned
     from agents.rl_tuned.tuner import spec_from_dict, spec_to_dict
     from kalpose_env.atomic import atomic_write_json
 

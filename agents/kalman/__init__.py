@@ -1,30 +1,32 @@
 """Model-based Kalman filters and RTS smoothers over the pose, batched over windows.
 
-* :mod:`agents.kalman.core` — ``kf_predict`` / ``kf_update`` / ``kf_step`` (one batched cycle,
-  for step-by-step users such as the RL noise tuner), :class:`KFSpec`, ``kf_filter`` and
-  ``rts_smooth`` over whole windows.
+The modules, in import order (each imports only the ones above it):
+
+* :mod:`agents.kalman.linalg` — PSD checks, batched Cholesky inverses, shared covariance rows.
+* :mod:`agents.kalman.flip` — the AB3DMOT heading-flip correction.
+* :mod:`agents.kalman.equations` — ``kf_predict`` / ``kf_update`` / ``kf_step``: one batched
+  predict → update cycle (for step-by-step users such as the RL noise tuner).
+* :mod:`agents.kalman.spec` — :class:`KFSpec` (validated F, H, Q, R, prior, angle options) and
+  :class:`KFState`.
+* :mod:`agents.kalman.filter` — ``spec_step`` (one frame of a spec) and ``kf_filter`` (windows).
+* :mod:`agents.kalman.smoother` — ``rts_smooth``.
+* :mod:`agents.kalman.estimate` — ``estimate_poses``: the pose output of a filter or smoother.
 * :mod:`agents.kalman.models` — CV / CA motion models, :class:`KFNoise`, ``make_spec``.
-* :mod:`agents.kalman.fit` — noise fitting (ML, paper loss), stored values, ``fit_and_store``.
+* :mod:`agents.kalman.params` — :class:`FitSettings` and the stored fits (``load_tuned``).
+* :mod:`agents.kalman.fit` — noise fitting (ML, paper loss), ``fit_and_store`` and its CLI.
 * :mod:`agents.kalman.agent` — the agents ``kf-cv``, ``kf-ca``, ``rts-cv``, ``kf-cv-tuned``,
   ``rts-cv-tuned``, ``kf-true``, ``rts-true`` (registered on import).
 """
 
 from agents.kalman.agent import KalmanAgent, make_model_based, make_true, make_tuned
-from agents.kalman.core import (
-    FilterResult,
-    KFSpec,
-    KFState,
-    SmoothResult,
-    UpdateResult,
-    kf_filter,
-    kf_predict,
-    kf_step,
-    kf_update,
-    rts_smooth,
-    spec_step,
-)
-from agents.kalman.fit import FitSettings, fit_and_store, fit_noise, load_tuned
+from agents.kalman.equations import UpdateResult, kf_predict, kf_step, kf_update
+from agents.kalman.estimate import estimate_poses
+from agents.kalman.filter import FilterResult, kf_filter, spec_step
+from agents.kalman.fit import fit_and_store, fit_noise
 from agents.kalman.models import KFNoise, MotionModel, make_spec, spec_from_linear_gaussian
+from agents.kalman.params import FitSettings, load_tuned
+from agents.kalman.smoother import SmoothResult, rts_smooth
+from agents.kalman.spec import KFSpec, KFState
 
 __all__ = [
     "FilterResult",
@@ -36,6 +38,7 @@ __all__ = [
     "MotionModel",
     "SmoothResult",
     "UpdateResult",
+    "estimate_poses",
     "fit_and_store",
     "fit_noise",
     "kf_filter",

@@ -45,28 +45,17 @@ from agents.base import (
     ObsDict,
     register_agent,
 )
-from agents.kalman.core import (
-    FilterResult,
-    KFSpec,
-    KFState,
-    SmoothResult,
-    backfill_poses,
-    kf_filter,
-    pose_fallback,
-    rts_smooth,
-    spec_step,
-)
-from agents.kalman.fit import (
-    PARAMS_PATH,
-    FitSettings,
-    default_settings,
-    fit_cost,
-    fit_noise,
-    load_tuned,
-    spec_for,
-)
+from agents.inputs import first_valid
+from agents.kalman.estimate import estimate_poses, pose_fallback
+from agents.kalman.filter import FilterResult, kf_filter, spec_step
+from agents.kalman.fit import fit_noise
 from agents.kalman.models import FIXED_NOISE, MONO_NOISE, KFNoise, spec_from_linear_gaussian
+from agents.kalman.params import PARAMS_PATH, FitSettings, default_settings, fit_cost, load_tuned, spec_for
+from agents.kalman.smoother import SmoothResult, rts_smooth
+from agents.kalman.spec import KFSpec, KFState
 from kalpose_env.geometry import POSE_DIM
+from kalpose_env.linear_gaussian import LinearGaussianModel
+from kalpose_env.windows import SCENARIOS
 
 
 class KalmanAgent(Agent):
@@ -85,7 +74,7 @@ class KalmanAgent(Agent):
             raise ValueError(f"the agent measures the pose ({POSE_DIM},), H has {spec.meas_dim} rows")
         self.spec = spec
         self.smoother = smoother
-        #: What fitting the noise cost (:func:`agents.kalman.fit.fit_cost`), None if not fitted.
+        #: What fitting the noise cost (:func:`agents.kalman.params.fit_cost`), None if not fitted.
         self.fit_cost: dict[str, Any] | None = None
 
     def training_cost(self) -> dict[str, Any] | None:
@@ -99,13 +88,7 @@ class KalmanAgent(Agent):
         return rts_smooth(self.filter(meas, detected), self.spec)
 
     def estimate_arrays(self, meas: FloatArray, detected: BoolArray) -> FloatArray:
-        r = self.filter(meas, detected)
-        fb = pose_fallback(self.spec)
-        if self.smoother:
-            x = rts_smooth(r, self.spec).x
-            have = np.repeat(np.any(r.started, axis=1, keepdims=True), r.started.shape[1], axis=1)
-            return backfill_poses(x, have, self.spec, fb)
-        return backfill_poses(r.x, r.started, self.spec, fb)
+        return estimate_poses(self.spec, meas, detected, smoother=self.smoother)
 
     def trace_arrays(self, meas: FloatArray, detected: BoolArray) -> dict[str, npt.NDArray[Any]]:
         """Base trace plus ``prior`` H x⁻, ``innovation`` y, ``gain`` (pose block of
@@ -170,10 +153,8 @@ class KalmanAgent(Agent):
             return out
         w = np.asarray(observation[OBS_WINDOW], dtype=np.float64).reshape(n, -1, POSE_DIM)
         m = np.asarray(observation[OBS_WINDOW_MASK]).reshape(n, -1) > 0.5
-        m &= np.all(np.isfinite(w), axis=-1)
-        has = m.any(axis=1)
-        first = np.argmax(m, axis=1)
-        out[has] = w[np.arange(n), first][has]
+        first, has = first_valid(w, m)
+        out[has] = first[has]
         return out
 
 
@@ -188,8 +169,6 @@ def resolve_scenario(scenario: str | None = None, train: Any = None, model: Any 
         return scenario
     cfg = getattr(train, "config", None)
     if cfg is not None:
-        from kalpose_env.windows import SCENARIOS
-
         for name, sc in SCENARIOS.items():
             if sc.source == cfg.source and sc.detector == cfg.detector:
                 return name
@@ -285,8 +264,6 @@ def make_true(*, smoother: bool = False, model: Any = None, **_: Any) -> KalmanA
     """KF / RTS with the linear-gaussian source's true model (default: the source's default
     ``LinearGaussianModel()``, which ``build_windows("linear-gaussian")`` uses)."""
     if model is None:
-        from kalpose_env.linear_gaussian import LinearGaussianModel
-
         model = LinearGaussianModel()
     return KalmanAgent(spec_from_linear_gaussian(model), smoother=smoother)
 

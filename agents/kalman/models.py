@@ -26,7 +26,8 @@ from typing import Any, Final
 import numpy as np
 import numpy.typing as npt
 
-from agents.kalman.core import FlipMode, KFSpec
+from agents.kalman.flip import FlipMode
+from agents.kalman.spec import KFSpec
 from kalpose_env.geometry import DT, POSE_DIM, POSE_FIELDS
 
 FloatArray = npt.NDArray[np.float64]

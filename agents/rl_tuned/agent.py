@@ -41,7 +41,8 @@ from agents.base import (
     ObsDict,
     register_agent,
 )
-from agents.kalman.core import KFSpec, KFState
+from agents.inputs import check_windows, first_valid
+from agents.kalman.spec import KFSpec, KFState
 from agents.rl_tuned.policies import (
     ALGOS,
     MODELS_DIR,
@@ -51,7 +52,7 @@ from agents.rl_tuned.policies import (
     model_stem,
     read_meta,
 )
-from agents.rl_tuned.tuner import NoiseTuner, TunerConfig, first_valid, spec_from_dict
+from agents.rl_tuned.tuner import NoiseTuner, TunerConfig, spec_from_dict
 from kalpose_env.geometry import POSE_DIM
 
 
@@ -91,10 +92,7 @@ class RLTunedAgent(Agent):
 
     def run(self, meas: FloatArray, detected: BoolArray) -> tuple[FloatArray, npt.NDArray[np.float32]]:
         """Estimates (N, T, 4) and the actions taken (N, T, A), batched over windows."""
-        z = np.asarray(meas, dtype=np.float64)
-        d = np.asarray(detected, dtype=bool)
-        if z.ndim != 3 or z.shape[-1] != POSE_DIM or d.shape != z.shape[:2]:
-            raise ValueError(f"meas must be (N, T, {POSE_DIM}) and detected (N, T), got {z.shape}, {d.shape}")
+        z, d = check_windows(meas, detected)
         n, t, _ = z.shape
         kf = self.tuner.reset(n)
         pstate: Any = None

@@ -10,7 +10,8 @@ import numpy.typing as npt
 from gymnasium import spaces
 
 from agents.base import OBS_DETECTED, OBS_MEASUREMENT, OBS_STEP, OBS_WINDOW, OBS_WINDOW_MASK
-from agents.kalman.core import KFSpec, KFState
+from agents.inputs import first_valid
+from agents.kalman.spec import KFSpec, KFState
 from agents.rl_tuned.tuner import OBS_CLIP, OBS_DIM, NoiseTuner, Probe, TunerConfig, tuned_base_spec
 from kalpose_env.env import KalPoseEnv, ObsType
 from kalpose_env.geometry import POSE_DIM
@@ -191,9 +192,9 @@ class KalPoseTuningEnv(gym.Env[TuningObs, npt.NDArray[np.float32]]):
 
 def _first_valid_of(obs: ObsType) -> npt.NDArray[np.float64]:
     """First valid measurement of the observed window (zeros if none): the pre-track output."""
-    w = np.asarray(obs[OBS_WINDOW], dtype=np.float64).reshape(-1, POSE_DIM)
-    m = (np.asarray(obs[OBS_WINDOW_MASK]).reshape(-1) > 0.5) & np.all(np.isfinite(w), axis=-1)
-    return w[int(np.argmax(m))].copy() if m.any() else np.zeros(POSE_DIM)
+    w = np.asarray(obs[OBS_WINDOW], dtype=np.float64).reshape(1, -1, POSE_DIM)
+    m = np.asarray(obs[OBS_WINDOW_MASK]).reshape(1, -1) > 0.5
+    return first_valid(w, m)[0][0]
 
 
 def make_tuning_env(**kwargs: Any) -> KalPoseTuningEnv:

@@ -27,7 +27,7 @@ import numpy.typing as npt
 import torch
 from torch import Tensor, nn
 
-from agents.rl_tuned.tuner import OBS_DIM
+from agents.rl_tuned.tuner import OBS_CLIP, OBS_DIM, TunerConfig
 
 #: Directory of the shipped trained models: ``<algo>-<scenario>.{zip,safetensors}`` + ``.json``.
 MODELS_DIR: Final[Path] = Path(__file__).resolve().parent.parent / "rl_models"
@@ -185,8 +185,6 @@ def load_sb3(algo: str, path: str | Path, action_dim: int | None = None) -> Any:
     """
     from gymnasium import spaces
 
-    from agents.rl_tuned.tuner import OBS_CLIP
-
     const: dict[str, Any] = {"learning_rate": 0.0, "lr_schedule": _zero, "clip_range": _zero}
     if action_dim is not None:
         const["observation_space"] = spaces.Box(-OBS_CLIP, OBS_CLIP, (OBS_DIM,), np.float32)
@@ -229,7 +227,5 @@ def load_policy(algo: str, stem: Path, meta: dict[str, Any]) -> NoisePolicy:
     """The :class:`NoisePolicy` stored at ``stem`` for ``algo``."""
     if algo == "torchrl-ppo":
         return TorchPolicy(load_torch_actor(stem, ActorConfig.from_dict(meta["actor"])))
-    from agents.rl_tuned.tuner import TunerConfig
-
     action_dim = TunerConfig.from_dict(meta["tuner"]).action_dim
     return SB3Policy(load_sb3(algo, stem.with_suffix(".zip"), action_dim))

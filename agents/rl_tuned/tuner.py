@@ -14,7 +14,7 @@ action      meaning (each component in [-1, 1], times ``action_scale`` = a log-s
 =========== ========================================================================================
 
 Action 0 gives scale 1 everywhere and gate π/2: exactly the base filter (bit for bit — the scaled
-step below performs the same floating-point operations as :func:`agents.kalman.core.spec_step`).
+step below performs the same floating-point operations as :func:`agents.kalman.filter.spec_step`).
 
 One frame of the scaled filter (N tracks, state d, measurement m = 4)::
 
@@ -39,7 +39,10 @@ from typing import Any, Final
 import numpy as np
 import numpy.typing as npt
 
-from agents.kalman.core import KFSpec, KFState, kf_gain, kf_mean_update
+from agents.kalman.agent import make_tuned
+from agents.kalman.equations import kf_gain, kf_mean_update
+from agents.kalman.flip import correct_heading_flip
+from agents.kalman.spec import KFSpec, KFState
 from kalpose_env.geometry import POSE_DIM, YAW, Z, angle_diff, wrap_angle
 
 FloatArray = npt.NDArray[np.float64]
@@ -139,8 +142,6 @@ def spec_from_dict(d: dict[str, Any]) -> KFSpec:
 def tuned_base_spec(scenario: str | None, train: Any = None) -> KFSpec:
     """The base filter of the tuner: ``kf-cv-tuned``'s spec for ``scenario`` (stored fit, else a fit
     on ``train``, else the generic noise with a warning — see :func:`agents.kalman.make_tuned`)."""
-    from agents.kalman.agent import make_tuned
-
     return make_tuned("cv", scenario=scenario, train=train).spec
 
 
@@ -287,14 +288,7 @@ class NoiseTuner:
         xp = probe.xp
         yi = spec.yaw_index
         if spec.heading_flip:
-            flipped = upd & (np.abs(angle_diff(z[:, yi], xp[:, yi])) > gate)
-            if np.any(flipped):
-                if spec.flip_mode == "prediction":
-                    xp = xp.copy()
-                    xp[flipped, yi] = wrap_angle(xp[flipped, yi] + np.pi)
-                else:
-                    z = z.copy()
-                    z[flipped, yi] = wrap_angle(z[flipped, yi] + np.pi)
+            xp, z, _ = correct_heading_flip(xp, z, upd, flip_mode=spec.flip_mode, gate=gate, yaw_index=yi)
         xn, x_prior, _, _, _ = kf_mean_update(
             xp, z, upd, spec.H, g, wrap_yaw=spec.wrap_yaw, heading_flip=False, yaw_index=yi
         )
@@ -315,12 +309,3 @@ class NoiseTuner:
         state.started = started | init
         state.fresh = np.zeros_like(state.fresh)
         return np.where(state.started[:, None], spec.pose(x), 0.0)
-
-
-def first_valid(window: FloatArray, mask: BoolArray) -> tuple[FloatArray, BoolArray]:
-    """First valid measurement of each window (N, m) and whether one exists (N,)."""
-    m = mask & np.all(np.isfinite(window), axis=-1)
-    has = m.any(axis=1)
-    first = np.argmax(m, axis=1)
-    out = np.where(has[:, None], window[np.arange(len(window)), first], 0.0)
-    return out, has

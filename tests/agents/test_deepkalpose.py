@@ -174,7 +174,7 @@ def test_training_seeds_are_found_and_loaded(tmp_path, monkeypatch) -> None:
     """Seed 0 lives in weights/, seed k in weights/seedK/; agents report the seeds shipped for them."""
     import shutil
 
-    import agents.deepkalpose as dk
+    import agents.deepkalpose.shipped as dk
     from agents import make_agent
 
     for name in ("kitti-mono_forward.json", "kitti-mono_forward.safetensors"):

@@ -26,16 +26,8 @@ from agents.kalman import (
     rts_smooth,
     spec_from_linear_gaussian,
 )
-from agents.kalman.fit import (
-    FitResult,
-    FitSettings,
-    fit_noise,
-    load_tuned,
-    noise_to_theta,
-    read_params,
-    store_fit,
-    theta_to_noise,
-)
+from agents.kalman.fit import fit_noise, noise_to_theta, theta_to_noise
+from agents.kalman.params import FitResult, FitSettings, load_tuned, read_params, store_fit
 from kalpose_env.geometry import YAW, wrap_angle
 from kalpose_env.metrics import pose_errors, summarize
 from kalpose_env.windows import build_windows

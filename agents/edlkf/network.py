@@ -38,6 +38,11 @@ only on frames ≤ k and stepping equals the batched pass on partially revealed 
 Ablation switches: ``use_stfem=False`` drops P (A = N). Forward / backward / both is the choice of
 branches in :mod:`agents.deepkalpose` (a backward EDLKF is an EDLKF trained on reversed windows).
 
+Where the pieces live: the configuration and input normalisation in :mod:`agents.edlkf.config`,
+the GRU cell and the STFEM in :mod:`agents.edlkf.modules`, the tensor ops (⊖, encoding, loss) in
+:mod:`agents.edlkf.ops`, checkpoints in :mod:`agents.edlkf.checkpoints`; this module holds the
+network that wires them into the filter loop above, and :func:`run_batched` (numpy inference).
+
 Two APIs that give identical outputs (a test checks it): :meth:`EDLKF.forward` over whole windows
 ``(B, T, 4)``, a Python loop over T only, and :meth:`EDLKF.step_window` for one step with a
 recurrent :class:`Carry`, from the (possibly partially revealed) window of an observation.
@@ -45,11 +50,8 @@ recurrent :class:`Carry`, from the (possibly partially revealed) window of an ob
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass, fields
-from pathlib import Path
-from typing import Any, Final, Literal, NamedTuple
+from typing import NamedTuple
 
 import numpy as np
 import numpy.typing as npt
@@ -57,162 +59,11 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from agents.checkpoint import CheckpointError, load_state_into, load_tensors, save_tensors
-from kalpose_env.geometry import POSE_DIM, TRANSLATION, YAW
-
-Context = Literal["window", "causal"]
-Missed = Literal["mean", "skip"]
-Init = Literal["zero", "first"]
-CONTEXTS: Final[tuple[str, ...]] = ("window", "causal")
-MISSED: Final[tuple[str, ...]] = ("mean", "skip")
-INITS: Final[tuple[str, ...]] = ("zero", "first")
-#: Features per pose difference: [Δx, Δy, Δz, sin Δθ, cos Δθ - 1].
-FEAT_DIM: Final[int] = 5
-#: Channels of the STFEM input: [x̃, ỹ, z̃, cos θ, sin θ] · mask, mask.
-WINDOW_CHANNELS: Final[int] = 6
-TWO_PI: Final[float] = 2.0 * math.pi
-#: Features are soft-clipped: φ = tanh(f / (FEAT_SOFTCLIP · robust scale)).
-FEAT_SOFTCLIP: Final[float] = 4.0
-
-
-@dataclass(frozen=True)
-class EDLKFConfig:
-    """Architecture and behaviour switches of one EDLKF (stored in every checkpoint)."""
-
-    hidden: int = 48
-    """Width H of each gain GRU."""
-    sfem_hidden: int = 32
-    """Width of the SFEM MLP and of its feature N."""
-    stfem_channels: int = 32
-    """Channels C of the STFEM and of its feature P."""
-    stfem_dilations: tuple[int, ...] = (1, 2, 4, 8)
-    """Dilations of the STFEM's kernel-3 residual conv blocks (receptive field 1 + 2·Σd = 31)."""
-    sem_hidden: int = 16
-    """Hidden width of each of the four State Estimation Module heads."""
-    use_stfem: bool = True
-    """Ablation switch: False drops the window feature P (the FSP sees only the previous state)."""
-    sfem_velocity: bool = True
-    """Feed x̂_{k-1} ⊖ x̂_{k-2} to the SFEM besides x̂_{k-1} (our pose-only state has no velocity)."""
-    context: str = "window"
-    """``window`` (offline, centred STFEM) or ``causal`` (online, past-only STFEM and mean)."""
-    missed: str = "mean"
-    """``mean`` (paper's mean substitution) or ``skip`` (mask-aware: no update when missed)."""
-    init: str = "zero"
-    """``zero`` (paper: physical zero) or ``first`` (the first valid measurement)."""
-
-    def __post_init__(self) -> None:
-        for name, value, valid in (
-            ("context", self.context, CONTEXTS),
-            ("missed", self.missed, MISSED),
-            ("init", self.init, INITS),
-        ):
-            if value not in valid:
-                raise ValueError(f"unknown EDLKF {name} {value!r}; valid: {', '.join(valid)}")
-        if min(self.hidden, self.sfem_hidden, self.stfem_channels, self.sem_hidden) < 1:
-            raise ValueError("EDLKF widths must be positive")
-
-    def to_dict(self) -> dict[str, Any]:
-        d = asdict(self)
-        d["stfem_dilations"] = list(self.stfem_dilations)
-        return d
-
-    @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> EDLKFConfig:
-        known = {f.name for f in fields(cls)}
-        unknown = set(d) - known
-        if unknown:
-            raise ValueError(f"unknown EDLKF config keys {sorted(unknown)}")
-        kw = dict(d)
-        if "stfem_dilations" in kw:
-            kw["stfem_dilations"] = tuple(int(v) for v in kw["stfem_dilations"])
-        return cls(**kw)
-
-
-@dataclass(frozen=True)
-class Normalisation:
-    """Input statistics (from the training windows), stored in the checkpoint.
-
-    ``mean``/``std`` (3,) of the detected x, y, z; ``feat_scale`` (5,) robust scale (1.4826 MAD) of
-    the frame-to-frame measurement difference features [Δx̃, Δỹ, Δz̃, sin Δθ, cos Δθ - 1].
-    """
-
-    mean: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    std: tuple[float, float, float] = (1.0, 1.0, 1.0)
-    feat_scale: tuple[float, float, float, float, float] = (1.0, 1.0, 1.0, 1.0, 1.0)
-
-    def to_dict(self) -> dict[str, list[float]]:
-        return {"mean": list(self.mean), "std": list(self.std), "feat_scale": list(self.feat_scale)}
-
-    @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> Normalisation:
-        mean, std, fs = (tuple(float(v) for v in d[k]) for k in ("mean", "std", "feat_scale"))
-        if len(mean) != 3 or len(std) != 3 or len(fs) != FEAT_DIM:
-            raise ValueError(f"normalisation has wrong lengths: {d}")
-        if not all(s > 0 and math.isfinite(s) for s in (*std, *fs)):
-            raise ValueError(f"normalisation scales must be finite and positive: {d}")
-        return cls(mean, std, fs)  # type: ignore[arg-type]
-
-    @classmethod
-    def fit(cls, meas: npt.ArrayLike, detected: npt.ArrayLike) -> Normalisation:
-        """Statistics of measurements (N, T, 4) where ``detected`` (N, T)."""
-        m, det = check_inputs(meas, detected)
-        valid = m[det]
-        if len(valid) < 2:
-            raise ValueError("need at least two detected frames to fit the normalisation")
-        mean = valid[:, TRANSLATION].mean(axis=0)
-        std = np.maximum(valid[:, TRANSLATION].std(axis=0), 1e-3)
-        pair = det[:, 1:] & det[:, :-1]
-        d = m[:, 1:] - m[:, :-1]
-        d = d[pair]
-        if len(d) == 0:
-            fs = np.ones(FEAT_DIM)
-        else:
-            feats = np.concatenate(
-                [d[:, TRANSLATION] / std, np.sin(d[:, YAW : YAW + 1]), np.cos(d[:, YAW : YAW + 1]) - 1.0],
-                axis=1,
-            )
-            med = np.median(feats, axis=0)
-            fs = np.maximum(1.4826 * np.median(np.abs(feats - med), axis=0), 1e-3)
-        return cls(
-            tuple(float(v) for v in mean),  # type: ignore[arg-type]
-            tuple(float(v) for v in std),  # type: ignore[arg-type]
-            tuple(float(v) for v in fs),  # type: ignore[arg-type]
-        )
-
-
-def check_inputs(meas: npt.ArrayLike, detected: npt.ArrayLike) -> tuple[np.ndarray, np.ndarray]:
-    """Validate ``meas`` (N, T, 4) and ``detected`` (N, T); non-finite measurements count as missed.
-
-    Returns float64 measurements with missed frames set to 0 and the cleaned boolean mask.
-    """
-    m = np.asarray(meas, dtype=np.float64)
-    d = np.asarray(detected)
-    if m.ndim != 3 or m.shape[-1] != POSE_DIM:
-        raise ValueError(f"meas must have shape (N, T, {POSE_DIM}), got {m.shape}")
-    if d.shape != m.shape[:2]:
-        raise ValueError(f"detected must have shape {m.shape[:2]} (N, T), got {d.shape}")
-    if m.shape[1] < 1:
-        raise ValueError("windows must have at least one frame")
-    det = d.astype(bool) & np.isfinite(m).all(axis=-1)
-    m = np.where(det[..., None], m, 0.0)
-    return m, det
-
-
-def wrap(a: Tensor) -> Tensor:
-    """Wrap angles to [-π, π)."""
-    return torch.remainder(a + math.pi, TWO_PI) - math.pi
-
-
-def pose_diff(a: Tensor, b: Tensor) -> Tensor:
-    """``a ⊖ b`` (..., 4): plain difference with the yaw component wrapped."""
-    d = a - b
-    return torch.cat([d[..., :3], wrap(d[..., 3:])], dim=-1)
-
-
-def encode_pose(x: Tensor) -> Tensor:
-    """(..., 4) normalised pose → (..., 5) ``[x̃, ỹ, z̃, cos θ, sin θ]`` (continuous in θ)."""
-    pos, yaw = x.split([3, 1], dim=-1)
-    return torch.cat([pos, torch.cos(yaw), torch.sin(yaw)], dim=-1)
+from agents.edlkf.config import FEAT_DIM, FEAT_SOFTCLIP, EDLKFConfig, Normalisation
+from agents.edlkf.modules import STFEM, SplitGRUCell
+from agents.edlkf.ops import TWO_PI, encode_pose, init_uniform, wrap
+from agents.inputs import check_windows
+from kalpose_env.geometry import POSE_DIM
 
 
 class Carry(NamedTuple):
@@ -232,62 +83,6 @@ class Prepared(NamedTuple):
     sem_p: Tensor | None  # the STFEM feature P projected by the SEM's first layer (B, T, 4·hs)
     gb_pre: Tensor  # GRU_b's input projection of [φ(F1), (mask)] (B, T, 3H)
     det: Tensor  # mask as float (B, T, 1)
-
-
-class SplitGRUCell(nn.Module):
-    """A GRU cell whose input is split into a part known before the loop and a dynamic part.
-
-    ``h' = (1 - z) ⊙ n + z ⊙ h`` with ``[r, z] = σ(W_i u + b_i + W_h h + b_h)`` and
-    ``n = tanh(W_i^n u + b_i^n + r ⊙ (W_h^n h + b_h^n))`` (PyTorch's GRU). ``W_i u`` is computed as
-    ``W_pre u_pre`` (batched over T, once) + ``W_dyn u_dyn`` (per step): same function, fewer ops.
-    """
-
-    def __init__(self, d_pre: int, d_dyn: int, hidden: int) -> None:
-        super().__init__()
-        self.hidden = hidden
-        self.w_pre = nn.Linear(d_pre, 3 * hidden) if d_pre > 0 else None
-        self.w_dyn = nn.Linear(d_dyn, 3 * hidden, bias=d_pre == 0)
-        self.w_hh = nn.Linear(hidden, 3 * hidden)
-
-    def precompute(self, u: Tensor) -> Tensor:
-        """``W_pre u + b`` for u (B, T, d_pre) → (B, T, 3H)."""
-        assert self.w_pre is not None
-        return self.w_pre(u)
-
-    def forward(self, v: Tensor, h: Tensor, pre: Tensor | None = None) -> Tensor:
-        hd = self.hidden
-        gi = self.w_dyn(v)
-        if pre is not None:
-            gi = gi + pre
-        gh = self.w_hh(h)
-        gi_rz, gi_n = gi.split([2 * hd, hd], dim=1)
-        gh_rz, gh_n = gh.split([2 * hd, hd], dim=1)
-        r, z = torch.sigmoid(gi_rz + gh_rz).split([hd, hd], dim=1)
-        n = torch.tanh(gi_n + r * gh_n)
-        return n + z * (h - n)
-
-
-class STFEM(nn.Module):
-    """Spatio-temporal feature extraction: a residual dilated TCN, (B, T, 6) → (B, T, C).
-
-    Centred ("same") convolutions for ``causal=False``; left-padded causal convolutions for
-    ``causal=True``, so output k depends on inputs 0 … k only.
-    """
-
-    def __init__(self, channels: int, dilations: tuple[int, ...], causal: bool) -> None:
-        super().__init__()
-        self.causal = causal
-        self.dilations = tuple(int(d) for d in dilations)
-        self.inp = nn.Conv1d(WINDOW_CHANNELS, channels, 1)
-        self.convs = nn.ModuleList(nn.Conv1d(channels, channels, 3, dilation=d) for d in self.dilations)
-        self.out = nn.Conv1d(channels, channels, 1)
-
-    def forward(self, s: Tensor) -> Tensor:
-        h = self.inp(s.transpose(1, 2))  # (B, C, T)
-        for d, conv in zip(self.dilations, self.convs, strict=True):
-            pad = (2 * d, 0) if self.causal else (d, d)
-            h = h + F.relu(conv(F.pad(h, pad)))
-        return torch.tanh(self.out(h)).transpose(1, 2)
 
 
 class EDLKF(nn.Module):
@@ -535,68 +330,13 @@ class EDLKF(nn.Module):
         return self.denormalise(x), carry
 
 
-def init_uniform(module: nn.Module, generator: torch.Generator) -> None:
-    """``U(-1/√fan_in, 1/√fan_in)`` for every Linear / Conv1d weight and bias, from ``generator``.
-
-    (GRU cells are made of Linear layers, so their bound is 1/√fan_in of each input block.)
-    """
-    with torch.no_grad():
-        for m in module.modules():
-            if isinstance(m, nn.Linear | nn.Conv1d):
-                w = m.weight
-                fan_in = w[0].numel()
-                bound = 1.0 / math.sqrt(max(fan_in, 1))
-                w.copy_(torch.rand(w.shape, generator=generator) * (2 * bound) - bound)
-                if m.bias is not None:
-                    m.bias.copy_(torch.rand(m.bias.shape, generator=generator) * (2 * bound) - bound)
-
-
-def paper_loss(est: Tensor, gt: Tensor) -> Tensor:
-    """Mean over steps and batch of ``|Δx| + |Δy| + |Δz| + 1 - cos Δθ`` (est, gt (..., 4))."""
-    trans = (est[..., :3] - gt[..., :3]).abs().sum(dim=-1)
-    return (trans + 1.0 - torch.cos(est[..., 3] - gt[..., 3])).mean()
-
-
-def n_parameters(module: nn.Module) -> int:
-    """Number of trainable parameters."""
-    return sum(p.numel() for p in module.parameters() if p.requires_grad)
-
-
-# ---------------------------------------------------------------------- checkpoints and inference
-EDLKF_KIND: Final[str] = "edlkf"
-
-
-def save_edlkf(path: str | Path, model: EDLKF, **meta: Any) -> Path:
-    """Write ``model`` as checkpoint ``path`` (``.safetensors`` + ``.json``, atomically)."""
-    return save_tensors(
-        path,
-        dict(model.state_dict()),
-        EDLKF_KIND,
-        {"config": model.config.to_dict(), "normalisation": model.norm.to_dict(), **meta},
-    )
-
-
-def load_edlkf(path: str | Path) -> tuple[EDLKF, dict[str, Any]]:
-    """Read an EDLKF checkpoint: ``(model in eval mode, meta)``; errors are :class:`CheckpointError`."""
-    tensors, meta = load_tensors(path, kind=EDLKF_KIND)
-    try:
-        cfg = EDLKFConfig.from_dict(dict(meta["config"]))
-        norm = Normalisation.from_dict(dict(meta["normalisation"]))
-    except (KeyError, TypeError, ValueError) as exc:
-        raise CheckpointError(f"{path}: bad config or normalisation in the JSON: {exc}") from exc
-    model = EDLKF(cfg, norm)
-    load_state_into(model, tensors, str(path))
-    model.eval()
-    return model, meta
-
-
 @torch.no_grad()
 def run_batched(model: EDLKF, meas: npt.ArrayLike, detected: npt.ArrayLike, chunk: int = 4096) -> np.ndarray:
     """Inference over windows (N, T, 4) / (N, T) in chunks: float64 estimates (N, T, 4).
 
     Non-finite measurements count as missed; wrong shapes raise ValueError.
     """
-    m, det = check_inputs(meas, detected)
+    m, det = check_windows(meas, detected)
     out = np.empty_like(m)
     for i in range(0, len(m), chunk):
         mt = torch.as_tensor(m[i : i + chunk], dtype=torch.float32)

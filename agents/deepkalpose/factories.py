@@ -1,0 +1,76 @@
+"""The agent factories of the EDLKF family: which networks each registered name loads, and from
+where (registered on import). The table of names is in :mod:`agents.deepkalpose`.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any, Final
+
+from agents.base import Agent, Direction, register_agent
+from agents.deepkalpose.agent import DeepKalPoseAgent, EDLKFAgent, LoggedTraining
+from agents.deepkalpose.cob import load_cob
+from agents.deepkalpose.shipped import role_path, shipped_seeds
+from agents.edlkf.checkpoints import load_edlkf
+from agents.edlkf.network import EDLKF
+
+
+def _load(role: str, scenario: str | None, checkpoint: str | Path | None, train_seed: int = 0) -> EDLKF:
+    model, _ = load_edlkf(role_path(role, scenario, checkpoint, train_seed))
+    return model
+
+
+def _with_seeds(
+    agent: LoggedTraining, scenario: str | None, checkpoint: Any, roles: Sequence[str], seed: int
+) -> Agent:
+    """Record which training seed this is, which seeds are shipped (for mean ± std tables) and
+    which checkpoints' logs tell what training cost (:func:`~agents.deepkalpose.shipped.training_cost`)."""
+    agent.train_seed = seed
+    agent.train_seeds = [] if checkpoint is not None else shipped_seeds(scenario, roles)
+    agent.cost_paths = [role_path(r, scenario, checkpoint, seed) for r in roles]
+    return agent
+
+
+def _single(role: str, branch: Direction) -> Any:
+    def factory(
+        scenario: str | None = None, checkpoint: str | Path | None = None, train_seed: int = 0, **_: Any
+    ) -> Agent:  # train=, model=, seed= are accepted and unused: the weights are trained offline
+        path = role_path(role, scenario, checkpoint, train_seed)
+        model, _meta = load_edlkf(path)
+        return _with_seeds(
+            EDLKFAgent(model, branch, source=str(path)), scenario, checkpoint, [role], train_seed
+        )
+
+    return factory
+
+
+def _pair(suffix: str, learned: bool) -> Any:
+    def factory(
+        scenario: str | None = None, checkpoint: str | Path | None = None, train_seed: int = 0, **_: Any
+    ) -> Agent:
+        roles = ["forward" + suffix, "backward" + suffix] + (["cob" + suffix] if learned else [])
+        fwd = _load(roles[0], scenario, checkpoint, train_seed)
+        bwd = _load(roles[1], scenario, checkpoint, train_seed)
+        cob = load_cob(role_path(roles[2], scenario, checkpoint, train_seed))[0] if learned else None
+        return _with_seeds(DeepKalPoseAgent(fwd, bwd, cob), scenario, checkpoint, roles, train_seed)
+
+    return factory
+
+
+AGENTS: Final[dict[str, Any]] = {
+    "edlkf-forward": _single("forward", "forward"),
+    "edlkf-backward": _single("backward", "backward"),
+    "edlkf-online": _single("online", "forward"),
+    "edlkf-forward-no-stfem": _single("forward-no-stfem", "forward"),
+    "edlkf-backward-no-stfem": _single("backward-no-stfem", "backward"),
+    "deepkalpose": _pair("", learned=False),
+    "deepkalpose-learned-cob": _pair("", learned=True),
+    "deepkalpose-no-stfem": _pair("-no-stfem", learned=False),
+    # supervised weights fine-tuned with torchrl PPO (train/rl_finetune.py), empirical COB
+    "edlkf-forward-rl": _single("forward-rl", "forward"),
+    "edlkf-backward-rl": _single("backward-rl", "backward"),
+    "deepkalpose-rl": _pair("-rl", learned=False),
+}
+for _name, _factory in AGENTS.items():
+    register_agent(_name, _factory)

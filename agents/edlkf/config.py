@@ -1,0 +1,136 @@
+"""What an EDLKF is made of, as data: its :class:`EDLKFConfig` and its input :class:`Normalisation`.
+
+Both are stored in every EDLKF checkpoint (JSON beside the weights) and checked when read, so a
+checkpoint rebuilds the network it was trained as. The network itself is
+:class:`agents.edlkf.network.EDLKF`.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, fields
+from typing import Any, Final, Literal
+
+import numpy as np
+import numpy.typing as npt
+
+from agents.inputs import check_windows
+from kalpose_env.geometry import TRANSLATION, YAW
+
+Context = Literal["window", "causal"]
+Missed = Literal["mean", "skip"]
+Init = Literal["zero", "first"]
+CONTEXTS: Final[tuple[str, ...]] = ("window", "causal")
+MISSED: Final[tuple[str, ...]] = ("mean", "skip")
+INITS: Final[tuple[str, ...]] = ("zero", "first")
+#: Features per pose difference: [Δx, Δy, Δz, sin Δθ, cos Δθ - 1].
+FEAT_DIM: Final[int] = 5
+#: Channels of the STFEM input: [x̃, ỹ, z̃, cos θ, sin θ] · mask, mask.
+WINDOW_CHANNELS: Final[int] = 6
+#: Features are soft-clipped: φ = tanh(f / (FEAT_SOFTCLIP · robust scale)).
+FEAT_SOFTCLIP: Final[float] = 4.0
+
+
+@dataclass(frozen=True)
+class EDLKFConfig:
+    """Architecture and behaviour switches of one EDLKF (stored in every checkpoint)."""
+
+    hidden: int = 48
+    """Width H of each gain GRU."""
+    sfem_hidden: int = 32
+    """Width of the SFEM MLP and of its feature N."""
+    stfem_channels: int = 32
+    """Channels C of the STFEM and of its feature P."""
+    stfem_dilations: tuple[int, ...] = (1, 2, 4, 8)
+    """Dilations of the STFEM's kernel-3 residual conv blocks (receptive field 1 + 2·Σd = 31)."""
+    sem_hidden: int = 16
+    """Hidden width of each of the four State Estimation Module heads."""
+    use_stfem: bool = True
+    """Ablation switch: False drops the window feature P (the FSP sees only the previous state)."""
+    sfem_velocity: bool = True
+    """Feed x̂_{k-1} ⊖ x̂_{k-2} to the SFEM besides x̂_{k-1} (our pose-only state has no velocity)."""
+    context: str = "window"
+    """``window`` (offline, centred STFEM) or ``causal`` (online, past-only STFEM and mean)."""
+    missed: str = "mean"
+    """``mean`` (paper's mean substitution) or ``skip`` (mask-aware: no update when missed)."""
+    init: str = "zero"
+    """``zero`` (paper: physical zero) or ``first`` (the first valid measurement)."""
+
+    def __post_init__(self) -> None:
+        for name, value, valid in (
+            ("context", self.context, CONTEXTS),
+            ("missed", self.missed, MISSED),
+            ("init", self.init, INITS),
+        ):
+            if value not in valid:
+                raise ValueError(f"unknown EDLKF {name} {value!r}; valid: {', '.join(valid)}")
+        if min(self.hidden, self.sfem_hidden, self.stfem_channels, self.sem_hidden) < 1:
+            raise ValueError("EDLKF widths must be positive")
+
+    def to_dict(self) -> dict[str, Any]:
+        d = asdict(self)
+        d["stfem_dilations"] = list(self.stfem_dilations)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> EDLKFConfig:
+        known = {f.name for f in fields(cls)}
+        unknown = set(d) - known
+        if unknown:
+            raise ValueError(f"unknown EDLKF config keys {sorted(unknown)}")
+        kw = dict(d)
+        if "stfem_dilations" in kw:
+            kw["stfem_dilations"] = tuple(int(v) for v in kw["stfem_dilations"])
+        return cls(**kw)
+
+
+@dataclass(frozen=True)
+class Normalisation:
+    """Input statistics (from the training windows), stored in the checkpoint.
+
+    ``mean``/``std`` (3,) of the detected x, y, z; ``feat_scale`` (5,) robust scale (1.4826 MAD) of
+    the frame-to-frame measurement difference features [Δx̃, Δỹ, Δz̃, sin Δθ, cos Δθ - 1].
+    """
+
+    mean: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    std: tuple[float, float, float] = (1.0, 1.0, 1.0)
+    feat_scale: tuple[float, float, float, float, float] = (1.0, 1.0, 1.0, 1.0, 1.0)
+
+    def to_dict(self) -> dict[str, list[float]]:
+        return {"mean": list(self.mean), "std": list(self.std), "feat_scale": list(self.feat_scale)}
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> Normalisation:
+        mean, std, fs = (tuple(float(v) for v in d[k]) for k in ("mean", "std", "feat_scale"))
+        if len(mean) != 3 or len(std) != 3 or len(fs) != FEAT_DIM:
+            raise ValueError(f"normalisation has wrong lengths: {d}")
+        if not all(s > 0 and math.isfinite(s) for s in (*std, *fs)):
+            raise ValueError(f"normalisation scales must be finite and positive: {d}")
+        return cls(mean, std, fs)  # type: ignore[arg-type]
+
+    @classmethod
+    def fit(cls, meas: npt.ArrayLike, detected: npt.ArrayLike) -> Normalisation:
+        """Statistics of measurements (N, T, 4) where ``detected`` (N, T)."""
+        m, det = check_windows(meas, detected)
+        valid = m[det]
+        if len(valid) < 2:
+            raise ValueError("need at least two detected frames to fit the normalisation")
+        mean = valid[:, TRANSLATION].mean(axis=0)
+        std = np.maximum(valid[:, TRANSLATION].std(axis=0), 1e-3)
+        pair = det[:, 1:] & det[:, :-1]
+        d = m[:, 1:] - m[:, :-1]
+        d = d[pair]
+        if len(d) == 0:
+            fs = np.ones(FEAT_DIM)
+        else:
+            feats = np.concatenate(
+                [d[:, TRANSLATION] / std, np.sin(d[:, YAW : YAW + 1]), np.cos(d[:, YAW : YAW + 1]) - 1.0],
+                axis=1,
+            )
+            med = np.median(feats, axis=0)
+            fs = np.maximum(1.4826 * np.median(np.abs(feats - med), axis=0), 1e-3)
+        return cls(
+            tuple(float(v) for v in mean),  # type: ignore[arg-type]
+            tuple(float(v) for v in std),  # type: ignore[arg-type]
+            tuple(float(v) for v in fs),  # type: ignore[arg-type]
+        )

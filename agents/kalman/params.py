@@ -1,0 +1,202 @@
+"""The stored noise fits of the model-based KF / RTS: their settings, records and JSON file.
+
+A fit is a :class:`~agents.kalman.models.KFNoise` found under :class:`FitSettings` (motion model,
+angle and R options); :func:`spec_for` turns the pair into a filter spec. The fitted values live
+in ``agents/params/kf_tuned.json``::
+
+    {"format": 1, "entries": {SCENARIO: {MODEL: {OBJECTIVE: {"noise": {...}, "settings": {...},
+                                                           "value": float, "n_windows": int,
+                                                           "split": "subtrain", "seed": int}}}}}
+
+read with :func:`read_params` / :func:`load_tuned` / :func:`fit_cost` and merged with
+:func:`store_fit` (atomic write: temp file + ``os.replace``). The fitting itself is
+:mod:`agents.kalman.fit`.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Final
+
+from agents.kalman.flip import FlipMode
+from agents.kalman.models import KFNoise, MotionModel, make_spec
+from agents.kalman.spec import KFSpec
+
+PARAMS_DIR: Final[Path] = Path(__file__).resolve().parent.parent / "params"
+PARAMS_PATH: Final[Path] = PARAMS_DIR / "kf_tuned.json"
+FORMAT: Final[int] = 1
+
+
+@dataclass(frozen=True)
+class FitSettings:
+    """The non-fitted choices a fit was made with (stored next to the noise values)."""
+
+    model: str = "cv"
+    yaw_order: int = 0
+    depth_dependent: bool = False
+    wrap_yaw: bool = False
+    heading_flip: bool = False
+    flip_mode: FlipMode = "prediction"
+
+    def motion(self) -> MotionModel:
+        return MotionModel.named(self.model, self.yaw_order)
+
+    def to_dict(self) -> dict[str, Any]:
+        return dict(self.__dict__)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> FitSettings:
+        return cls(**{k: d[k] for k in cls.__dataclass_fields__ if k in d})
+
+
+@dataclass(frozen=True)
+class FitResult:
+    """A fitted :class:`KFNoise` with the objective value reached and evaluations used."""
+
+    noise: KFNoise
+    settings: FitSettings
+    objective: str
+    value: float
+    n_eval: int
+    n_windows: int
+    window: int = 20
+    """Frames per window T of the fitting windows."""
+    wall_s: float | None = None
+    """Seconds the fit took (for a paper objective started without ``init``: with its ML fit)."""
+    maxiter: int | None = None
+    """The optimiser iteration budget it ran with (reproducing a fit needs the same)."""
+
+
+def default_settings(scenario: str | None, model: str = "cv", yaw_order: int = 0) -> FitSettings:
+    """Angle and R options for a scenario: linear-gaussian keeps yaw unwrapped, no flips, fixed
+    R; real detectors (synthetic/kitti mono, detection files) wrap, correct flips and use a
+    depth-dependent R."""
+    real = scenario != "linear-gaussian"
+    return FitSettings(
+        model=model,
+        yaw_order=yaw_order,
+        depth_dependent=real,
+        wrap_yaw=real,
+        heading_flip=real,
+        flip_mode="prediction",
+    )
+
+
+def spec_for(noise: KFNoise, settings: FitSettings) -> KFSpec:
+    """The filter spec of ``noise`` under ``settings`` (motion model, wrap / flip / depth options)."""
+    return make_spec(
+        settings.motion(),
+        noise,
+        wrap_yaw=settings.wrap_yaw,
+        heading_flip=settings.heading_flip,
+        flip_mode=settings.flip_mode,
+        depth_dependent=settings.depth_dependent,
+    )
+
+
+# --------------------------------------------------------------------------------------------
+# storage
+# --------------------------------------------------------------------------------------------
+
+
+def read_params(path: str | os.PathLike[str] = PARAMS_PATH) -> dict[str, Any]:
+    """The stored fits (empty structure if the file does not exist)."""
+    p = Path(path)
+    if not p.exists():
+        return {"format": FORMAT, "entries": {}}
+    with p.open() as fh:
+        data: dict[str, Any] = json.load(fh)
+    if data.get("format") != FORMAT:
+        raise ValueError(f"{p}: unknown params format {data.get('format')!r}")
+    return data
+
+
+def write_params(data: dict[str, Any], path: str | os.PathLike[str] = PARAMS_PATH) -> None:
+    """Write ``data`` as JSON atomically (temp file in the same directory + ``os.replace``)."""
+    p = Path(path)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=p.name + ".", suffix=".tmp", dir=p.parent)
+    try:
+        with os.fdopen(fd, "w") as fh:
+            json.dump(data, fh, indent=2, sort_keys=True)
+            fh.write("\n")
+        os.chmod(tmp, 0o644)
+        os.replace(tmp, p)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def load_tuned(
+    scenario: str | None,
+    model: str,
+    objective: str,
+    path: str | os.PathLike[str] = PARAMS_PATH,
+) -> tuple[KFNoise, FitSettings] | None:
+    """Stored ``(noise, settings)`` of ``scenario/model/objective``, or None if not stored."""
+    if scenario is None:
+        return None
+    entry = read_params(path)["entries"].get(scenario, {}).get(model, {}).get(objective)
+    if entry is None:
+        return None
+    return KFNoise.from_dict(entry["noise"]), FitSettings.from_dict(entry["settings"])
+
+
+def fit_cost(
+    scenario: str, model: str, objective: str, path: str | os.PathLike[str] = PARAMS_PATH
+) -> dict[str, Any] | None:
+    """What the stored fit of ``scenario/model/objective`` cost: its own entry plus the ML fit a
+    paper objective starts from. ``frames`` = objective evaluations × windows × T (each
+    evaluation filters every fitting window); ``wall_s`` None where the entry predates timing."""
+    entries = read_params(path)["entries"].get(scenario, {}).get(model, {})
+    names = ["ml"] if objective == "ml" else ["ml", objective]
+    if any(n not in entries for n in names):
+        return None
+    parts: dict[str, dict[str, Any]] = {}
+    for n in names:
+        e = entries[n]
+        frames = int(e["n_eval"]) * int(e["n_windows"]) * int(e.get("window", 20))
+        wall = e.get("wall_s")
+        parts[f"{model}/{n}"] = {
+            "frames": frames,
+            "env_steps": 0,
+            "wall_s": None if wall is None else float(wall),
+        }
+    walls = [p["wall_s"] for p in parts.values()]
+    return {
+        "wall_s": None if any(w is None for w in walls) else float(sum(walls)),
+        "frames": sum(p["frames"] for p in parts.values()),
+        "env_steps": 0,
+        "parts": parts,
+    }
+
+
+def store_fit(
+    scenario: str,
+    fit: FitResult,
+    *,
+    split: str,
+    seed: int,
+    path: str | os.PathLike[str] = PARAMS_PATH,
+) -> None:
+    """Merge one fit into the params file (read, update, atomic write)."""
+    data = read_params(path)
+    ent = data["entries"].setdefault(scenario, {}).setdefault(fit.settings.model, {})
+    ent[fit.objective] = {
+        "noise": fit.noise.to_dict(),
+        "settings": fit.settings.to_dict(),
+        "value": fit.value,
+        "n_eval": fit.n_eval,
+        "n_windows": fit.n_windows,
+        "window": fit.window,
+        "wall_s": fit.wall_s,
+        "maxiter": fit.maxiter,
+        "split": split,
+        "seed": seed,
+    }
+    write_params(data, path)
