@@ -47,7 +47,11 @@ class KittiFormatError(ValueError):
 
 @dataclass(frozen=True)
 class KittiObjects:
-    """Parsed rows of one file (only the requested types), as arrays."""
+    """Parsed rows of one file (only the requested types), as arrays.
+
+    Object-format files (one file per image) carry no frame or track id: ``frame`` holds the frame
+    index the caller passed and ``track_id`` is -1.
+    """
 
     frame: npt.NDArray[np.int64]
     track_id: npt.NDArray[np.int64]
@@ -56,57 +60,102 @@ class KittiObjects:
     dims: FloatArray  # (n, 3) h, w, l
     pose: FloatArray  # (n, 4) x, y, z, rotation_y
     score: FloatArray
+    type_name: npt.NDArray[np.str_] = field(default_factory=lambda: np.zeros(0, dtype="<U1"))
+    alpha: FloatArray = field(default_factory=lambda: np.zeros(0))
+    bbox: FloatArray = field(default_factory=lambda: np.zeros((0, 4)))  # (n, 4) x1, y1, x2, y2 pixels
 
     def __len__(self) -> int:
         return len(self.frame)
 
 
-def parse_kitti_file(path: Path, with_score: bool, types: Iterable[str] = (CAR,)) -> KittiObjects:
-    """Parse a label (17 fields) or result (18 fields) file, keeping rows whose type is in ``types``.
+#: Fields of an object-format line (one file per image): ``type truncated occluded alpha x1 y1 x2 y2
+#: h w l x y z rotation_y [score]``.
+N_OBJECT_LABEL_FIELDS: Final[int] = 15
 
-    Raises:
-        FileNotFoundError: if ``path`` does not exist.
-        KittiFormatError: on a line with the wrong number of fields or a non-numeric value.
-    """
-    want = set(types)
-    n_fields = N_RESULT_FIELDS if with_score else N_LABEL_FIELDS
+
+def _parse_rows(
+    path: Path, allowed: tuple[int, ...], n_fields: int, type_col: int, types: Iterable[str] | None, what: str
+) -> tuple[list[str], FloatArray]:
+    """Type names and numeric columns (all fields but the type, the first ``n_fields`` kept) of the
+    lines of ``path`` whose type is in ``types`` (``None``: every type)."""
+    want = None if types is None else set(types)
+    names: list[str] = []
     rows: list[list[float]] = []
     text = path.read_text(encoding="utf-8", errors="replace")
     for lineno, line in enumerate(text.splitlines(), start=1):
         parts = line.split()
         if not parts:
             continue
-        if len(parts) not in (n_fields, n_fields + 1) or (not with_score and len(parts) != n_fields):
+        if len(parts) not in allowed:
             raise KittiFormatError(
-                f"{path}:{lineno}: expected {n_fields} fields "
-                f"({'result' if with_score else 'label'} format), got {len(parts)}: {line.strip()!r}"
+                f"{path}:{lineno}: expected {n_fields} fields ({what} format), "
+                f"got {len(parts)}: {line.strip()!r}"
             )
-        if parts[2] not in want:
+        if want is not None and parts[type_col] not in want:
             continue
         try:
-            vals = [float(p) for i, p in enumerate(parts) if i != 2]
+            vals = [float(p) for i, p in enumerate(parts[:n_fields]) if i != type_col]
         except ValueError as exc:
             raise KittiFormatError(f"{path}:{lineno}: non-numeric field ({exc}): {line.strip()!r}") from None
         if not all(np.isfinite(vals)):
             raise KittiFormatError(f"{path}:{lineno}: non-finite value: {line.strip()!r}")
-        if vals[0] < 0 or vals[0] != int(vals[0]):
+        if type_col > 0 and (vals[0] < 0 or vals[0] != int(vals[0])):
             raise KittiFormatError(f"{path}:{lineno}: frame must be a non-negative integer: {parts[0]!r}")
+        names.append(parts[type_col])
         rows.append(vals)
-    if not rows:
-        a = np.zeros((0, n_fields - 1))
-    else:
-        a = np.asarray(rows, dtype=np.float64)
-    # columns after removing 'type': 0 frame 1 id 2 trunc 3 occ 4 alpha 5-8 bbox 9 h 10 w 11 l
-    # 12 x 13 y 14 z 15 ry [16 score]
+    a = np.asarray(rows, dtype=np.float64) if rows else np.zeros((0, n_fields - 1))
+    return names, a
+
+
+def _objects(
+    names: list[str], a: FloatArray, frame: FloatArray, track_id: FloatArray, with_score: bool
+) -> KittiObjects:
+    # columns from 'truncated' on: 0 trunc 1 occ 2 alpha 3-6 bbox 7 h 8 w 9 l 10 x 11 y 12 z 13 ry [14 score]
     return KittiObjects(
-        frame=a[:, 0].astype(np.int64),
-        track_id=a[:, 1].astype(np.int64),
-        truncated=np.clip(a[:, 2], 0.0, 1.0),
-        occluded=np.clip(a[:, 3], 0, 3).astype(np.int64),
-        dims=a[:, 9:12].copy(),
-        pose=a[:, 12:16].copy(),
-        score=a[:, 16].copy() if with_score else np.ones(len(a)),
+        frame=frame.astype(np.int64),
+        track_id=track_id.astype(np.int64),
+        truncated=np.clip(a[:, 0], 0.0, 1.0),
+        occluded=np.clip(a[:, 1], 0, 3).astype(np.int64),
+        dims=a[:, 7:10].copy(),
+        pose=a[:, 10:14].copy(),
+        score=a[:, 14].copy() if with_score else np.ones(len(a)),
+        type_name=np.asarray(names, dtype=str) if names else np.zeros(0, dtype="<U1"),
+        alpha=a[:, 2].copy(),
+        bbox=a[:, 3:7].copy(),
     )
+
+
+def parse_kitti_file(path: Path, with_score: bool, types: Iterable[str] | None = (CAR,)) -> KittiObjects:
+    """Parse a tracking label (17 fields) or result (18 fields) file, keeping rows whose type is in
+    ``types`` (``None``: every type).
+
+    Raises:
+        FileNotFoundError: if ``path`` does not exist.
+        KittiFormatError: on a line with the wrong number of fields or a non-numeric value.
+    """
+    n_fields = N_RESULT_FIELDS if with_score else N_LABEL_FIELDS
+    allowed = (n_fields, n_fields + 1) if with_score else (n_fields,)
+    names, a = _parse_rows(path, allowed, n_fields, 2, types, "result" if with_score else "label")
+    return _objects(names, a[:, 2:], a[:, 0], a[:, 1], with_score)
+
+
+def parse_kitti_object_file(
+    path: Path, with_score: bool, types: Iterable[str] | None = None, frame: int = 0
+) -> KittiObjects:
+    """Parse an object-format file (one image): labels have 15 fields (a 16th, a score, is ignored),
+    detections 16 (the last is the score); rows whose type is in ``types`` (``None``: every type).
+
+    Raises:
+        FileNotFoundError: if ``path`` does not exist.
+        KittiFormatError: on a line with the wrong number of fields or a non-numeric value.
+    """
+    n_fields = N_OBJECT_LABEL_FIELDS + 1 if with_score else N_OBJECT_LABEL_FIELDS
+    allowed = (n_fields,) if with_score else (n_fields, n_fields + 1)
+    names, a = _parse_rows(
+        path, allowed, n_fields, 0, types, "object result" if with_score else "object label"
+    )
+    n = len(a)
+    return _objects(names, a, np.full(n, frame, dtype=np.float64), np.full(n, -1.0), with_score)
 
 
 def label_path(root: Path, sequence: int) -> Path:

@@ -1,0 +1,88 @@
+"""``kalpose ap``: KITTI object-detection AP (class Car, official devkit rules) of a detection folder.
+
+    kalpose ap --detections DET [--gt GT] [--sequences 6 8 | --split subval] [--json OUT]
+
+``GT`` is a KITTI tracking root (default: the KITTI root of :func:`kalpose_env.windows.kitti_root`) or a
+folder of object-format label files; ``DET`` the matching detections (tracking result files
+``NNNN.txt``, or object-format files). The table shows AP_2D, AP_BEV and AP_3D at IoU 0.7 and 0.5,
+easy / moderate / hard, R40 and R11; ``--json`` writes ``{"R40": {"3d@0.7": [e, m, h], ...}, "R11":
+...}`` (percent). The evaluation itself is :mod:`kalpose_env.kitti_ap`.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+from typing import Any
+
+from kalpose_env.kitti_ap import DIFFICULTIES, PROTOCOLS, APResult, evaluate_kitti_ap
+from kalpose_env.windows import SPLITS, kitti_root, split_sequences
+
+_METRIC_NAMES = {"2d": "AP_2D", "bev": "AP_BEV", "3d": "AP_3D"}
+#: Table row order: by IoU threshold, then 2D, BEV, 3D.
+_TABLE_KEYS = ("2d@0.7", "bev@0.7", "3d@0.7", "2d@0.5", "bev@0.5", "3d@0.5")
+
+
+def add_ap_parser(subparsers: Any) -> argparse.ArgumentParser:
+    """Add the ``ap`` command to ``subparsers`` (from ``ArgumentParser.add_subparsers``)."""
+    p: argparse.ArgumentParser = subparsers.add_parser(
+        "ap",
+        help="KITTI object-detection AP (Car; 2D/BEV/3D at IoU 0.7 and 0.5; R40 and R11)",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument(
+        "--gt",
+        type=Path,
+        default=None,
+        help="KITTI tracking root (with label_02/) or folder of object-format label files "
+        "(default: the KITTI root, $KALPOSE_KITTI_ROOT or ../shared/data/kitti_tracking)",
+    )
+    p.add_argument(
+        "--detections", type=Path, required=True, help="folder of tracking result or object-format files"
+    )
+    which = p.add_mutually_exclusive_group()
+    which.add_argument(
+        "--sequences", type=int, nargs="+", default=None, help="tracking sequences to evaluate (e.g. 6 8)"
+    )
+    which.add_argument(
+        "--split",
+        choices=SPLITS,
+        default=None,
+        help="tracking sequences of a split (default: every sequence with a detection file)",
+    )
+    p.add_argument("--json", type=Path, default=None, help="write the AP values (percent) to this JSON file")
+    p.set_defaults(func=run_ap)
+    return p
+
+
+def format_ap_table(result: APResult) -> str:
+    """A plain-text table: one row per metric@IoU, columns E / M / H for R40 then R11."""
+    ap = {proto: result.ap(proto) for proto in PROTOCOLS}
+    head = "".join(f"{proto + ' ' + d[0].upper():>10}" for proto in PROTOCOLS for d in DIFFICULTIES)
+    lines = [
+        f"KITTI AP, class Car: {result.n_images} images, valid cars "
+        f"easy {result.n_gt[0]} / moderate {result.n_gt[1]} / hard {result.n_gt[2]}",
+        f"{'metric':<14}{head}",
+    ]
+    for key in _TABLE_KEYS:
+        metric, thr = key.split("@")
+        vals = "".join(f"{v:>10.2f}" for proto in PROTOCOLS for v in ap[proto][key])
+        lines.append(f"{_METRIC_NAMES[metric] + ' @' + thr:<14}{vals}")
+    return "\n".join(lines)
+
+
+def run_ap(ns: argparse.Namespace) -> int:
+    """Handler of ``kalpose ap``: evaluate, print the table, optionally write the JSON."""
+    from kalpose_env.atomic import atomic_write_json
+
+    gt = kitti_root(ns.gt)
+    sequences = ns.sequences
+    if ns.split is not None:
+        sequences = split_sequences(ns.split)
+    result = evaluate_kitti_ap(gt, ns.detections, sequences)
+    print(format_ap_table(result))
+    if ns.json is not None:
+        path = atomic_write_json(ns.json, result.to_dict())
+        print(f"wrote {path}")
+    return 0
