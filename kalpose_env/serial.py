@@ -51,7 +51,7 @@ def config_from_dict(cls: type[T], d: Any, source: str = "config") -> T:
     fields = {f.name: f for f in dataclasses.fields(cls)}  # type: ignore[arg-type]
     unknown = sorted(set(d) - set(fields))
     if unknown:
-        raise ValueError(f"{source}: unknown {name} keys {unknown}; valid: {', '.join(fields)}")
+        raise ValueError(f"unknown {source} keys {unknown} ({name}; valid: {', '.join(fields)})")
     kw = {k: _coerce(hints[k], v, f"{source}: {name}.{k}") for k, v in d.items() if fields[k].init}
     return cls(**kw)
 

@@ -7,8 +7,7 @@ checkpoint rebuilds the network it was trained as. The network itself is
 
 from __future__ import annotations
 
-import math
-from dataclasses import asdict, dataclass, fields
+from dataclasses import dataclass
 from typing import Any, Final, Literal
 
 import numpy as np
@@ -16,6 +15,7 @@ import numpy.typing as npt
 
 from agents.inputs import check_windows
 from kalpose_env.geometry import TRANSLATION, YAW
+from kalpose_env.serial import config_from_dict, config_to_dict
 
 Context = Literal["window", "causal"]
 Missed = Literal["mean", "skip"]
@@ -68,20 +68,11 @@ class EDLKFConfig:
             raise ValueError("EDLKF widths must be positive")
 
     def to_dict(self) -> dict[str, Any]:
-        d = asdict(self)
-        d["stfem_dilations"] = list(self.stfem_dilations)
-        return d
+        return config_to_dict(self)
 
     @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> EDLKFConfig:
-        known = {f.name for f in fields(cls)}
-        unknown = set(d) - known
-        if unknown:
-            raise ValueError(f"unknown EDLKF config keys {sorted(unknown)}")
-        kw = dict(d)
-        if "stfem_dilations" in kw:
-            kw["stfem_dilations"] = tuple(int(v) for v in kw["stfem_dilations"])
-        return cls(**kw)
+    def from_dict(cls, d: dict[str, Any], source: str = "EDLKF config") -> EDLKFConfig:
+        return config_from_dict(cls, d, source)
 
 
 @dataclass(frozen=True)
@@ -97,16 +88,14 @@ class Normalisation:
     feat_scale: tuple[float, float, float, float, float] = (1.0, 1.0, 1.0, 1.0, 1.0)
 
     def to_dict(self) -> dict[str, list[float]]:
-        return {"mean": list(self.mean), "std": list(self.std), "feat_scale": list(self.feat_scale)}
+        return config_to_dict(self)
 
     @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> Normalisation:
-        mean, std, fs = (tuple(float(v) for v in d[k]) for k in ("mean", "std", "feat_scale"))
-        if len(mean) != 3 or len(std) != 3 or len(fs) != FEAT_DIM:
-            raise ValueError(f"normalisation has wrong lengths: {d}")
-        if not all(s > 0 and math.isfinite(s) for s in (*std, *fs)):
-            raise ValueError(f"normalisation scales must be finite and positive: {d}")
-        return cls(mean, std, fs)  # type: ignore[arg-type]
+    def from_dict(cls, d: dict[str, Any], source: str = "EDLKF normalisation") -> Normalisation:
+        norm = config_from_dict(cls, d, source)
+        if not all(s > 0 for s in (*norm.std, *norm.feat_scale)):
+            raise ValueError(f"{source}: normalisation scales must be finite and positive: {d}")
+        return norm
 
     @classmethod
     def fit(cls, meas: npt.ArrayLike, detected: npt.ArrayLike) -> Normalisation:

@@ -20,7 +20,7 @@ R; a monocular detector's depth error grows ~linearly with depth, so σ_z ≈ a 
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from typing import Any, Final
 
 import numpy as np
@@ -29,6 +29,7 @@ import numpy.typing as npt
 from agents.kalman.flip import FlipMode
 from agents.kalman.spec import KFSpec
 from kalpose_env.geometry import DT, POSE_DIM, POSE_FIELDS
+from kalpose_env.serial import config_from_dict, config_to_dict
 
 FloatArray = npt.NDArray[np.float64]
 MODELS: Final[dict[str, int]] = {"cv": 1, "ca": 2}
@@ -154,12 +155,11 @@ class KFNoise:
         return any(b > 0 for b in self.r_depth)
 
     def to_dict(self) -> dict[str, list[float]]:
-        return {k: list(v) for k, v in asdict(self).items()}
+        return config_to_dict(self)
 
     @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> KFNoise:
-        fields = ("q_std", "r_std", "r_depth", "init_vel_std", "init_acc_std")
-        return cls(**{k: tuple(float(a) for a in d[k]) for k in fields if k in d})
+    def from_dict(cls, d: dict[str, Any], source: str = "KF noise") -> KFNoise:
+        return config_from_dict(cls, d, source)
 
 
 #: Generic defaults for real (monocular) detectors, calibrated loosely on

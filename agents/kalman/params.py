@@ -25,6 +25,7 @@ from typing import Any, Final
 from agents.kalman.flip import FlipMode
 from agents.kalman.models import KFNoise, MotionModel, make_spec
 from agents.kalman.spec import KFSpec
+from kalpose_env.serial import config_from_dict, config_to_dict
 
 PARAMS_DIR: Final[Path] = Path(__file__).resolve().parent.parent / "params"
 PARAMS_PATH: Final[Path] = PARAMS_DIR / "kf_tuned.json"
@@ -46,11 +47,11 @@ class FitSettings:
         return MotionModel.named(self.model, self.yaw_order)
 
     def to_dict(self) -> dict[str, Any]:
-        return dict(self.__dict__)
+        return config_to_dict(self)
 
     @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> FitSettings:
-        return cls(**{k: d[k] for k in cls.__dataclass_fields__ if k in d})
+    def from_dict(cls, d: dict[str, Any], source: str = "KF fit settings") -> FitSettings:
+        return config_from_dict(cls, d, source)
 
 
 @dataclass(frozen=True)

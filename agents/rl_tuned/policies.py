@@ -28,6 +28,7 @@ import torch
 from torch import Tensor, nn
 
 from agents.rl_tuned.tuner import OBS_CLIP, OBS_DIM, TunerConfig
+from kalpose_env.serial import config_from_dict, config_to_dict
 
 #: Directory of the shipped trained models: ``<algo>-<scenario>.{zip,safetensors}`` + ``.json``.
 MODELS_DIR: Final[Path] = Path(__file__).resolve().parent.parent / "rl_models"
@@ -92,11 +93,11 @@ class ActorConfig:
             raise ValueError(f"unknown rnn {self.rnn!r}; valid: {', '.join(RNN_KINDS)}")
 
     def to_dict(self) -> dict[str, Any]:
-        return dict(self.__dict__)
+        return config_to_dict(self)
 
     @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> ActorConfig:
-        return cls(int(d["obs_dim"]), int(d["action_dim"]), int(d["hidden"]), str(d["rnn"]))
+    def from_dict(cls, d: dict[str, Any], source: str = "RL actor config") -> ActorConfig:
+        return config_from_dict(cls, d, source)
 
 
 class RecurrentActor(nn.Module):

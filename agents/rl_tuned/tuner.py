@@ -44,6 +44,7 @@ from agents.kalman.equations import kf_gain, kf_mean_update
 from agents.kalman.flip import correct_heading_flip
 from agents.kalman.spec import KFSpec, KFState
 from kalpose_env.geometry import POSE_DIM, YAW, Z, angle_diff, wrap_angle
+from kalpose_env.serial import config_from_dict, config_to_dict
 
 FloatArray = npt.NDArray[np.float64]
 BoolArray = npt.NDArray[np.bool_]
@@ -89,11 +90,11 @@ class TunerConfig:
         return N_NOISE_ACTIONS + int(self.flip_gate)
 
     def to_dict(self) -> dict[str, Any]:
-        return {"action_scale": self.action_scale, "flip_gate": self.flip_gate}
+        return config_to_dict(self)
 
     @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> TunerConfig:
-        return cls(float(d.get("action_scale", DEFAULT_ACTION_SCALE)), bool(d.get("flip_gate", False)))
+    def from_dict(cls, d: dict[str, Any], source: str = "RL tuner config") -> TunerConfig:
+        return config_from_dict(cls, d, source)
 
 
 # --------------------------------------------------------------------------------------------

@@ -37,7 +37,7 @@ def test_round_trip_is_exact() -> None:
 @pytest.mark.parametrize(
     ("d", "message"),
     [
-        ({"hiden": 3}, r"src: unknown Cfg keys \['hiden'\]"),
+        ({"hiden": 3}, r"unknown src keys \['hiden'\] \(Cfg; valid"),
         ({"hidden": 2.7}, r"Cfg\.hidden: an integer expected"),
         ({"hidden": True}, r"Cfg\.hidden: an integer expected"),
         ({"lr": "fast"}, r"Cfg\.lr: a number expected"),

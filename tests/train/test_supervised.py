@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import hashlib
 import inspect
 import json
 from dataclasses import replace
@@ -15,6 +16,7 @@ import torch
 from agents import checkpoint as ckpt
 from agents.checkpoint import CheckpointError, load_tensors, save_tensors
 from agents.edlkf import EDLKF, EDLKFConfig, Normalisation, load_edlkf, save_edlkf
+from kalpose_env.store import canonical
 from train.supervised import TrainArgs, ddp_spawn, run_training, split_by_track, training_windows
 
 TINY = (
@@ -53,6 +55,12 @@ def small_model(seed: int = 0) -> EDLKF:
 
 
 # ----------------------------------------------------------------------------- checkpoints
+def _rehash(js: Path, doc: dict) -> None:
+    """Write an edited sidecar with a matching metadata hash (what a careful forger would do)."""
+    body = {k: v for k, v in doc.items() if k != "meta_sha256"}
+    js.write_text(json.dumps({**body, "meta_sha256": hashlib.sha256(canonical(body)).hexdigest()}))
+
+
 def test_checkpoint_round_trip(tmp_path: Path) -> None:
     m = small_model()
     js = save_edlkf(tmp_path / "net", m, role="forward")
@@ -89,6 +97,9 @@ def test_corrupt_truncated_and_mismatched_checkpoints(tmp_path: Path) -> None:
         load_edlkf(tmp_path / "a")
     wide = dict(doc, config={**doc["config"], "hidden": 16})
     js.write_text(json.dumps(wide))
+    with pytest.raises(CheckpointError, match="does not match its hash"):  # an edited JSON is refused
+        load_edlkf(tmp_path / "a")
+    _rehash(js, wide)  # a consistent JSON whose config does not fit the weights
     with pytest.raises(CheckpointError, match="expects"):  # shapes do not fit the configured model
         load_edlkf(tmp_path / "a")
     with pytest.raises(CheckpointError, match="not found"):
@@ -104,7 +115,7 @@ def test_generic_tensors_shape_check(tmp_path: Path) -> None:
     save_tensors(tmp_path / "t", {"w": torch.zeros(2, 3)}, "test", {})
     doc = json.loads((tmp_path / "t.json").read_text())
     doc["shapes"]["w"] = [3, 2]
-    (tmp_path / "t.json").write_text(json.dumps(doc))
+    _rehash(tmp_path / "t.json", doc)
     with pytest.raises(CheckpointError, match="shape"):
         load_tensors(tmp_path / "t")
 
