@@ -2,22 +2,21 @@
 
 A fit is a :class:`~agents.kalman.models.KFNoise` found under :class:`FitSettings` (motion model,
 angle and R options); :func:`spec_for` turns the pair into a filter spec. The fitted values live
-in ``agents/params/kf_tuned.json``::
+in ``agents/params/kf_tuned.json``, an artefact of kind ``kf-fits`` in :mod:`kalpose_env.store`
+(no payload; its metadata, hashed, is)::
 
-    {"format": 1, "entries": {SCENARIO: {MODEL: {OBJECTIVE: {"noise": {...}, "settings": {...},
+    {"entries": {SCENARIO: {MODEL: {OBJECTIVE: {"noise": {...}, "settings": {...},
                                                            "value": float, "n_windows": int,
                                                            "split": "subtrain", "seed": int}}}}}
 
 read with :func:`read_params` / :func:`load_tuned` / :func:`fit_cost` and merged with
-:func:`store_fit` (atomic write: temp file + ``os.replace``). The fitting itself is
+:func:`store_fit` (the store's atomic write). The fitting itself is
 :mod:`agents.kalman.fit`.
 """
 
 from __future__ import annotations
 
-import json
 import os
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Final
@@ -25,11 +24,15 @@ from typing import Any, Final
 from agents.kalman.flip import FlipMode
 from agents.kalman.models import KFNoise, MotionModel, make_spec
 from agents.kalman.spec import KFSpec
+from kalpose_env import store
 from kalpose_env.serial import config_from_dict, config_to_dict
+from kalpose_env.store import ArtifactError
 
 PARAMS_DIR: Final[Path] = Path(__file__).resolve().parent.parent / "params"
 PARAMS_PATH: Final[Path] = PARAMS_DIR / "kf_tuned.json"
 FORMAT: Final[int] = 1
+#: The artefact kind of the fits file in :mod:`kalpose_env.store`.
+KIND: Final[str] = "kf-fits"
 
 
 @dataclass(frozen=True)
@@ -105,32 +108,20 @@ def spec_for(noise: KFNoise, settings: FitSettings) -> KFSpec:
 
 
 def read_params(path: str | os.PathLike[str] = PARAMS_PATH) -> dict[str, Any]:
-    """The stored fits (empty structure if the file does not exist)."""
+    """The stored fits (empty structure if the file does not exist), verified by the store."""
     p = Path(path)
     if not p.exists():
         return {"format": FORMAT, "entries": {}}
-    with p.open() as fh:
-        data: dict[str, Any] = json.load(fh)
-    if data.get("format") != FORMAT:
-        raise ValueError(f"{p}: unknown params format {data.get('format')!r}")
-    return data
+    art = store.read_artifact(p, kind=KIND)
+    entries = art.meta.get("entries")
+    if not isinstance(entries, dict):
+        raise ArtifactError(f"{p}: no 'entries' object in the KF fits file")
+    return {"format": FORMAT, "entries": entries}
 
 
 def write_params(data: dict[str, Any], path: str | os.PathLike[str] = PARAMS_PATH) -> None:
-    """Write ``data`` as JSON atomically (temp file in the same directory + ``os.replace``)."""
-    p = Path(path)
-    p.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=p.name + ".", suffix=".tmp", dir=p.parent)
-    try:
-        with os.fdopen(fd, "w") as fh:
-            json.dump(data, fh, indent=2, sort_keys=True)
-            fh.write("\n")
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, p)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    """Write ``data`` through the artefact store (atomic, metadata hashed)."""
+    store.write_artifact(path, KIND, {"entries": data["entries"]})
 
 
 def load_tuned(
