@@ -46,6 +46,17 @@ SUBVAL_SEQUENCES: Final[tuple[int, ...]] = (1, 4, 11, 12, 13, 14, 15, 18)
 N_SEQUENCES: Final[int] = 21
 DEFAULT_KITTI_ROOT: Final[str] = "../shared/data/kitti_tracking"
 KITTI_ROOT_ENV: Final[str] = "KALPOSE_KITTI_ROOT"
+#: The keyword options :func:`build_windows` understands (anything else is a TypeError: a typo such
+#: as ``spilt=`` or ``sequnces=`` must not silently give the default windows).
+BUILD_OPTIONS: Final[tuple[str, ...]] = (
+    "kitti_root",
+    "sequences",
+    "detections",
+    "score_threshold",
+    "detector_kwargs",
+    "n_tracks",
+    "track_length",
+)
 
 
 @dataclass(frozen=True)
@@ -79,6 +90,45 @@ def split_sequences(split: str, n_sequences: int = N_SEQUENCES) -> list[int]:
     if split == "subval":
         return [s for s in every if s in SUBVAL_SEQUENCES]
     return [s for s in every if s not in SUBVAL_SEQUENCES]
+
+
+def check_options(options: dict[str, Any], caller: str = "build_windows()") -> None:
+    """Raise TypeError naming the first keyword of ``options`` that is not in :data:`BUILD_OPTIONS`."""
+    for name in options:
+        if name not in BUILD_OPTIONS:
+            raise TypeError(
+                f"{caller} got an unexpected keyword argument {name!r}; "
+                f"valid windows options: {', '.join(BUILD_OPTIONS)}"
+            )
+
+
+def check_sequences(source: str, sequences: Any) -> list[int] | None:
+    """The ``sequences`` option as a list of distinct non-negative integers (None: not given).
+
+    The synthetic source has :data:`N_SEQUENCES` scenes (0 … 20, mirroring KITTI's tracking
+    training sequences), so an index outside that range is refused rather than invented; KITTI
+    indices are checked against the label files when they are read; the linear-gaussian source
+    has no sequences.
+    """
+    if sequences is None:
+        return None
+    if source == "linear-gaussian":
+        raise ValueError("the linear-gaussian source has no sequences; drop the sequences option")
+    if isinstance(sequences, str | bytes) or not isinstance(sequences, Sequence | np.ndarray):
+        raise ValueError(f"sequences must be a list of sequence indices, got {sequences!r}")
+    out: list[int] = []
+    for s in sequences:
+        if isinstance(s, bool | np.bool_) or not isinstance(s, int | np.integer):
+            raise ValueError(f"sequence indices must be integers, got {s!r}")
+        if s < 0 or (source == "synthetic" and s >= N_SEQUENCES):
+            valid = f"0 … {N_SEQUENCES - 1}" if source == "synthetic" else "non-negative"
+            raise ValueError(f"no sequence {int(s)} in the {source} source (valid indices: {valid})")
+        if int(s) in out:
+            raise ValueError(f"sequence {int(s)} is listed twice (its windows would count twice)")
+        out.append(int(s))
+    if not out:
+        raise ValueError("sequences is empty: give at least one sequence index, or none to use the split")
+    return out
 
 
 def kitti_root(root: str | os.PathLike[str] | None = None) -> Path:
@@ -264,6 +314,7 @@ def make_tracks(
     _check_choice("source", source, SOURCES)
     _check_choice("split", split, SPLITS)
     if source == "linear-gaussian":
+        check_sequences(source, options.get("sequences"))
         return linear_gaussian_tracks(
             split,
             seed,
@@ -273,11 +324,11 @@ def make_tracks(
     if source == "synthetic":
         from kalpose_env.scenes import synthetic_tracks
 
-        seqs = options.get("sequences") or split_sequences(split)
+        seqs = check_sequences(source, options.get("sequences")) or split_sequences(split)
         return synthetic_tracks(seqs, seed=seed), None
     from kalpose_env.kitti import load_kitti_tracks
 
-    seqs = options.get("sequences") or split_sequences(split)
+    seqs = check_sequences(source, options.get("sequences")) or split_sequences(split)
     return load_kitti_tracks(kitti_root(options.get("kitti_root")), seqs), None
 
 
@@ -356,8 +407,10 @@ def build_windows(
         seed: seeds the scenes and the detector noise.
         **options: ``kitti_root``, ``sequences``, ``detections`` (file detector directory),
             ``score_threshold``, ``detector_kwargs`` (dict for the detector), ``n_tracks`` and
-            ``track_length`` (linear-gaussian).
+            ``track_length`` (linear-gaussian). Any other keyword raises TypeError; ``sequences``
+            must be distinct indices the source has (:func:`check_sequences`).
     """
+    check_options(options)
     _check_choice("source", source, SOURCES)
     if detector is None:
         detector = "gaussian" if source == "linear-gaussian" else "mono"

@@ -102,3 +102,27 @@ def test_split_sequences_qd3dt() -> None:
     assert split_sequences("subval") == [1, 4, 11, 12, 13, 14, 15, 18]
     assert len(split_sequences("subtrain")) == 13
     assert split_sequences("all") == list(range(21))
+
+
+def test_unknown_options_raise_type_error_naming_them() -> None:
+    with pytest.raises(TypeError, match="unexpected keyword argument 'spilt'"):
+        build_windows("linear-gaussian", spilt="subval", n_tracks=10)
+    with pytest.raises(TypeError, match=r"unexpected keyword argument 'sequnces'.*valid windows options"):
+        build_windows("synthetic", sequnces=[1])
+
+
+def test_sequence_indices_are_validated() -> None:
+    with pytest.raises(ValueError, match=r"no sequence 99 in the synthetic source \(valid indices: 0 … 20\)"):
+        build_windows("synthetic", sequences=[99])
+    with pytest.raises(ValueError, match="no sequence -1 in the kitti source"):
+        build_windows("kitti", detector="gaussian", sequences=[-1])
+    with pytest.raises(ValueError, match=r"must be integers, got 1\.5"):
+        build_windows("synthetic", sequences=[1.5])
+    with pytest.raises(ValueError, match="listed twice"):
+        build_windows("synthetic", sequences=[1, 1])
+    with pytest.raises(ValueError, match="empty"):
+        build_windows("synthetic", sequences=[])
+    with pytest.raises(ValueError, match="linear-gaussian source has no sequences"):
+        build_windows("linear-gaussian", sequences=[1], n_tracks=10)
+    ds = build_windows("synthetic", sequences=[20])
+    assert set(ds.sequence.tolist()) == {20}
