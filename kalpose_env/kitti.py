@@ -11,6 +11,11 @@ Detection result line (KITTI tracking result format, 18 fields; ``track_id`` may
 Only ``Car`` objects are used. A gap in a GT track splits it (a window never spans a missing frame).
 Malformed lines raise :class:`KittiFormatError` naming ``file:line``.
 
+Ego poses (``ego_poses/SSSS.txt``, optional): one line per frame, the 12 numbers of the row-major
+3×4 ``T_world_cam`` (camera 2 → the first frame's camera 2; ORB-SLAM3 stereo, metric). Tracks carry
+them per frame (:attr:`~kalpose_env.tracks.Track.T_world_cam`); without an ``ego_poses/`` folder
+they get the identity (a warning is logged).
+
 The ``file`` detector associates detections to GT Car tracks frame by frame with the Hungarian
 algorithm on 3D centre distance, gated at ``max(gate_m, gate_rel * z_gt)`` (monocular depth error
 grows with depth); a GT frame left unmatched is a missed detection.
@@ -18,6 +23,7 @@ grows with depth); a GT frame left unmatched is a missed detection.
 
 from __future__ import annotations
 
+import logging
 from collections import defaultdict
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
@@ -39,6 +45,10 @@ SEQUENCE_FX: Final[dict[int, float]] = {15: 707.0493, 19: 718.3351, 20: 718.856}
 CAR: Final[str] = "Car"
 N_LABEL_FIELDS: Final[int] = 17
 N_RESULT_FIELDS: Final[int] = 18
+#: Numbers per line of an ego-pose file (row-major 3×4 ``T_world_cam``).
+N_POSE_FIELDS: Final[int] = 12
+
+log = logging.getLogger(__name__)
 
 
 class KittiFormatError(ValueError):
@@ -162,18 +172,61 @@ def label_path(root: Path, sequence: int) -> Path:
     return root / "label_02" / f"{sequence:04d}.txt"
 
 
+def ego_pose_path(root: Path, sequence: int) -> Path:
+    return root / "ego_poses" / f"{sequence:04d}.txt"
+
+
+def parse_ego_poses(path: Path) -> FloatArray:
+    """``T_world_cam`` (F, 4, 4) of every frame of one ego-pose file (one line per frame, 12
+    numbers: the row-major 3×4 pose; blank lines are not allowed, frame k is line k+1).
+
+    Raises:
+        FileNotFoundError: if ``path`` does not exist.
+        KittiFormatError: ``file:line`` on a line without 12 finite numbers or with a singular
+            rotation block.
+    """
+    rows: list[list[float]] = []
+    for lineno, line in enumerate(path.read_text(encoding="utf-8", errors="replace").splitlines(), start=1):
+        parts = line.split()
+        if len(parts) != N_POSE_FIELDS:
+            raise KittiFormatError(
+                f"{path}:{lineno}: expected {N_POSE_FIELDS} numbers (row-major 3x4 T_world_cam), "
+                f"got {len(parts)}: {line.strip()!r}"
+            )
+        try:
+            vals = [float(v) for v in parts]
+        except ValueError as exc:
+            raise KittiFormatError(f"{path}:{lineno}: non-numeric field ({exc}): {line.strip()!r}") from None
+        if not all(np.isfinite(vals)):
+            raise KittiFormatError(f"{path}:{lineno}: non-finite value: {line.strip()!r}")
+        if abs(np.linalg.det(np.reshape(vals, (3, 4))[:, :3])) < 1e-6:
+            raise KittiFormatError(f"{path}:{lineno}: singular rotation block: {line.strip()!r}")
+        rows.append(vals)
+    poses = np.zeros((len(rows), 4, 4))
+    if rows:
+        poses[:, :3, :] = np.asarray(rows, dtype=np.float64).reshape(-1, 3, 4)
+    poses[:, 3, 3] = 1.0
+    return poses
+
+
 def load_kitti_tracks(root: Path, sequences: Sequence[int]) -> list[Track]:
-    """Car tracks of the given sequences from ``root/label_02``, split at gaps.
+    """Car tracks of the given sequences from ``root/label_02``, split at gaps, with the ego poses
+    of ``root/ego_poses`` (identity, with a warning, when that folder does not exist).
 
     Raises:
         FileNotFoundError: naming the path tried and ``KALPOSE_KITTI_ROOT`` when the root or a
-            label file is missing.
+            label file is missing, or an ego-pose file is missing from an existing ``ego_poses/``.
+        KittiFormatError: ``file:line`` on a malformed label or ego-pose line; naming the ego-pose
+            file when it has fewer lines than the labels have frames.
     """
     if not (root / "label_02").is_dir():
         raise FileNotFoundError(
             f"KITTI tracking labels not found: {root / 'label_02'} does not exist "
             f"(resolved from {root}); pass kitti_root=... / --kitti-root or set KALPOSE_KITTI_ROOT"
         )
+    with_ego = (root / "ego_poses").is_dir()
+    if not with_ego:
+        log.warning("no ego poses at %s: tracks get the identity T_world_cam", root / "ego_poses")
     tracks: list[Track] = []
     for seq in sequences:
         path = label_path(root, seq)
@@ -183,6 +236,16 @@ def load_kitti_tracks(root: Path, sequences: Sequence[int]) -> list[Track]:
             )
         obj = parse_kitti_file(path, with_score=False)
         fx = SEQUENCE_FX.get(int(seq), KITTI_FX)
+        poses: FloatArray | None = None
+        if with_ego:
+            ppath = ego_pose_path(root, seq)
+            if not ppath.is_file():
+                raise FileNotFoundError(f"KITTI ego-pose file not found: {ppath}")
+            poses = parse_ego_poses(ppath)
+            if len(obj.frame) and int(obj.frame.max()) >= len(poses):
+                raise KittiFormatError(
+                    f"{ppath}: {len(poses)} poses, but {path} labels frame {int(obj.frame.max())}"
+                )
         for tid in np.unique(obj.track_id):
             sel = obj.track_id == tid
             frames = obj.frame[sel]
@@ -198,6 +261,7 @@ def load_kitti_tracks(root: Path, sequences: Sequence[int]) -> list[Track]:
                     obj.truncated[sel],
                     obj.dims[sel],
                     fx=fx,
+                    T_world_cam=None if poses is None else poses[frames],
                 )
             )
     return tracks

@@ -15,6 +15,8 @@ Arrays (N windows, T frames):
 ``occlusion``   (N, T)       KITTI occlusion level 0 visible … 3 fully occluded / unknown
 ``truncation``  (N, T)       truncated fraction 0..1
 ``dims``        (N, T, 3)    box [h, w, l], metres
+``T_world_cam`` (N, T, 4, 4) camera pose in the sequence's world frame (float64; identity
+                             for a source without ego motion; :mod:`kalpose_env.ego`)
 ``sequence``    (N,)         sequence index;  ``track`` (N,) track id;  ``first_frame`` (N,)
 =============== ============ =========================================================
 """
@@ -31,6 +33,7 @@ import numpy as np
 import numpy.typing as npt
 
 from kalpose_env.detectors import Detector, GaussianDetector
+from kalpose_env.ego import identity_poses
 from kalpose_env.geometry import Z
 from kalpose_env.linear_gaussian import LinearGaussianModel, linear_gaussian_tracks
 from kalpose_env.tracks import Track
@@ -175,6 +178,17 @@ class WindowsDataset:
     reversed_time: bool = False
     #: Free-form notes from the build, e.g. ``{"association": "..."}`` for the file detector.
     notes: dict[str, str] = field(default_factory=dict)
+    #: (N, T, 4, 4) camera poses in the world frame; not given: the identity (no ego motion).
+    T_world_cam: FloatArray = field(default_factory=lambda: identity_poses(0, 0))
+
+    def __post_init__(self) -> None:
+        n, t = self.gt.shape[:2]
+        poses = np.asarray(self.T_world_cam, dtype=np.float64)
+        if poses.shape == (0, 0, 4, 4):
+            poses = identity_poses(n, t)
+        if poses.shape != (n, t, 4, 4):
+            raise ValueError(f"T_world_cam must have shape ({n}, {t}, 4, 4), got {poses.shape}")
+        object.__setattr__(self, "T_world_cam", poses)
 
     @property
     def source(self) -> str:
@@ -231,7 +245,7 @@ class WindowsDataset:
         return mean_substitute(self.meas, self.detected)
 
 
-_PER_FRAME = ("gt", "meas", "detected", "depth", "occlusion", "truncation", "dims")
+_PER_FRAME = ("gt", "meas", "detected", "depth", "occlusion", "truncation", "dims", "T_world_cam")
 _PER_WINDOW = (*_PER_FRAME, "sequence", "track", "first_frame")
 
 
@@ -282,6 +296,7 @@ def cut_windows(
         parts["occlusion"].append(tr.occlusion[idx])
         parts["truncation"].append(tr.truncation[idx])
         parts["dims"].append(tr.dims[idx])
+        parts["T_world_cam"].append(tr.T_world_cam[idx])
         parts["sequence"].append(np.full(len(starts), tr.sequence))
         parts["track"].append(np.full(len(starts), tr.track_id))
         parts["first_frame"].append(tr.frames[starts])
@@ -302,6 +317,7 @@ def cut_windows(
         sequence=cat["sequence"].astype(np.int64),
         track=cat["track"].astype(np.int64),
         first_frame=cat["first_frame"].astype(np.int64),
+        T_world_cam=cat["T_world_cam"].astype(np.float64),
         config=config,
         model=model,
     )

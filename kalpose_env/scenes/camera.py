@@ -17,7 +17,8 @@ near plane) by :func:`project_boxes`.
   the KITTI level (< 15 % → 0, < 50 % → 1, < 85 % → 2, else 3).
 
 :func:`ego_world_pose` gives the camera's own pose in a KITTI-style world frame (the camera frame
-at frame 0).
+at frame 0) and :func:`ego_world_transform` the matching ``T_world_cam`` (4×4) that maps the
+camera-frame ground truth into that world frame exactly.
 """
 
 from __future__ import annotations
@@ -159,3 +160,41 @@ def ego_world_pose(ego: FloatArray, wobble: FloatArray) -> FloatArray:
     f0 = np.cos(psi[0]) * dx + np.sin(psi[0]) * dy
     l0 = -np.sin(psi[0]) * dx + np.cos(psi[0]) * dy
     return np.stack([-l0, f0, wrap_angle(-(psi - psi[0]))], axis=1)
+
+
+def ego_world_transform(
+    ego: FloatArray,
+    wobble: FloatArray,
+    ground: FloatArray,
+    slope_fwd: FloatArray,
+    slope_left: FloatArray,
+    pitch: FloatArray,
+) -> FloatArray:
+    """``T_world_cam`` (n, 4, 4) of the camera at each frame, consistent with the ground truth.
+
+    The world frame is the frame-0 camera's x-z axes (horizontal, as the simulated camera's x and
+    z always are) with y pointing down from the frame-0 camera's height. The observer puts a car
+    whose ground elevation is ``E`` at camera height
+    ``y = h - E + e + (g_f + p) z - g_l x`` (``e`` the ground elevation under the ego, ``g_f``,
+    ``g_l`` the road slope forward and left, ``p`` the braking pitch: a linearised tilt), so the
+    world height ``y_w = h + e₀ - E`` is ``y + g_l x - (g_f + p) z + e₀ - e`` and, with
+    :func:`ego_world_pose` ``(xₑ, zₑ, a)``::
+
+        T_world_cam = [[ cos a, 0, sin a,        xₑ    ],
+                       [ g_l,   1, -(g_f + p),   e₀ - e],
+                       [-sin a, 0, cos a,        zₑ    ],
+                       [ 0,     0, 0,            1     ]]
+
+    — affine (a turn about the vertical and a shear of y), exact for the simulator: a parked car
+    maps to one world pose in every frame. ``ego`` (n, ≥3) ``[X, Y, ψ]``, the others (n,).
+    """
+    xza = ego_world_pose(ego, wobble)
+    n = len(xza)
+    c, s = np.cos(xza[:, 2]), np.sin(xza[:, 2])
+    out = np.zeros((n, 4, 4))
+    out[:, 0, 0], out[:, 0, 2], out[:, 0, 3] = c, s, xza[:, 0]
+    out[:, 1, 0], out[:, 1, 1], out[:, 1, 2] = slope_left, 1.0, -(slope_fwd + pitch)
+    out[:, 1, 3] = ground[0] - ground
+    out[:, 2, 0], out[:, 2, 2], out[:, 2, 3] = -s, c, xza[:, 1]
+    out[:, 3, 3] = 1.0
+    return out

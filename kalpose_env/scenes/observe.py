@@ -19,7 +19,8 @@ Per-track metadata in :attr:`Track.extra` (all float arrays of length ``L`` unle
 ``kind`` (code, :data:`~kalpose_env.scenes.config.KIND_NAMES`), ``speed`` (m/s), ``yaw_rate``
 (rad/s, world frame), ``lane_change`` (1 while changing lanes), ``ego_speed`` (m/s), ``ego_pose``
 (L, 3) ``[x, z, rotation_y]`` of the camera in the sequence's world frame (the camera frame at
-frame 0), ``bbox`` (L, 4) in-image 2D box ``[u1, v1, u2, v2]`` and ``occluded_fraction``.
+frame 0; the full pose is the track's ``T_world_cam``), ``bbox`` (L, 4) in-image 2D box
+``[u1, v1, u2, v2]`` and ``occluded_fraction``.
 """
 
 from __future__ import annotations
@@ -33,6 +34,7 @@ import numpy.typing as npt
 from kalpose_env.geometry import DT, KITTI_FX, POSE_DIM, YAW
 from kalpose_env.scenes.camera import (
     ego_world_pose,
+    ego_world_transform,
     occluded_fraction,
     occlusion_level,
     project_boxes,
@@ -131,13 +133,16 @@ def observe(scene: Scene, world: World, rec: dict[str, npt.NDArray[Any]]) -> lis
         same = car[r[seg]] == car[r[a]]
         level[seg] = np.where(same, np.maximum(level[seg], lvl), level[seg])
     ego_world = ego_world_pose(ego, wob)
+    ego_T = ego_world_transform(ego, wob, e_ego, g_f, g_l, pitch)
     tracks: list[Track] = []
     ids, starts = np.unique(car[r], return_index=True)
     ends = np.append(starts[1:], len(r))
     for cid, a, b in zip(ids, starts, ends, strict=True):
         rr = r[a:b]
         fr = t[rr]
-        pieces = split_at_gaps(sequence, int(cid), fr, gt[rr], level[a:b], r_trunc[a:b], dims[rr], KITTI_FX)
+        pieces = split_at_gaps(
+            sequence, int(cid), fr, gt[rr], level[a:b], r_trunc[a:b], dims[rr], KITTI_FX, ego_T[fr]
+        )
         yaw_u = np.unwrap(wpsi[rr])
         for pc in pieces:
             o = int(np.searchsorted(fr, pc.frames[0]))
