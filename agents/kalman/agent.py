@@ -47,8 +47,8 @@ from agents.base import (
 )
 from agents.inputs import first_valid
 from agents.kalman.estimate import estimate_poses, pose_fallback
+from agents.kalman.fastfit import fit_or_reuse
 from agents.kalman.filter import FilterResult, kf_filter, spec_step
-from agents.kalman.fit import fit_noise
 from agents.kalman.models import FIXED_NOISE, MONO_NOISE, KFNoise, spec_from_linear_gaussian
 from agents.kalman.params import PARAMS_PATH, FitSettings, default_settings, fit_cost, load_tuned, spec_for
 from agents.kalman.smoother import SmoothResult, rts_smooth
@@ -229,10 +229,13 @@ def make_tuned(
     model: Any = None,
     params_path: str | None = None,
     maxiter: int = 200,
+    fit_cache: str | None = None,
     **kw: Any,
 ) -> KalmanAgent:
     """A KF / RTS agent with fitted noise: stored values for a known scenario, else a fit on
-    ``train`` (ML, then the paper loss of the filter/smoother), else generic noise (warning)."""
+    ``train`` (ML, then the paper loss of the filter/smoother; exact gradients, reused from the
+    fit cache ``fit_cache`` when the same data was fitted before: :func:`agents.kalman.fastfit.fit_or_reuse`),
+    else generic noise (warning)."""
     obj = objective or ("paper-rts" if smoother else "paper-kf")
     sc = resolve_scenario(scenario, train, model)
     stored = load_tuned(sc, model_name, obj, params_path or PARAMS_PATH)
@@ -249,7 +252,9 @@ def make_tuned(
     full["yaw_order"] = kw.get("yaw_order", 0)
     s = _settings(sc, model_name, full)
     if train is not None:
-        fit = fit_noise(train.meas, train.detected, train.gt, s, objective=obj, maxiter=maxiter)
+        fit = fit_or_reuse(
+            train.meas, train.detected, train.gt, s, objective=obj, maxiter=maxiter, cache=fit_cache
+        )
         return KalmanAgent(spec_for(fit.noise, s), smoother=smoother)
     warnings.warn(
         f"no stored {model_name}/{obj} noise for scenario {sc!r} and no train= windows: "

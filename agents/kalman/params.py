@@ -11,15 +11,25 @@ in ``agents/params/kf_tuned.json``, an artefact of kind ``kf-fits`` in :mod:`kal
 
 read with :func:`read_params` / :func:`load_tuned` / :func:`fit_cost` and merged with
 :func:`store_fit` (the store's atomic write). The fitting itself is
-:mod:`agents.kalman.fit`.
+:mod:`agents.kalman.fit` (and, with exact gradients, :mod:`agents.kalman.fastfit`).
+
+A fit may record ``data_sha256``, the :func:`data_sha256` of the windows, settings, objective
+and iteration budget it was fitted with; :func:`find_fit` looks a fit up by it, so a fit made on
+the fly (a tuned agent given ``train=`` windows of a scenario without shipped values, e.g. a
+detections directory) is stored once in the fit cache (:func:`default_fit_cache`) under the
+pseudo-scenario ``data-<sha256>`` and reused whenever the same data comes again.
 """
 
 from __future__ import annotations
 
+import hashlib
 import os
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Final
+
+import numpy as np
+import numpy.typing as npt
 
 from agents.kalman.flip import FlipMode
 from agents.kalman.models import KFNoise, MotionModel, make_spec
@@ -33,6 +43,8 @@ PARAMS_PATH: Final[Path] = PARAMS_DIR / "kf_tuned.json"
 FORMAT: Final[int] = 1
 #: The artefact kind of the fits file in :mod:`kalpose_env.store`.
 KIND: Final[str] = "kf-fits"
+#: Environment variable naming the fit cache file (default: ``~/.cache/kalpose/kf_fit_cache.json``).
+FIT_CACHE_ENV: Final[str] = "KALPOSE_FIT_CACHE"
 
 
 @dataclass(frozen=True)
@@ -168,6 +180,50 @@ def fit_cost(
     }
 
 
+def default_fit_cache() -> Path:
+    """The fit cache file: ``$KALPOSE_FIT_CACHE``, else ``$XDG_CACHE_HOME/kalpose/kf_fit_cache.json``
+    (``~/.cache`` when XDG_CACHE_HOME is unset). Never the shipped ``kf_tuned.json``."""
+    env = os.environ.get(FIT_CACHE_ENV)
+    if env:
+        return Path(env)
+    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+    return Path(base) / "kalpose" / "kf_fit_cache.json"
+
+
+def data_sha256(
+    meas: npt.ArrayLike,
+    detected: npt.ArrayLike,
+    gt: npt.ArrayLike | None,
+    settings: FitSettings,
+    objective: str,
+    maxiter: int,
+) -> str:
+    """SHA-256 of everything a fit depends on: the windows (float64 / bool bytes and shapes),
+    the ground truth when the objective reads it, the settings, the objective and ``maxiter``."""
+    h = hashlib.sha256()
+    h.update(repr((settings.to_dict(), objective, int(maxiter))).encode())
+    arrays = [np.asarray(meas, dtype=np.float64), np.asarray(detected, dtype=bool)]
+    if gt is not None and objective != "ml":
+        arrays.append(np.asarray(gt, dtype=np.float64))
+    for a in arrays:
+        a = np.ascontiguousarray(a)
+        h.update(repr((a.dtype.str, a.shape)).encode())
+        h.update(a.tobytes())
+    return h.hexdigest()
+
+
+def find_fit(
+    sha: str, model: str, objective: str, path: str | os.PathLike[str]
+) -> tuple[KFNoise, FitSettings, dict[str, Any]] | None:
+    """The fit stored with ``data_sha256 == sha`` for ``model/objective`` (noise, settings and
+    its whole entry), or None. Looks at every scenario of the file."""
+    for sc in read_params(path)["entries"].values():
+        e = sc.get(model, {}).get(objective)
+        if e is not None and e.get("data_sha256") == sha:
+            return KFNoise.from_dict(e["noise"]), FitSettings.from_dict(e["settings"]), e
+    return None
+
+
 def store_fit(
     scenario: str,
     fit: FitResult,
@@ -175,8 +231,10 @@ def store_fit(
     split: str,
     seed: int,
     path: str | os.PathLike[str] = PARAMS_PATH,
+    data_sha256: str | None = None,
 ) -> None:
-    """Merge one fit into the params file (read, update, atomic write)."""
+    """Merge one fit into the params file (read, update, atomic write); ``data_sha256`` (see
+    :func:`data_sha256`) is recorded when given."""
     data = read_params(path)
     ent = data["entries"].setdefault(scenario, {}).setdefault(fit.settings.model, {})
     ent[fit.objective] = {
@@ -191,4 +249,6 @@ def store_fit(
         "split": split,
         "seed": seed,
     }
+    if data_sha256 is not None:
+        ent[fit.objective]["data_sha256"] = data_sha256
     write_params(data, path)
