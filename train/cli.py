@@ -251,6 +251,9 @@ def build_parser() -> argparse.ArgumentParser:
     from train.rl_finetune import add_cli as add_finetune_cli
 
     add_finetune_cli(sub)
+    from train.detect_cli import add_detect_parser
+
+    add_detect_parser(sub)
     return p
 
 

@@ -1,0 +1,56 @@
+"""``kalpose detect``: write the simulated monocular detector's KITTI tracking result files.
+
+    kalpose detect --out DIR [--split subval | --sequences 1 4] [--seed 0] [--track-ids]
+                   [--fp-per-frame 0.3] [--kitti-root ROOT]
+
+One ``DIR/NNNN.txt`` per sequence, one line per detection (``frame track_id Car -1 -1 alpha x1 y1
+x2 y2 h w l x y z rotation_y score``). The 3D poses are exactly the ``kitti-mono`` windows'
+measurements of the same seed (the same detector draw); 2D boxes, box sizes, scores and false
+positives follow :mod:`kalpose_env.simulated_detections`, which states every assumption. Feed the
+folder to ``kalpose smooth`` and score it with ``kalpose ap``.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+from typing import Any
+
+from kalpose_env.simulated_detections import MonoFileModel, write_mono_detections
+from kalpose_env.windows import SPLITS, kitti_root, split_sequences
+
+
+def add_detect_parser(subparsers: Any) -> argparse.ArgumentParser:
+    """Add the ``detect`` command to ``subparsers`` (from ``ArgumentParser.add_subparsers``)."""
+    p: argparse.ArgumentParser = subparsers.add_parser(
+        "detect",
+        help="write the simulated mono detector's KITTI tracking result files (for smooth / ap)",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument("--out", type=Path, required=True, help="folder for the NNNN.txt files")
+    which = p.add_mutually_exclusive_group()
+    which.add_argument("--sequences", type=int, nargs="+", default=None, help="tracking sequences")
+    which.add_argument(
+        "--split", choices=SPLITS, default="subval", help="sequences of a split (default subval)"
+    )
+    p.add_argument("--seed", type=int, default=0, help="detector seed (the windows' --seed)")
+    p.add_argument(
+        "--track-ids", action="store_true", help="write ground-truth track ids (a perfect tracker)"
+    )
+    p.add_argument(
+        "--fp-per-frame", type=float, default=MonoFileModel.fp_per_frame, help="false positives per frame"
+    )
+    p.add_argument("--kitti-root", default=None, help="KITTI tracking root (or KALPOSE_KITTI_ROOT)")
+    p.set_defaults(func=run_detect)
+    return p
+
+
+def run_detect(ns: argparse.Namespace) -> int:
+    """Handler of ``kalpose detect``."""
+    sequences = ns.sequences or split_sequences(ns.split)
+    model = MonoFileModel(fp_per_frame=ns.fp_per_frame, write_track_ids=ns.track_ids)
+    paths = write_mono_detections(ns.out, kitti_root(ns.kitti_root), sequences, seed=ns.seed, model=model)
+    lines = sum(len(p.read_text().splitlines()) for p in paths)
+    print(f"wrote {len(paths)} result files ({lines} detections) to {ns.out}")
+    return 0
