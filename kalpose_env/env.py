@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import operator
 from typing import Any, Final, SupportsFloat
 
 import gymnasium as gym
@@ -14,11 +15,13 @@ from kalpose_env.cob import CobFn, empirical_cob
 from kalpose_env.geometry import POSE_DIM, POSE_FIELDS, YAW, X, Y, Z
 from kalpose_env.metrics import summarize
 from kalpose_env.render import EpisodeView, ansi_row, birdseye
-from kalpose_env.windows import WindowsDataset, build_windows
+from kalpose_env.windows import WindowsDataset, build_windows, check_options
 
 DIRECTIONS: Final[tuple[str, ...]] = ("forward", "backward")
 CONTEXTS: Final[tuple[str, ...]] = ("window", "causal")
 SAMPLINGS: Final[tuple[str, ...]] = ("sequential", "random")
+#: The keys ``reset(options=...)`` understands.
+RESET_OPTIONS: Final[tuple[str, ...]] = ("index", "direction")
 #: Bound of the pose boxes (metres / radians): wide enough for any detection, finite for samplers.
 POSE_BOUND: Final[float] = 1000.0
 
@@ -43,7 +46,9 @@ class KalPoseEnv(gym.Env[ObsType, npt.NDArray[np.float32]]):
 
     ``Box(-1000, 1000, (4,), float32)``: the estimate ``[x, y, z, yaw]`` of the current frame
     (metres, radians; yaw is compared after wrapping). Finite values outside the box are clipped
-    to it (so the reward stays finite); a wrong shape or a non-finite value raises ``ValueError``.
+    to it (so the reward stays finite); a shape other than ``(4,)`` (a (2, 2) or (1, 4) array is
+    not reshaped), a non-real dtype (complex, bool, object) or a non-finite value raises
+    ``ValueError``.
 
     ## Observation Space
 
@@ -57,10 +62,14 @@ class KalPoseEnv(gym.Env[ObsType, npt.NDArray[np.float32]]):
     | `window`      | (T, 4) | the window's measurements in stream order (0 where not visible)  |
     | `window_mask` | (T,)   | 1 where `window` holds a visible detection                       |
     | `step`        | (1,)   | index k of the current frame in the stream, 0 … T-1              |
+    | `direction`   | (1,)   | stream direction of the episode: 0 forward, 1 backward           |
 
     With ``context="window"`` (the paper's offline smoother) the whole window is visible at every
     step; with ``context="causal"`` (online) entries after step ``k`` are masked out.
-    With ``direction="backward"`` the window is streamed reversed (the paper's S^b).
+    With ``direction="backward"`` the window is streamed reversed (the paper's S^b); the
+    ``direction`` entry says which, so an agent trained for one direction (``edlkf-backward``) can
+    refuse the other and DeepKalPose can pick its branch from the observation alone (SB3's
+    ``evaluate_policy`` hands a policy nothing else).
 
     ## Rewards
 
@@ -69,10 +78,26 @@ class KalPoseEnv(gym.Env[ObsType, npt.NDArray[np.float32]]):
 
     ## Starting State
 
-    ``reset`` selects a window: with ``sampling="sequential"`` the windows are visited in order
-    0, 1, 2, … (wrapping; a reset with a ``seed`` restarts at 0), with ``sampling="random"``
-    one is drawn with ``self.np_random``.
-    ``options={"index": i, "direction": "forward"|"backward"}`` picks a window and a direction.
+    ``reset`` selects a window of the env's *shard*: with ``sampling="sequential"`` the windows of
+    the shard are visited in order (wrapping), with ``sampling="random"`` one is drawn with
+    ``self.np_random`` (seeded by ``reset(seed=...)``: different seeds, different episodes).
+
+    Shards (for vector envs): ``shards=n`` cuts the N windows into n interleaved shards, shard j
+    holding windows j, j + n, j + 2n, …; an env's shard is ``seed % n`` of its last seeded reset,
+    and a seeded reset restarts the shard at its first window. Gymnasium's vector envs
+    (``gym.make_vec(..., shards=n)`` then ``reset(seed=s)``) and SB3's
+    ``make_vec_env(..., n_envs=n, seed=s, env_kwargs={"shards": n})`` seed sub-env i with s + i,
+    so the n sub-envs get the n different shards: together they cover each window exactly once
+    per pass. In sequential mode ``info["lap"]`` (reset and step infos) counts the env's complete
+    passes over its shard before this episode, so the episodes with ``lap == 0`` of the n
+    sub-envs are every window exactly once (⌈N/n⌉ episodes per env hold them; an env whose shard
+    is one window shorter starts lap 1 in the last of them). With ``shards > 1`` the first
+    reset must be seeded (otherwise the env cannot know its shard: ``ValueError``). The default
+    ``shards=1`` is the whole dataset, and a seeded reset restarts at window 0; without shards,
+    sub-envs of a vector env stream the same windows.
+
+    ``options={"index": i, "direction": "forward"|"backward"}`` picks a window (any of the
+    dataset, an integer) and a direction; other option keys raise ``ValueError``.
 
     ## Episode End
 
@@ -83,7 +108,8 @@ class KalPoseEnv(gym.Env[ObsType, npt.NDArray[np.float32]]):
 
     ``info`` of every step describes the frame the action estimated: ``gt`` (4,), ``depth``,
     ``occlusion``, ``truncation``, ``detected``, ``frame`` (index in forward time), ``index``
-    (window), ``direction`` and ``ids`` (source, sequence, track, first frame).
+    (window), ``direction``, ``ids`` (source, sequence, track, first frame) and, in sequential
+    mode, ``lap`` (see Starting State).
 
     ## Arguments
 
@@ -102,8 +128,10 @@ class KalPoseEnv(gym.Env[ObsType, npt.NDArray[np.float32]]):
       passed to :func:`~kalpose_env.windows.build_windows` together with any extra keyword
       (``kitti_root``, ``sequences``, ``detections``, ``score_threshold``, ...).
     * ``dataset``: a ready :class:`~kalpose_env.windows.WindowsDataset` (overrides the above).
-    * ``direction``, ``context``, ``sampling``: see above. ``render_mode``: ``ansi`` or
-      ``rgb_array``.
+    * ``direction``, ``context``, ``sampling``, ``shards``: see above. ``render_mode``: ``ansi``
+      or ``rgb_array``.
+    * Any other keyword raises ``TypeError`` naming it (a typo such as ``spilt=`` must not
+      silently give the default split).
 
     ## Version History
 
@@ -125,8 +153,10 @@ class KalPoseEnv(gym.Env[ObsType, npt.NDArray[np.float32]]):
         sampling: str = "sequential",
         render_mode: str | None = None,
         dataset: WindowsDataset | None = None,
+        shards: int = 1,
         **options: Any,
     ) -> None:
+        check_options(options, "KalPoseEnv()")
         for kind, value, valid in (
             ("direction", direction, DIRECTIONS),
             ("context", context, CONTEXTS),
@@ -145,6 +175,11 @@ class KalPoseEnv(gym.Env[ObsType, npt.NDArray[np.float32]]):
         self.context = context
         self.sampling = sampling
         self.render_mode = render_mode
+        if isinstance(shards, bool) or not isinstance(shards, int | np.integer) or shards < 1:
+            raise ValueError(f"shards must be a positive integer, got {shards!r}")
+        if shards > self.dataset.n_windows:
+            raise ValueError(f"shards={shards} is more than the {self.dataset.n_windows} windows")
+        self.shards = int(shards)
         t = self.dataset.window
         self.T = t
         bound = np.float32(POSE_BOUND)
@@ -155,13 +190,16 @@ class KalPoseEnv(gym.Env[ObsType, npt.NDArray[np.float32]]):
                 "window": spaces.Box(-bound, bound, (t, POSE_DIM), np.float32),
                 "window_mask": spaces.Box(0.0, 1.0, (t,), np.float32),
                 "step": spaces.Box(0.0, float(t - 1), (1,), np.float32),
+                "direction": spaces.Box(0.0, 1.0, (1,), np.float32),
             }
         )
         self.action_space = spaces.Box(-bound, bound, (POSE_DIM,), np.float32)
-        # Episode state (set by reset).
+        # Episode state (set by reset). The shard is known after a seeded reset (or when unsharded).
+        self._shard: int | None = 0 if self.shards == 1 else None
         self._next_index = 0
         self._index = -1
         self._ep_direction = direction
+        self._lap: int | None = None
         self._k = 0
         self._meas = np.zeros((t, POSE_DIM), np.float32)
         self._det = np.zeros(t, np.float32)
@@ -177,22 +215,34 @@ class KalPoseEnv(gym.Env[ObsType, npt.NDArray[np.float32]]):
     ) -> tuple[ObsType, dict[str, Any]]:
         super().reset(seed=seed)
         options = options or {}
+        for key in options:
+            if key not in RESET_OPTIONS:
+                raise ValueError(f"unknown reset option {key!r}; valid: {', '.join(RESET_OPTIONS)}")
         if seed is not None:
+            self._shard = int(seed) % self.shards
             self._next_index = 0  # a seeded reset restarts the sequential order: reproducible
         n = self.dataset.n_windows
+        lap: int | None = None
         if "index" in options:
-            index = int(options["index"])
-            if not 0 <= index < n:
-                raise ValueError(f"options['index'] must be in [0, {n}), got {index}")
-        elif self.sampling == "random":
-            index = int(self.np_random.integers(n))
+            index = _window_index(options["index"], n)
         else:
-            index = self._next_index % n
-            self._next_index = index + 1
+            if self._shard is None:
+                raise ValueError(
+                    f"shards={self.shards}: the first reset must be seeded (the env's shard is seed % "
+                    "shards; gymnasium's vector reset(seed=s) and SB3's make_vec_env(seed=s) seed "
+                    "sub-env i with s + i)"
+                )
+            size = len(range(self._shard, n, self.shards))
+            if self.sampling == "random":
+                pos = int(self.np_random.integers(size))
+            else:
+                pos, lap = self._next_index % size, self._next_index // size
+                self._next_index += 1
+            index = self._shard + pos * self.shards
         direction = str(options.get("direction", self.direction))
         if direction not in DIRECTIONS:
             raise ValueError(f"unknown direction {direction!r}; valid: {', '.join(DIRECTIONS)}")
-        self._index, self._ep_direction, self._k = index, direction, 0
+        self._index, self._ep_direction, self._k, self._lap = index, direction, 0, lap
         t = self.T
         self._order = np.arange(t) if direction == "forward" else np.arange(t - 1, -1, -1)
         ds = self.dataset
@@ -208,7 +258,10 @@ class KalPoseEnv(gym.Env[ObsType, npt.NDArray[np.float32]]):
             self._win = np.zeros((t, POSE_DIM), np.float32)
             self._mask = np.zeros(t, np.float32)
             self._reveal(0)
-        return self._obs(), {"index": index, "direction": direction, "ids": ds.ids(index)}
+        info: dict[str, Any] = {"index": index, "direction": direction, "ids": ds.ids(index)}
+        if lap is not None:
+            info["lap"] = lap
+        return self._obs(), info
 
     def _reveal(self, k: int) -> None:
         self._win[k] = self._meas[k]
@@ -222,6 +275,7 @@ class KalPoseEnv(gym.Env[ObsType, npt.NDArray[np.float32]]):
             "window": self._win.copy(),
             "window_mask": self._mask.copy(),
             "step": np.array([k], dtype=np.float32),
+            "direction": np.array([float(self._ep_direction == "backward")], dtype=np.float32),
         }
 
     def step(self, action: npt.ArrayLike) -> tuple[ObsType, SupportsFloat, bool, bool, dict[str, Any]]:
@@ -229,13 +283,12 @@ class KalPoseEnv(gym.Env[ObsType, npt.NDArray[np.float32]]):
             raise RuntimeError("call reset() before step()")
         if self._k >= self.T:
             raise RuntimeError("the episode has terminated; call reset()")
-        a = np.asarray(action, dtype=np.float64)
-        if a.shape != (POSE_DIM,):
-            a = a.reshape(-1) if a.size == POSE_DIM else a
-            if a.shape != (POSE_DIM,):
-                raise ValueError(
-                    f"action must have shape ({POSE_DIM},) = {list(POSE_FIELDS)}, got {np.shape(action)}"
-                )
+        given = np.asarray(action)
+        if given.shape != (POSE_DIM,):
+            raise ValueError(f"action must have shape ({POSE_DIM},) = {list(POSE_FIELDS)}, got {given.shape}")
+        if given.dtype.kind not in "iuf":
+            raise ValueError(f"action must be real numbers (float or int), got dtype {given.dtype}")
+        a = given.astype(np.float64)
         if not np.all(np.isfinite(a)):
             raise ValueError(f"action must be finite, got {a.tolist()}")
         a = np.clip(a, -POSE_BOUND, POSE_BOUND)
@@ -257,6 +310,8 @@ class KalPoseEnv(gym.Env[ObsType, npt.NDArray[np.float32]]):
             "direction": self._ep_direction,
             "ids": ds.ids(i),
         }
+        if self._lap is not None:
+            info["lap"] = self._lap
         self._k = k + 1
         terminated = self._k >= self.T
         if terminated:
@@ -293,6 +348,19 @@ class KalPoseEnv(gym.Env[ObsType, npt.NDArray[np.float32]]):
         if self.render_mode == "ansi":
             return ansi_row(view)
         return birdseye(view)
+
+
+def _window_index(value: Any, n: int) -> int:
+    """``options["index"]`` as a window index in [0, n): an integer (2.7 or True is refused)."""
+    if isinstance(value, bool | np.bool_):
+        raise ValueError(f"options['index'] must be an integer, got {value!r}")
+    try:
+        index = operator.index(value)
+    except TypeError:
+        raise ValueError(f"options['index'] must be an integer, got {value!r}") from None
+    if not 0 <= index < n:
+        raise ValueError(f"options['index'] must be in [0, {n}), got {index}")
+    return index
 
 
 class BidirectionalEpisodes(gym.Wrapper[ObsType, npt.NDArray[np.float32], ObsType, npt.NDArray[np.float32]]):

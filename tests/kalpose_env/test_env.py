@@ -220,3 +220,119 @@ def test_render_modes() -> None:
     img = env.render()
     assert isinstance(img, np.ndarray) and img.dtype == np.uint8 and img.ndim == 3 and img.shape[2] == 3
     assert len(np.unique(img.reshape(-1, 3), axis=0)) > 3  # something was drawn
+
+
+# ------------------------------------------------------------------------------------------
+# issue #16: vector envs, shards, seeds and bad input
+# ------------------------------------------------------------------------------------------
+
+
+def _lap0_indices(index_rounds: list[list[int]], lap_rounds: list[list[int]]) -> list[int]:
+    pairs = zip(index_rounds, lap_rounds, strict=True)
+    return [i for row, laps in pairs for i, lap in zip(row, laps, strict=True) if lap == 0]
+
+
+@pytest.mark.parametrize("seed", [0, 5])
+def test_gym_make_vec_shards_cover_each_window_exactly_once(seed: int) -> None:
+    n = 3
+    vec = gym.make_vec("KalPose-v0", num_envs=n, vectorization_mode="sync", shards=n, **LG)
+    try:
+        obs, info = vec.reset(seed=seed)
+        n_windows = vec.envs[0].unwrapped.dataset.n_windows  # type: ignore[attr-defined]
+        rounds = -(-n_windows // n)
+        idx, laps = [list(info["index"])], [list(info["lap"])]
+        assert len(set(idx[0])) == n  # the sub-envs start on different windows
+        for _ in range(rounds - 1):
+            for _ in range(20):
+                obs, _, term, _, info = vec.step(obs["measurement"])
+            assert term.all()
+            obs, _, _, _, info = vec.step(obs["measurement"])  # NEXT_STEP autoreset: the reset step
+            idx.append(list(info["index"]))
+            laps.append(list(info["lap"]))
+        assert sorted(_lap0_indices(idx, laps)) == list(range(n_windows))
+    finally:
+        vec.close()
+
+
+def test_sb3_make_vec_env_shards_cover_each_window_exactly_once() -> None:
+    from stable_baselines3.common.env_util import make_vec_env
+
+    n = 4
+    venv = make_vec_env("KalPose-v0", n_envs=n, seed=7, env_kwargs={"shards": n, **LG})
+    obs = venv.reset()
+    n_windows = venv.envs[0].unwrapped.dataset.n_windows  # type: ignore[attr-defined]
+    idx = [[ri["index"] for ri in venv.reset_infos]]
+    laps = [[ri["lap"] for ri in venv.reset_infos]]
+    for _ in range(-(-n_windows // n) - 1):
+        for _ in range(20):
+            obs, _, done, _ = venv.step(obs["measurement"])
+        assert done.all()
+        idx.append([ri["index"] for ri in venv.reset_infos])
+        laps.append([ri["lap"] for ri in venv.reset_infos])
+    assert sorted(_lap0_indices(idx, laps)) == list(range(n_windows))
+    venv.close()
+
+
+def test_seeded_reset_picks_the_shard_and_unseeded_sharded_reset_refuses() -> None:
+    e = KalPoseEnv(shards=2, **LG)
+    ds = e.dataset
+    obs0, info0 = e.reset(seed=0)
+    obs1, info1 = e.reset(seed=1)
+    assert (info0["index"], info1["index"]) == (0, 1)
+    assert not np.array_equal(obs0["window"], obs1["window"])
+    assert [e.reset()[1]["index"] for _ in range(3)] == [3, 5, 7]
+    np.testing.assert_allclose(e.reset(seed=3)[0]["window"], ds.meas[1].astype(np.float32))
+    with pytest.raises(ValueError, match="first reset must be seeded"):
+        KalPoseEnv(shards=2, **LG).reset()
+    with pytest.raises(ValueError, match="shards must be a positive integer"):
+        KalPoseEnv(shards=0, **LG)
+    with pytest.raises(ValueError, match="more than the"):
+        KalPoseEnv(shards=10**6, **LG)
+
+
+def test_random_sampling_seeds_give_different_episodes() -> None:
+    e = KalPoseEnv(sampling="random", **LG)
+    windows = [e.reset(seed=s)[0]["window"] for s in (0, 1)]
+    assert not np.array_equal(windows[0], windows[1])
+    vec = gym.make_vec("KalPose-v0", num_envs=3, vectorization_mode="sync", sampling="random", shards=3, **LG)
+    try:
+        _, info = vec.reset(seed=0)
+        assert len(set(info["index"].tolist())) == 3
+        assert all(i % 3 == j for j, i in enumerate(info["index"]))  # each from its own shard
+    finally:
+        vec.close()
+
+
+def test_unknown_env_keyword_raises_type_error() -> None:
+    with pytest.raises(TypeError, match="KalPoseEnv\\(\\) got an unexpected keyword argument 'spilt'"):
+        gym.make("KalPose-v0", spilt="subval", **LG)
+
+
+def test_actions_are_not_reshaped_or_cast_and_index_must_be_an_integer() -> None:
+    env = KalPoseEnv(**LG)
+    env.reset(options={"index": 0})
+    with pytest.raises(ValueError, match=r"shape \(4,\).*got \(2, 2\)"):
+        env.step(np.zeros((2, 2)))
+    with pytest.raises(ValueError, match=r"shape \(4,\).*got \(1, 4\)"):
+        env.step(np.zeros((1, 4)))
+    with pytest.raises(ValueError, match=r"real numbers.*complex128"):
+        env.step(np.array([1 + 5j, 0, 0, 0]))
+    with pytest.raises(ValueError, match=r"real numbers.*bool"):
+        env.step(np.ones(4, dtype=bool))
+    assert env.step(np.arange(4))[0]["step"][0] == 1.0  # integers are numbers
+    with pytest.raises(ValueError, match=r"options\['index'\] must be an integer, got 2.7"):
+        env.reset(options={"index": 2.7})
+    with pytest.raises(ValueError, match="must be an integer, got True"):
+        env.reset(options={"index": True})
+    assert env.reset(options={"index": np.int64(2)})[1]["index"] == 2
+    with pytest.raises(ValueError, match="unknown reset option 'idx'"):
+        env.reset(options={"idx": 2})
+
+
+def test_observation_carries_the_stream_direction() -> None:
+    for direction, value in (("forward", 0.0), ("backward", 1.0)):
+        env = KalPoseEnv(direction=direction, **LG)
+        obs, _ = env.reset(options={"index": 0})
+        assert obs["direction"].tolist() == [value] and env.observation_space.contains(obs)
+    obs, _ = KalPoseEnv(**LG).reset(options={"index": 0, "direction": "backward"})
+    assert obs["direction"].tolist() == [1.0]

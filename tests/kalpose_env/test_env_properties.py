@@ -44,7 +44,7 @@ def test_valid_actions_give_finite_rewards_and_obs(action: np.ndarray, index: in
 def test_any_action_steps_or_raises_value_error(action: object) -> None:
     ENV.reset(options={"index": 0})
     a = np.asarray(action, dtype=np.float64)
-    ok_shape = a.size == 4
+    ok_shape = a.shape == (4,)  # a (2, 2) or (1, 4) array is refused, never reshaped (issue #16)
     ok_values = ok_shape and bool(np.all(np.isfinite(a)))
     if ok_values:
         _, r, *_ = ENV.step(action)
