@@ -16,8 +16,14 @@ The modules, in import order (each imports only the ones above it):
 * :mod:`agents.kalman.fit` — noise fitting (ML, paper loss), ``fit_and_store`` and its CLI.
 * :mod:`agents.kalman.agent` — the agents ``kf-cv``, ``kf-ca``, ``rts-cv``, ``kf-cv-tuned``,
   ``rts-cv-tuned``, ``kf-true``, ``rts-true`` (registered on import).
+* :mod:`agents.kalman.fastfit` — the same noise fits with exact (autograd) gradients, reused by
+  data hash.
+* :mod:`agents.kalman.robust` (engine: AR(1) error states, heavy-tail weights, yaw clean-up),
+  :mod:`agents.kalman.robust_fit` (its model fitted on subtrain) and
+  :mod:`agents.kalman.robust_agent` — ``rts-robust-tuned``, ``kf-robust-tuned``.
 """
 
+from agents.kalman import robust_agent as _robust_agent  # noqa: F401  (registers the robust agents)
 from agents.kalman.agent import KalmanAgent, make_model_based, make_true, make_tuned
 from agents.kalman.equations import UpdateResult, kf_predict, kf_step, kf_update
 from agents.kalman.estimate import estimate_poses

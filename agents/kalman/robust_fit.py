@@ -1,0 +1,400 @@
+"""The robust smoother's model, fitted on training windows, and its pose estimates.
+
+:class:`RobustSwitches` turns each piece of :mod:`agents.kalman.robust` on or off (the ablation):
+
+* ``ar1`` — AR(1) measurement-error states (coloured detector noise);
+* ``heavy_tail`` — the two-state scale mixture estimated in the forward pass (IRLS weights);
+* ``motion`` — ``"ca"``: constant acceleration for x, y, z and constant yaw rate, ``"cv"``:
+  constant velocity and a yaw random walk (the plain model's);
+* ``bias`` — depth-dependent relative depth bias removed at the estimated depth,
+  ``z ← ẑ / (1 + b(z̄))``;
+* ``yaw_clean`` — flips and yaw outliers resolved by consistency with the neighbouring frames
+  (:func:`~agents.kalman.robust.clean_yaw`) before smoothing; off: AB3DMOT's flip turn.
+
+Every switch off is the plain model-based smoother with the scenario's fitted CV noise
+(:class:`~agents.kalman.robust.PlainR`: identical to ``rts-cv-tuned`` / ``kf-cv-tuned``).
+
+:func:`fit_robust` fits everything on training windows (the scenario's ``subtrain``) from their
+ground truth: per depth bin (``DEPTH_EDGES``) the median relative depth error (the bias) and the
+robust (1.4826·MAD) std of each axis's error; the lag-1 correlation ρ of the normalised errors;
+the tail probability and scale by EM on the pooled normalised x, y, z errors (and the persistence
+from the tail posteriors); the motion prior's initial velocity / acceleration spread from the
+ground-truth trajectories; and the motion prior's process noise q per axis by a grid search of
+the smoother's own error on the training windows. Estimates run two passes: the error stds are
+read at the measured depth first, then at the smoothed depth.
+
+The oracle (:mod:`agents.kalman.oracle`) passes the detector's true per-frame error model
+through ``known`` (:class:`KnownErrors`) instead of the fitted one.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field, replace
+from typing import Any, Final
+
+import numpy as np
+import numpy.typing as npt
+
+from agents.inputs import check_windows
+from agents.kalman.models import KFNoise
+from agents.kalman.robust import AxisResult, PlainR, TailModel, axis_filter, clean_yaw, motion_blocks
+from kalpose_env.geometry import DT, POSE_DIM, YAW, Z, wrap_angle
+
+FloatArray = npt.NDArray[np.float64]
+BoolArray = npt.NDArray[np.bool_]
+LOG = logging.getLogger(__name__)
+#: Depth bin edges (m) of the fitted error profiles; values sit at the bin centres.
+DEPTH_EDGES: Final[tuple[float, ...]] = (0.0, 10.0, 20.0, 30.0, 40.0, 50.0, 60.0, 80.0, 200.0)
+_Q_GRID: Final[FloatArray] = np.geomspace(1 / 1024, 4, 13)
+_WHITE: Final[float] = 0.1
+
+
+@dataclass(frozen=True)
+class RobustSwitches:
+    """Which pieces are on (module docstring)."""
+
+    ar1: bool = True
+    heavy_tail: bool = True
+    motion: str = "cv"
+    bias: bool = True
+    yaw_clean: bool = True
+
+    @property
+    def plain(self) -> bool:
+        return not (self.ar1 or self.heavy_tail or self.bias or self.yaw_clean) and self.motion == "cv"
+
+    def orders(self) -> tuple[int, ...]:
+        return (2, 2, 2, 1) if self.motion == "ca" else (1, 1, 1, 0)
+
+
+@dataclass(frozen=True)
+class RobustModel:
+    """A fitted robust smoother. Profiles are values at the depth-bin centres.
+
+    ``sigma`` (4, B): core error std per axis (x, y in m; z relative to depth; yaw in rad),
+    ``bias`` (B,): relative depth bias, ``rho`` (4,), ``q`` (4,) process noise, ``init_var``
+    (4, 2) prior variance of (velocity, acceleration), ``tail``; ``plain`` the CV noise of the
+    every-switch-off model.
+    """
+
+    switches: RobustSwitches
+    centres: FloatArray
+    sigma: FloatArray
+    bias: FloatArray
+    rho: FloatArray
+    q: FloatArray
+    init_var: FloatArray
+    tail: TailModel
+    plain: KFNoise | None = None
+    info: dict[str, Any] = field(default_factory=dict)
+
+    def sigma_at(self, depth: FloatArray) -> FloatArray:
+        """(…, 4) absolute error stds at depths (…): z's relative std times the depth."""
+        d = np.clip(np.nan_to_num(depth, nan=20.0), 1.0, None)
+        out = np.stack([np.interp(d, self.centres, self.sigma[a]) for a in range(POSE_DIM)], axis=-1)
+        out[..., Z] *= d
+        return out
+
+    def bias_at(self, depth: FloatArray) -> FloatArray:
+        return np.interp(np.clip(np.nan_to_num(depth, nan=20.0), 1.0, None), self.centres, self.bias)
+
+
+@dataclass(frozen=True)
+class KnownErrors:
+    """The detector's true per-frame error model (the oracle's; every array (N, T) or (N, T, 4)):
+    ``sigma`` absolute error std per axis at the true error scale (tail and occlusion included,
+    a function of depth evaluated by ``sigma_fn``), ``yaw_offset`` the flip / outlier offset,
+    ``rho`` (4,), relative depth ``bias_fn`` and ``ray_coupling`` γ."""
+
+    scale: FloatArray
+    yaw_offset: FloatArray
+    rho: FloatArray
+    sigma_fn: Any
+    bias_fn: Any
+    ray_coupling: float
+    dims_h: FloatArray
+
+
+def _bins(depth: FloatArray) -> npt.NDArray[np.intp]:
+    return np.clip(np.searchsorted(np.asarray(DEPTH_EDGES), depth, side="right") - 1, 0, len(DEPTH_EDGES) - 2)
+
+
+def _mad(v: FloatArray) -> float:
+    return float(1.4826 * np.median(np.abs(v - np.median(v)))) if len(v) else float("nan")
+
+
+def _ffill(a: FloatArray, ok: BoolArray) -> FloatArray:
+    """Along T: values where ``ok``, else the last (or, before the first, the next) ok value."""
+    t = ok.shape[1]
+    idx = np.where(ok, np.arange(t), 0)
+    idx = np.maximum.accumulate(idx, axis=1)
+    first = np.argmax(ok, axis=1)
+    idx = np.where(np.arange(t)[None, :] < first[:, None], first[:, None], idx)
+    return np.take_along_axis(a, idx, axis=1)
+
+
+def estimate_robust(
+    model: RobustModel,
+    meas: npt.ArrayLike,
+    detected: npt.ArrayLike,
+    *,
+    smoother: bool = True,
+    known: KnownErrors | None = None,
+) -> FloatArray:
+    """Poses (N, T, 4) of the robust smoother (``smoother=False``: the causal filter)."""
+    z, valid = check_windows(meas, detected)
+    sw = model.switches
+    if sw.plain and known is None:
+        assert model.plain is not None
+        nz = model.plain
+        F, Q, _ = motion_blocks((1, 1, 1, 0), np.asarray(nz.q_std), None)
+        iv = np.ones((POSE_DIM, 2))
+        iv[:3, 1] = np.asarray(nz.init_vel_std[:3]) ** 2
+        res = axis_filter(
+            z,
+            np.repeat(valid[..., None], POSE_DIM, axis=2),
+            F,
+            Q,
+            iv,
+            plain=PlainR(np.asarray(nz.r_std), np.asarray(nz.r_depth)),
+            wrap_yaw=True,
+            heading_flip=True,
+            smoother=smoother,
+        )
+        return _poses(res.xs if smoother else res.x, res.started, smoother)
+    v4 = np.repeat(valid[..., None], POSE_DIM, axis=2)
+    zc = z.copy()
+    # yaw: flips and outliers
+    if known is not None:
+        zc[..., YAW] = np.unwrap(np.where(valid, wrap_angle(z[..., YAW] - known.yaw_offset), 0.0), axis=1)
+        zc[..., YAW] = _ffill(zc[..., YAW], valid)
+        zc[..., YAW] = np.unwrap(zc[..., YAW], axis=1)
+        wrap_yaw, flip = False, False
+    elif sw.yaw_clean:
+        yc, good, _ = clean_yaw(z[..., YAW], valid, causal=not smoother)
+        zc[..., YAW] = yc
+        v4[..., YAW] = good
+        wrap_yaw, flip = False, False
+    else:
+        wrap_yaw, flip = True, True
+    orders = sw.orders()
+    F, Q, s = motion_blocks(orders, model.q, model.rho if (sw.ar1 or known is not None) else None)
+    iv = np.ones((POSE_DIM, s))
+    for a, p in enumerate(orders):
+        for j in range(1, p + 1):
+            iv[a, j] = model.init_var[a, j - 1]
+    ar = sw.ar1 or known is not None
+    depth = np.where(valid, z[..., Z], np.nan)
+    depth = _ffill(np.nan_to_num(depth, nan=20.0), valid)
+    res: AxisResult | None = None
+    for _ in range(2):
+        zz = zc.copy()
+        if known is not None:
+            b = known.bias_fn(depth)
+            zz[..., Z] = z[..., Z] / (1.0 + b)
+            sig = known.sigma_fn(depth) * known.scale[..., None]
+            eps = z[..., Z] / np.maximum(depth, 1e-3) - 1.0  # relative depth error at the estimate
+            g = known.ray_coupling
+            zz[..., 0] = z[..., 0] - g * eps * z[..., 0] / (1.0 + g * eps)
+            zz[..., 1] = z[..., 1] - g * eps * (z[..., 1] - 0.5 * known.dims_h) / (1.0 + g * eps)
+            white = 1e-3
+        else:
+            if sw.bias:
+                zz[..., Z] = z[..., Z] / (1.0 + model.bias_at(depth))
+            sig = model.sigma_at(depth)
+            white = _WHITE if ar else 1.0
+        if ar:
+            c = sig * np.sqrt(1.0 - white)
+            r = sig**2 * white
+        else:
+            c, r = None, sig**2
+        tail = model.tail if (sw.heavy_tail and known is None) else None
+        res = axis_filter(
+            zz,
+            v4,
+            F,
+            Q,
+            iv,
+            c=c,
+            r=r,
+            ar=ar,
+            tail=tail,
+            wrap_yaw=wrap_yaw,
+            heading_flip=flip,
+            smoother=smoother,
+        )
+        xs = res.xs if smoother else res.x
+        assert xs is not None
+        new_depth = xs[..., Z, 0]
+        depth = np.where(res.started[..., Z], np.clip(new_depth, 1.0, None), depth)
+    assert res is not None
+    return _poses(res.xs if smoother else res.x, res.started, smoother)
+
+
+def _poses(x: FloatArray | None, started: BoolArray, smoother: bool) -> FloatArray:
+    """Poses (N, T, 4) from per-axis means: position states, yaw wrapped; frames before an axis
+    starts take its first estimate (filter) or the backward prediction (smoother); axes never
+    started give 0."""
+    assert x is not None
+    pose = x[..., 0].copy()
+    n, t, _ = pose.shape
+    if not smoother:
+        for a in range(POSE_DIM):
+            st = started[..., a]
+            has = st.any(1)
+            first = np.argmax(st, axis=1)
+            fp = pose[np.arange(n), first, a]
+            pre = np.arange(t)[None, :] < first[:, None]
+            pose[..., a] = np.where(pre, fp[:, None], pose[..., a])
+            pose[~has, :, a] = 0.0
+    else:
+        for a in range(POSE_DIM):
+            has = started[..., a].any(1)
+            pose[~has, :, a] = 0.0
+    pose[..., YAW] = wrap_angle(pose[..., YAW])
+    return np.nan_to_num(pose)
+
+
+# --------------------------------------------------------------------------------------------
+# fitting
+# --------------------------------------------------------------------------------------------
+
+
+def error_profiles(
+    meas: FloatArray, detected: BoolArray, gt: FloatArray
+) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+    """``(centres (B,), sigma (4, B), bias (B,), normalised errors (N, T, 4))`` from GT (module doc)."""
+    edges = np.asarray(DEPTH_EDGES)
+    nb = len(edges) - 1
+    d = gt[..., Z]
+    e = meas - gt
+    e[..., YAW] = wrap_angle(e[..., YAW])
+    rel = e[..., Z] / np.maximum(d, 1e-3)
+    b = _bins(d)
+    sigma = np.full((POSE_DIM, nb), np.nan)
+    bias = np.zeros(nb)
+    centres = np.zeros(nb)
+    core_yaw = detected & (np.abs(e[..., YAW]) < np.deg2rad(20))
+    for i in range(nb):
+        m = detected & (b == i)
+        centres[i] = float(np.median(d[m])) if m.sum() > 20 else 0.5 * (edges[i] + edges[i + 1])
+        if m.sum() > 20:
+            bias[i] = float(np.median(rel[m]))
+            sigma[0, i] = _mad(e[..., 0][m])
+            sigma[1, i] = _mad(e[..., 1][m])
+            sigma[2, i] = _mad(rel[m])
+        my = core_yaw & (b == i)
+        if my.sum() > 20:
+            sigma[YAW, i] = _mad(e[..., YAW][my])
+    for a in range(POSE_DIM):  # empty bins: nearest filled value
+        ok = np.isfinite(sigma[a])
+        sigma[a] = np.interp(centres, centres[ok], sigma[a][ok])
+    bias = np.where(np.isfinite(bias), bias, 0.0)
+    sg = np.stack([np.interp(np.clip(d, 1, None), centres, sigma[a]) for a in range(POSE_DIM)], -1)
+    r = np.empty_like(e)
+    r[..., 0] = e[..., 0] / sg[..., 0]
+    r[..., 1] = e[..., 1] / sg[..., 1]
+    r[..., Z] = (rel - np.interp(np.clip(d, 1, None), centres, bias)) / sg[..., Z]
+    r[..., YAW] = np.where(core_yaw, e[..., YAW] / sg[..., YAW], np.nan)
+    r[~detected] = np.nan
+    return centres, sigma, bias, r
+
+
+def fit_tail(r: FloatArray, iters: int = 50) -> TailModel:
+    """EM of the two-scale mixture on pooled normalised x, y, z errors (core scale 1)."""
+    rr = r[..., :3]
+    ok = np.all(np.isfinite(rr), axis=-1)
+    d2 = np.where(ok, np.sum(np.nan_to_num(rr) ** 2, axis=-1), 0.0)
+    pi, s = 0.1, 3.0
+    g = np.zeros_like(d2)
+    for _ in range(iters):
+        l1 = -0.5 * d2
+        l2 = -3 * np.log(s) - 0.5 * d2 / s**2
+        lr = np.log(1 - pi) + l1 - np.log(pi) - l2
+        g = np.where(ok, 1.0 / (1.0 + np.exp(np.clip(lr, -700, 700))), 0.0)
+        pi = float(np.clip(g[ok].mean(), 1e-3, 0.5))
+        s = float(np.clip(np.sqrt((g * d2).sum() / (3 * max(g.sum(), 1e-9))), 1.2, 20.0))
+    both = ok[:, 1:] & ok[:, :-1]
+    joint = float((g[:, 1:] * g[:, :-1])[both].mean()) if both.any() else pi * pi
+    lam = float(np.clip((joint - pi * pi) / max(pi - pi * pi, 1e-9), 0.0, 0.95))
+    return TailModel(pi, s, lam)
+
+
+def lag1_rho(r: FloatArray, clip: float = 2.5) -> FloatArray:
+    """Lag-1 correlation per axis of normalised errors, over consecutive core pairs."""
+    out = np.zeros(POSE_DIM)
+    for a in range(POSE_DIM):
+        u, v = r[:, :-1, a], r[:, 1:, a]
+        ok = np.isfinite(u) & np.isfinite(v) & (np.abs(u) < clip) & (np.abs(v) < clip)
+        den = max(float(np.sqrt(np.sum(u[ok] ** 2) * np.sum(v[ok] ** 2))), 1e-12)
+        out[a] = float(np.clip(np.sum(u[ok] * v[ok]) / den, 0.0, 0.95))
+    return out
+
+
+def axis_scores(est: FloatArray, gt: FloatArray, detected: BoolArray) -> FloatArray:
+    """Per-axis scores the grid search minimises: mean |Δ_a| / ‖t‖ (x, y, z) and the mean
+    yaw error clipped at 20° over detected frames."""
+    d = est - gt
+    norm = np.linalg.norm(gt[..., :3], axis=-1)
+    out = np.empty(POSE_DIM)
+    for a in range(3):
+        out[a] = float((np.abs(d[..., a]) / np.maximum(norm, 1e-3))[detected].mean())
+    out[YAW] = float(np.minimum(np.abs(wrap_angle(d[..., YAW])), np.deg2rad(20))[detected].mean())
+    return out
+
+
+def fit_robust(
+    meas: npt.ArrayLike,
+    detected: npt.ArrayLike,
+    gt: npt.ArrayLike,
+    switches: RobustSwitches,
+    *,
+    plain: KFNoise | None = None,
+    known: KnownErrors | None = None,
+    smoother: bool = True,
+    grid: FloatArray = _Q_GRID,
+) -> RobustModel:
+    """Fit a :class:`RobustModel` on training windows (module docstring)."""
+    t0 = time.perf_counter()
+    z, valid = check_windows(meas, detected)
+    g = np.asarray(gt, dtype=np.float64)
+    centres, sigma, bias, r = error_profiles(z, valid, g)
+    rho = lag1_rho(r)
+    tail = fit_tail(r)
+    vel = np.diff(g, axis=1) / DT
+    vel[..., YAW] = wrap_angle(np.diff(g[..., YAW], axis=1)) / DT
+    acc = np.diff(vel, axis=1) / DT
+    init_var = np.stack([np.var(vel.reshape(-1, 4), axis=0), np.var(acc.reshape(-1, 4), axis=0)], -1)
+    init_var = np.maximum(init_var, 1e-6)
+    # a starting q per axis from the ground truth's own accelerations / jerks
+    orders = switches.orders()
+    q0 = np.empty(POSE_DIM)
+    for a, p in enumerate(orders):
+        if p == 2:
+            q0[a] = np.std(np.diff(acc[..., a], axis=1))  # acceleration change per step
+        elif p == 1:
+            q0[a] = np.std(acc[..., a]) * 1.0
+        else:
+            q0[a] = np.std(vel[..., a]) * DT
+    q0 = np.maximum(q0, 1e-4)
+    model = RobustModel(switches, centres, sigma, bias, rho, q0, init_var, tail, plain)
+    if switches.plain and known is None:
+        return model
+    scores = np.empty((len(grid), POSE_DIM))
+    for i, f in enumerate(grid):
+        est = estimate_robust(replace(model, q=q0 * f), z, valid, smoother=smoother, known=known)
+        scores[i] = axis_scores(est, g, np.asarray(detected, dtype=bool))
+    best = np.argmin(scores, axis=0)
+    q = q0 * grid[best]
+    LOG.info(
+        "robust fit %s: q %s (grid index %s), rho %s, tail %s, %.1f s",
+        switches,
+        np.round(q, 4),
+        best,
+        np.round(rho, 3),
+        tail,
+        time.perf_counter() - t0,
+    )
+    return replace(model, q=q, info={"grid_best": best.tolist(), "seconds": time.perf_counter() - t0})

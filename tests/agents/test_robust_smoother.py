@@ -1,0 +1,127 @@
+"""The robust smoother (agents.kalman.robust*): plain when every switch is off, AR(1) states
+against a closed form, heavy-tail weights reject an outlier, the yaw clean-up fixes flips."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from agents import make_agent
+from agents.kalman.params import load_tuned
+from agents.kalman.robust import TailModel, axis_filter, clean_yaw, motion_blocks
+from agents.kalman.robust_fit import RobustSwitches, estimate_robust, fit_robust
+from kalpose_env.geometry import POSE_DIM
+from kalpose_env.windows import build_windows
+
+OFF = RobustSwitches(ar1=False, heavy_tail=False, motion="cv", bias=False, yaw_clean=False)
+
+
+@pytest.fixture(scope="module")
+def mono():  # type: ignore[no-untyped-def]
+    return build_windows("kitti", "mono", split="subval", seed=0).spread(300)
+
+
+@pytest.mark.parametrize("smoother", [True, False])
+def test_every_switch_off_is_the_plain_tuned_filter(mono, smoother):  # type: ignore[no-untyped-def]
+    plain, _ = load_tuned("kitti-mono", "cv", "paper-rts" if smoother else "paper-kf")  # type: ignore[misc]
+    model = fit_robust(mono.meas, mono.detected, mono.gt, OFF, plain=plain)
+    got = estimate_robust(model, mono.meas, mono.detected, smoother=smoother)
+    ref = make_agent("rts-cv-tuned" if smoother else "kf-cv-tuned", scenario="kitti-mono").estimate(mono)
+    np.testing.assert_allclose(got, ref, rtol=0, atol=1e-10)
+
+
+def _ar1_dense(z, c, r, rho, q, dt, p_var0):  # type: ignore[no-untyped-def]
+    """Closed form: the Gaussian posterior mean of a CV trajectory + unit AR(1) error by one
+    dense GLS solve over the whole window (state [p_0, v_0, u_0 … u_{T-1}] plus process noise)."""
+    t = len(z)
+    # stack the joint Gaussian of (p_k, v_k, u_k) for all k from the state-space recursion
+    d = 3
+    F = np.array([[1, dt, 0], [0, 1, 0], [0, 0, rho]])
+    g = np.array([dt**2 / 2, dt])
+    Q = np.zeros((3, 3))
+    Q[:2, :2] = q**2 * np.outer(g, g)
+    Q[2, 2] = 1 - rho**2
+    P0 = np.diag([p_var0, 10.0**2, 1.0])
+    cov = np.zeros((t * d, t * d))
+    blocks = [P0]
+    for _ in range(1, t):
+        blocks.append(F @ blocks[-1] @ F.T + Q)
+    for i in range(t):
+        for j in range(i, t):
+            cij = np.linalg.matrix_power(F, j - i) @ blocks[i]
+            cov[j * d : (j + 1) * d, i * d : (i + 1) * d] = cij
+            cov[i * d : (i + 1) * d, j * d : (j + 1) * d] = cij.T
+    H = np.zeros((t, t * d))
+    for k in range(t):
+        H[k, k * d] = 1.0
+        H[k, k * d + 2] = c[k]
+    mean = np.zeros(t * d)
+    mean[0::d] = z[0]  # F^k m0 with m0 = [z_0, 0, 0]
+    S = H @ cov @ H.T + np.diag(r)
+    post = mean + cov @ H.T @ np.linalg.solve(S, z - H @ mean)
+    return post[0::d]
+
+
+def test_ar1_smoother_equals_the_dense_gaussian_posterior():
+    rng = np.random.default_rng(3)
+    t, rho, q, dt = 15, 0.7, 0.8, 0.1
+    z = np.cumsum(rng.normal(0, 0.2, t)) + 5.0
+    c = rng.uniform(0.2, 0.6, t)
+    r = rng.uniform(0.01, 0.05, t)
+    orders = (1, 1, 1, 1)
+    F, Q, s = motion_blocks(orders, np.full(POSE_DIM, q), np.full(POSE_DIM, rho), dt)
+    iv = np.ones((POSE_DIM, s))
+    iv[:, 1] = 10.0**2
+    Z = np.repeat(z[None, :, None], POSE_DIM, axis=2)
+    res = axis_filter(
+        Z,
+        np.ones((1, t, POSE_DIM), bool),
+        F,
+        Q,
+        iv,
+        c=np.repeat(c[None, :, None], POSE_DIM, 2),
+        r=np.repeat(r[None, :, None], POSE_DIM, 2),
+        ar=True,
+        pos_var0=1e4,
+    )
+    assert res.xs is not None
+    ref = _ar1_dense(z, c, r, rho, q, dt, 1e4)
+    np.testing.assert_allclose(res.xs[0, :, 0, 0], ref, rtol=0, atol=1e-7)
+
+
+def test_heavy_tail_weights_reject_an_injected_outlier():
+    rng = np.random.default_rng(0)
+    n, t = 200, 20
+    truth = np.linspace(10, 12, t)
+    z = truth[None, :, None] + rng.normal(0, 0.1, (n, t, POSE_DIM))
+    z[:, 10, :3] += 2.0  # an outlier frame on x, y, z of every window
+    F, Q, s = motion_blocks((1, 1, 1, 1), np.full(POSE_DIM, 0.5), None)
+    iv = np.ones((POSE_DIM, s))
+    iv[:, 1] = 4.0
+    common = dict(r=np.full((n, t, POSE_DIM), 0.01), pos_var0=1e4)
+    v = np.ones((n, t, POSE_DIM), bool)
+    plain = axis_filter(z, v, F, Q, iv, **common)  # type: ignore[arg-type]
+    robust = axis_filter(z, v, F, Q, iv, tail=TailModel(0.05, 10.0, 0.3), **common)  # type: ignore[arg-type]
+    assert plain.xs is not None and robust.xs is not None
+    e_plain = np.abs(plain.xs[:, 10, 0, 0] - truth[10]).mean()
+    e_rob = np.abs(robust.xs[:, 10, 0, 0] - truth[10]).mean()
+    assert robust.mult[:, 10].mean() > 5.0  # the outlier frame is recognised as a tail frame
+    assert e_rob < 0.25 * e_plain
+
+
+def test_yaw_clean_fixes_injected_flips_and_drops_outliers():
+    rng = np.random.default_rng(1)
+    n, t = 500, 20
+    heading = rng.uniform(-np.pi, np.pi, n)[:, None] + np.linspace(0, 0.3, t)[None, :]
+    meas = heading + rng.normal(0, 0.02, (n, t))
+    flips = rng.random((n, t)) < 0.08
+    outl = ~flips & (rng.random((n, t)) < 0.03)
+    meas = np.where(flips, meas + np.pi, meas)
+    meas = np.where(outl, meas + rng.choice([-1, 1], (n, t)) * rng.uniform(0.6, 2.5, (n, t)), meas)
+    meas = np.mod(meas + np.pi, 2 * np.pi) - np.pi
+    valid = np.ones((n, t), bool)
+    cont, good, flipped = clean_yaw(meas, valid)
+    err = np.abs(np.mod(cont - heading + np.pi, 2 * np.pi) - np.pi)
+    assert np.mean(flipped[flips]) > 0.99 and np.mean(flipped[~flips]) < 0.005
+    assert np.mean(~good[outl]) > 0.9 and np.mean(~good[~outl]) < 0.01
+    assert np.max(err[good]) < 0.2
