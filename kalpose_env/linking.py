@@ -1,0 +1,208 @@
+r"""Detections of one sequence → tracks, without ground truth (what ``kalpose smooth`` filters).
+
+Two ways to link, chosen per row:
+
+* **file track ids** — rows whose ``track_id`` is ≥ 0 are linked by that id (a tracker wrote the
+  file). Two rows of one id in one frame are an error.
+* **association** — rows with ``track_id < 0`` (a per-frame detector, e.g. the PointRCNN files) are
+  linked among themselves frame by frame, as 3D trackers such as AB3DMOT do: every live track
+  predicts its centre ``ĉ`` with constant velocity, and detections ``z`` are matched to predictions
+  with the Hungarian algorithm on the gated, normalised 3D centre distance (an ellipsoidal gate,
+  long along the depth axis because image-based depth errors grow with depth and dominate)::
+
+      d = sqrt((Δx / g)² + (Δy / g)² + (Δz / g_z)²),   g = gate_m,   g_z = max(gate_m, gate_rel · ẑ)
+
+  a pair with ``d > 1`` is never matched. A track detected only once has no velocity yet, so its
+  gates are ``birth_gate_scale · Δ`` times larger (a car at the image border of a turning ego car
+  moves over 2 m a frame across the view). Per track, an α-β filter on the centre ``c`` with velocity
+  ``v`` (Δ frames since its last detection, ``r`` the innovation)::
+
+      ĉ = c + Δ v;    r = z − ĉ;    c ← ĉ + α r;    v ← v + (β / Δ) r
+
+  (a track's second detection sets ``v = (z − c) / Δ`` and ``c = z`` directly). A detection left
+  unmatched starts a new track; a track not matched for more than ``max_gap`` frames ends. New ids
+  start above the file's largest id. Headings play no part (monocular headings flip).
+
+Either way, a track becomes the consecutive frames from its first to its last detection, missed
+frames inside it masked (``detected = False``, measurement 0, as in the windows dataset); a gap of
+more than ``max_gap`` missed frames splits it.
+"""
+
+from __future__ import annotations
+
+from collections import defaultdict
+from dataclasses import dataclass
+from typing import Final
+
+import numpy as np
+import numpy.typing as npt
+from scipy.optimize import linear_sum_assignment
+
+from kalpose_env.geometry import POSE_DIM, TRANSLATION, X, Y, Z
+from kalpose_env.kitti import KittiFormatError, KittiObjects
+
+FloatArray = npt.NDArray[np.float64]
+IntArray = npt.NDArray[np.int64]
+BoolArray = npt.NDArray[np.bool_]
+_NO_MATCH: Final[float] = 1e9
+
+
+@dataclass(frozen=True)
+class LinkSettings:
+    """How detections are linked (module docstring).
+
+    Args:
+        max_gap: missed frames bridged inside a track (more split it; the association ends a
+            track not matched for more than this many frames).
+        gate_m: association gate across the viewing direction (x, y) and floor of the depth gate,
+            metres.
+        gate_rel: depth gate as a fraction of the predicted depth.
+        birth_gate_scale: gate multiplier per frame since the detection of a track seen once.
+        alpha: α of the α-β centre filter (weight of the innovation on the centre).
+        beta: β of the α-β centre filter (weight of the innovation on the velocity).
+    """
+
+    max_gap: int = 5
+    gate_m: float = 2.0
+    gate_rel: float = 0.2
+    birth_gate_scale: float = 2.5
+    alpha: float = 0.5
+    beta: float = 0.1
+
+    def __post_init__(self) -> None:
+        if self.max_gap < 0:
+            raise ValueError(f"max_gap must be >= 0, got {self.max_gap}")
+        if not (self.gate_m > 0 and self.gate_rel >= 0 and self.birth_gate_scale >= 1):
+            raise ValueError(
+                "need gate_m > 0, gate_rel >= 0 and birth_gate_scale >= 1, got "
+                f"{self.gate_m}, {self.gate_rel}, {self.birth_gate_scale}"
+            )
+        if not (0.0 < self.alpha <= 1.0 and 0.0 <= self.beta <= 2.0):
+            raise ValueError(f"need 0 < alpha <= 1 and 0 <= beta <= 2, got {self.alpha}, {self.beta}")
+
+
+@dataclass(frozen=True)
+class LinkedTrack:
+    """One linked object over consecutive frames ``frames`` (L,) of a sequence.
+
+    ``rows`` (L,) is the row (into the file's parsed objects) detected in each frame, −1 where the
+    track was missed; ``meas`` (L, 4) the detected pose (0 where missed); ``detected`` (L,)."""
+
+    sequence: int
+    track_id: int
+    frames: IntArray
+    rows: IntArray
+    meas: FloatArray
+    detected: BoolArray
+
+    def __len__(self) -> int:
+        return len(self.frames)
+
+
+def associate(
+    frame: npt.ArrayLike, pose: npt.ArrayLike, settings: LinkSettings | None = None, first_id: int = 0
+) -> IntArray:
+    """Track ids (from ``first_id``) of detections ``frame`` (n,), ``pose`` (n, 4) of one sequence,
+    by gated constant-velocity association with Hungarian matching (module docstring)."""
+    s = settings or LinkSettings()
+    f = np.asarray(frame, dtype=np.int64)
+    p = np.asarray(pose, dtype=np.float64)
+    ids = np.full(len(f), -1, dtype=np.int64)
+    order = np.argsort(f, kind="stable")
+    bounds = np.flatnonzero(np.diff(f[order])) + 1
+    # live tracks: parallel lists of id, centre, velocity, last frame, number of hits
+    t_id: list[int] = []
+    t_c: list[FloatArray] = []
+    t_v: list[FloatArray] = []
+    t_last: list[int] = []
+    t_hits: list[int] = []
+    next_id = int(first_id)
+    for group in np.split(order, bounds) if len(order) else []:
+        fr = int(f[group[0]])
+        keep = [k for k in range(len(t_id)) if fr - t_last[k] - 1 <= s.max_gap]
+        t_id, t_c, t_v = [t_id[k] for k in keep], [t_c[k] for k in keep], [t_v[k] for k in keep]
+        t_last, t_hits = [t_last[k] for k in keep], [t_hits[k] for k in keep]
+        z = p[group][:, TRANSLATION]
+        matched_det = np.zeros(len(group), dtype=bool)
+        if t_id:
+            dt = fr - np.asarray(t_last, dtype=np.float64)
+            pred = np.stack(t_c) + dt[:, None] * np.stack(t_v)
+            diff = pred[:, None, :] - z[None, :, :]
+            # a track seen once has no velocity yet: its gate grows with the frames since
+            widen = np.where(np.asarray(t_hits) == 1, s.birth_gate_scale * dt, 1.0)[:, None]
+            g = s.gate_m * widen
+            gz = np.maximum(s.gate_m, s.gate_rel * np.abs(pred[:, Z]))[:, None] * widen
+            dist = np.sqrt((diff[..., X] / g) ** 2 + (diff[..., Y] / g) ** 2 + (diff[..., Z] / gz) ** 2)
+            cost = np.where(dist <= 1.0, dist, _NO_MATCH)
+            for r, c in zip(*linear_sum_assignment(cost), strict=True):
+                if cost[r, c] >= _NO_MATCH:
+                    continue
+                matched_det[c] = True
+                ids[group[c]] = t_id[r]
+                d = float(dt[r])
+                if t_hits[r] == 1:
+                    t_v[r] = (z[c] - t_c[r]) / d
+                    t_c[r] = z[c].copy()
+                else:
+                    innov = z[c] - pred[r]
+                    t_c[r] = pred[r] + s.alpha * innov
+                    t_v[r] = t_v[r] + (s.beta / d) * innov
+                t_last[r] = fr
+                t_hits[r] += 1
+        for c in np.flatnonzero(~matched_det):
+            ids[group[c]] = next_id
+            t_id.append(next_id)
+            t_c.append(z[c].copy())
+            t_v.append(np.zeros(3))
+            t_last.append(fr)
+            t_hits.append(1)
+            next_id += 1
+    return ids
+
+
+def link_ids(obj: KittiObjects, settings: LinkSettings | None = None) -> IntArray:
+    """A track id per row of ``obj``: the file's id where ≥ 0, else from :func:`associate` (ids above
+    the file's largest)."""
+    ids = obj.track_id.astype(np.int64).copy()
+    free = ids < 0
+    if free.any():
+        first = int(ids.max(initial=-1)) + 1
+        ids[free] = associate(obj.frame[free], obj.pose[free], settings, first_id=first)
+    return ids
+
+
+def link_tracks(
+    obj: KittiObjects, sequence: int, settings: LinkSettings | None = None, source: str = "detections"
+) -> list[LinkedTrack]:
+    """Tracks of one sequence's rows (module docstring), ordered by id then first frame.
+
+    Raises:
+        KittiFormatError: two rows of one file track id in one frame (``source`` names the file).
+    """
+    s = settings or LinkSettings()
+    ids = link_ids(obj, s)
+    by_id: dict[int, list[int]] = defaultdict(list)
+    for row, tid in enumerate(ids):
+        by_id[int(tid)].append(row)
+    tracks: list[LinkedTrack] = []
+    for tid in sorted(by_id):
+        rows = np.asarray(by_id[tid], dtype=np.int64)
+        rows = rows[np.argsort(obj.frame[rows], kind="stable")]
+        frames = obj.frame[rows]
+        dup = np.flatnonzero(np.diff(frames) == 0)
+        if len(dup):
+            raise KittiFormatError(
+                f"{source}: track id {tid} has two detections in frame {int(frames[dup[0]])}"
+            )
+        breaks = np.flatnonzero(np.diff(frames) - 1 > s.max_gap) + 1
+        for piece in np.split(rows, breaks):
+            fr = obj.frame[piece]
+            span = np.arange(int(fr[0]), int(fr[-1]) + 1, dtype=np.int64)
+            at = fr - fr[0]
+            full_rows = np.full(len(span), -1, dtype=np.int64)
+            full_rows[at] = piece
+            meas = np.zeros((len(span), POSE_DIM))
+            meas[at] = obj.pose[piece]
+            detected = full_rows >= 0
+            tracks.append(LinkedTrack(int(sequence), tid, span, full_rows, meas, detected))
+    return tracks
