@@ -152,7 +152,7 @@ def estimate_robust(
         F, Q, _ = motion_blocks((1, 1, 1, 0), np.asarray(nz.q_std), None)
         iv = np.ones((POSE_DIM, 2))
         iv[:3, 1] = np.asarray(nz.init_vel_std[:3]) ** 2
-        res = axis_filter(
+        res0 = axis_filter(
             z,
             np.repeat(valid[..., None], POSE_DIM, axis=2),
             F,
@@ -163,7 +163,7 @@ def estimate_robust(
             heading_flip=True,
             smoother=smoother,
         )
-        return _poses(res.xs if smoother else res.x, res.started, smoother)
+        return _poses(res0.xs if smoother else res0.x, res0.started, smoother)
     v4 = np.repeat(valid[..., None], POSE_DIM, axis=2)
     zc = z.copy()
     # yaw: flips and outliers
