@@ -12,6 +12,8 @@ easy / moderate / hard, R40 and R11; ``--json`` writes ``{"R40": {"3d@0.7": [e, 
 from __future__ import annotations
 
 import argparse
+import sys
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -72,6 +74,18 @@ def format_ap_table(result: APResult) -> str:
     return "\n".join(lines)
 
 
+def empty_detection_files(detections: Path, sequences: Sequence[int] | None) -> list[str]:
+    """The per-sequence result files (``NNNN.txt``) of ``detections`` — those of ``sequences`` when
+    given — that hold no line at all."""
+    if not Path(detections).is_dir():
+        return []
+    files = sorted(Path(detections).glob("[0-9][0-9][0-9][0-9].txt"))
+    if sequences is not None:
+        want = {f"{int(q):04d}.txt" for q in sequences}
+        files = [f for f in files if f.name in want]
+    return [str(f) for f in files if not f.read_text(encoding="utf-8", errors="replace").strip()]
+
+
 def run_ap(ns: argparse.Namespace) -> int:
     """Handler of ``kalpose ap``: evaluate, print the table, optionally write the JSON."""
     from kalpose_env.atomic import atomic_write_json
@@ -80,6 +94,8 @@ def run_ap(ns: argparse.Namespace) -> int:
     sequences = ns.sequences
     if ns.split is not None:
         sequences = split_sequences(ns.split)
+    for name in empty_detection_files(ns.detections, sequences):
+        print(f"warning: {name} holds no detections (its frames count with no detection)", file=sys.stderr)
     result = evaluate_kitti_ap(gt, ns.detections, sequences)
     print(format_ap_table(result))
     if ns.json is not None:

@@ -251,9 +251,13 @@ def build_parser() -> argparse.ArgumentParser:
     from train.rl_finetune import add_cli as add_finetune_cli
 
     add_finetune_cli(sub)
+    from train.ap_cli import add_ap_parser
     from train.detect_cli import add_detect_parser
+    from train.smooth import add_smooth_parser
 
     add_detect_parser(sub)
+    add_smooth_parser(sub)
+    add_ap_parser(sub)
     return p
 
 

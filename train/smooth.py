@@ -311,8 +311,6 @@ def run_smooth(ns: argparse.Namespace) -> int:
     agent = make_agent(ns.agent, **kwargs)
     settings = SmoothSettings(window=ns.window, link=LinkSettings(max_gap=ns.max_gap))
     stats = smooth_directory(agent, ns.detections, ns.out, ns.sequences, settings)
-    for name in stats.empty_files:
-        print(f"warning: {name} holds no Car detections (copied unchanged)")
     print(stats.summary())
     print(f"wrote {stats.files} files to {ns.out}")
     return 0
