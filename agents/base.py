@@ -12,6 +12,13 @@ Every agent offers two forms that must agree (a test checks it through the env):
   (``window`` where ``window_mask``) and returns the estimate of the current ``step``: exact for
   any agent, O(T) per step. Recursive agents (Kalman filters, RNNs) override it with a true
   one-step update carried in ``state``.
+
+Episode starts: a recursive agent restarts an env's state where ``episode_start`` is set *or* the
+observation's ``step`` is 0 (:func:`episode_starts`). Both are needed: with Gymnasium 1.x's
+default ``NEXT_STEP`` autoreset the obvious loop (``episode_start = terminated | truncated`` of
+the previous step) flags the terminal observation, and the new episode's first observation
+(step 0) comes one call later; with ``SAME_STEP`` (and SB3's VecEnv) the two coincide.
+A ``step`` outside ``[0, T - 1]`` or not an integer is refused (:func:`observation_steps`).
 """
 
 from __future__ import annotations
@@ -35,6 +42,11 @@ OBS_DETECTED: Final = "detected"
 OBS_WINDOW: Final = "window"
 OBS_WINDOW_MASK: Final = "window_mask"
 OBS_STEP: Final = "step"
+OBS_DIRECTION: Final = "direction"
+#: With ``ego_pose=True`` (world-frame agents need them, :mod:`agents.frame`): the camera's pose
+#: ``T_world_cam`` (4, 4) at the current frame and at every frame of ``window`` (T, 4, 4).
+OBS_EGO: Final = "T_world_cam"
+OBS_WINDOW_EGO: Final = "window_T_world_cam"
 
 
 @runtime_checkable
@@ -50,20 +62,61 @@ class PolicyPredictor(Protocol):
     ) -> tuple[npt.NDArray[np.float32], Any]: ...
 
 
+def observation_steps(observation: ObsDict, n: int, t: int | None = None) -> npt.NDArray[np.int64] | None:
+    """The ``step`` (n,) of a single or vectorised observation, checked: integers in
+    ``[0, t - 1]`` (``t``: the window length; None: only ``>= 0``). None if there is no ``step``.
+
+    Raises:
+        ValueError: ``observation step must be an integer in [0, 19], got 50``.
+    """
+    if OBS_STEP not in observation:
+        return None
+    raw = np.asarray(observation[OBS_STEP], dtype=np.float64).reshape(-1)
+    if raw.shape != (n,):
+        raise ValueError(f"observation step must have one entry per env ({n}), got shape {raw.shape}")
+    rounded = np.round(raw)
+    hi = np.inf if t is None else t - 1
+    bad = ~np.isfinite(raw) | (np.abs(raw - rounded) > 1e-6) | (rounded < 0) | (rounded > hi)
+    if bad.any():
+        span = "a non-negative integer" if t is None else f"an integer in [0, {t - 1}]"
+        raise ValueError(f"observation step must be {span}, got {raw[bad][0]:g}")
+    return rounded.astype(np.int64)
+
+
+def episode_starts(
+    step: npt.NDArray[np.int64] | None, episode_start: npt.ArrayLike | None, n: int
+) -> BoolArray:
+    """Which of ``n`` envs start an episode: ``step == 0`` or ``episode_start`` (module doc)."""
+    start = np.zeros(n, dtype=bool) if step is None else step == 0
+    if episode_start is not None:
+        start = start | np.asarray(episode_start, dtype=bool).reshape(n)
+    return start
+
+
+def observation_backward(observation: ObsDict, n: int) -> BoolArray | None:
+    """Whether each of ``n`` envs streams its window backward (the observation's ``direction``:
+    0 forward, 1 backward); None if the observation does not say."""
+    if OBS_DIRECTION not in observation:
+        return None
+    return np.asarray(observation[OBS_DIRECTION]).reshape(n) > 0.5
+
+
 def batch_observation(
     observation: ObsDict,
 ) -> tuple[FloatArray, BoolArray, npt.NDArray[np.int64], bool]:
     """Normalise a single or vectorised observation to batched arrays.
 
-    Returns ``window`` (B, T, 4), ``window_mask`` (B, T), ``step`` (B,) and whether the input
-    was a single (unbatched) observation.
+    Returns ``window`` (B, T, 4), ``window_mask`` (B, T), ``step`` (B,) (checked by
+    :func:`observation_steps`) and whether the input was a single (unbatched) observation.
     """
     window = np.asarray(observation[OBS_WINDOW], dtype=np.float64)
     single = window.ndim == 2
     if single:
         window = window[None]
     mask = np.asarray(observation[OBS_WINDOW_MASK]).reshape(window.shape[0], -1) > 0.5
-    step = np.asarray(observation[OBS_STEP]).reshape(window.shape[0]).round().astype(np.int64)
+    step = observation_steps(observation, window.shape[0], window.shape[1])
+    if step is None:
+        raise ValueError(f"the observation has no {OBS_STEP!r} entry (KalPose-v0 observations do)")
     return window, mask, step, single
 
 
@@ -71,6 +124,8 @@ class Agent:
     """Base class: subclasses implement :meth:`estimate_arrays` (and may override predict)."""
 
     name: str = "agent"
+    #: The frame the agent filters in: ``"camera"``, or ``"world"`` (:mod:`agents.frame`).
+    frame: str = "camera"
     #: Training seed of the loaded weights, and every shipped training seed of this agent (empty:
     #: nothing shipped per seed, e.g. a model-based filter or weights from a run directory).
     #: ``kalpose compare`` reports agents with shipped seeds as mean ± std over them.
@@ -146,7 +201,7 @@ class Agent:
         """SB3-style one-step prediction from a KalPose-v0 observation (see the module doc)."""
         window, mask, step, single = batch_observation(observation)
         est = self.estimate_arrays(np.where(mask[..., None], window, 0.0), mask)
-        action = est[np.arange(len(step)), np.clip(step, 0, window.shape[1] - 1)]
+        action = est[np.arange(len(step)), step]
         out = action.astype(np.float32)
         return (out[0] if single else out), state
 
@@ -165,8 +220,12 @@ def agent_names() -> list[str]:
     return sorted(_REGISTRY)
 
 
-def make_agent(name: str, **kwargs: Any) -> Agent:
+def make_agent(name: str, frame: str | None = None, **kwargs: Any) -> Agent:
     """Make an agent by name. Unknown names raise ValueError listing the valid ones.
+
+    ``frame``: ``"camera"`` or ``"world"`` (filter with the ego motion removed, score in the
+    camera frame: :mod:`agents.frame`); None: the agent's default
+    (:data:`agents.frame.DEFAULT_FRAMES`).
 
     Common keyword arguments (each agent takes what it needs and ignores the rest):
     ``scenario`` (e.g. ``"synthetic-mono"``), ``train`` (a training WindowsDataset for agents
@@ -174,6 +233,9 @@ def make_agent(name: str, **kwargs: Any) -> Agent:
     """
     if name not in _REGISTRY:
         raise ValueError(f"unknown agent {name!r}; valid agents: {', '.join(agent_names())}")
+    from agents.frame import check_frame, default_frame, in_frame  # the frame wrapper imports the agents
+
+    chosen = check_frame(frame) if frame is not None else default_frame(name)
     agent = _REGISTRY[name](**kwargs)
     agent.name = name
-    return agent
+    return in_frame(agent, chosen)

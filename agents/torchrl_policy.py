@@ -6,7 +6,9 @@ state (the EDLKF :class:`~agents.edlkf.Carry`: previous estimate, the forward fe
 the two gain-GRU states) lives *in the tensordict* under the keys of :data:`CARRY_KEYS`: read at
 the root, written under ``"next"``, so torchrl's ``step_mdp`` hands it to the next step — the
 same contract as torchrl's ``GRUModule``. Episode starts are marked by ``is_init`` (the
-``InitTracker`` transform); there the carry restarts from x̂_0 of the new window.
+``InitTracker`` transform); there the carry restarts from x̂_0 of the new window. Without
+``is_init`` in the tensordict the module cannot tell a new episode from the next step, so it
+raises (KeyError naming the transform) rather than guess.
 :meth:`EDLKFModule.make_tensordict_primer` declares the carry to the env (zeros at reset), like
 ``GRUModule.make_tensordict_primer()``.
 
@@ -82,7 +84,13 @@ class EDLKFModule(TensorDictModuleBase):
         mask = tensordict.get(MASK_KEY).reshape(b, t) > 0.5
         k = tensordict.get(STEP_KEY).reshape(b).round().to(torch.int64).clamp(0, t - 1)
         init = tensordict.get(IS_INIT_KEY, None)
-        reset = torch.ones(b, dtype=torch.bool) if init is None else init.reshape(b).to(torch.bool)
+        if init is None:
+            raise KeyError(
+                f"EDLKFModule needs {IS_INIT_KEY!r} in the tensordict to know where episodes start: "
+                "add torchrl's InitTracker transform, e.g. TransformedEnv(env, InitTracker()), "
+                "then env.append_transform(module.make_tensordict_primer())"
+            )
+        reset = init.reshape(b).to(torch.bool)
         shapes = self.carry_shapes()
         fields = []
         for key, shape in zip(CARRY_KEYS, shapes, strict=True):

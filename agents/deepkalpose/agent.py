@@ -4,6 +4,16 @@ forward + backward pair with a COB (:class:`DeepKalPoseAgent`), batched and step
 Both are SB3-style recurrent policies on KalPose-v0 (``predict`` with the EDLKF
 :class:`~agents.edlkf.network.Carry` as numpy arrays in ``state``) and give the same numbers as
 their batched ``estimate_arrays``. Which weights they load is :mod:`agents.deepkalpose.factories`.
+
+Stepping reads the stream direction from the observation (KalPose-v0's ``direction``: 0 forward,
+1 backward), the only place SB3's ``evaluate_policy`` lets a policy see it:
+
+* a one-branch agent (``edlkf-forward``, ``edlkf-backward``, …) refuses an episode streamed in the
+  other direction (ValueError) instead of running its network on the reversed stream;
+* DeepKalPose runs, per episode, the branch of that episode's direction: the forward network on
+  forward episodes, the backward network on backward ones. On a one-direction env that is one
+  branch only (its return is that branch's, no COB); the COB needs both episodes of a window,
+  which :class:`kalpose_env.env.BidirectionalEpisodes` runs and combines (``info["combined"]``).
 """
 
 from __future__ import annotations
@@ -17,7 +27,16 @@ import numpy.typing as npt
 import torch
 from torch import Tensor
 
-from agents.base import Agent, BoolArray, Direction, FloatArray, ObsDict, batch_observation
+from agents.base import (
+    OBS_DIRECTION,
+    Agent,
+    BoolArray,
+    Direction,
+    FloatArray,
+    ObsDict,
+    batch_observation,
+    observation_backward,
+)
 from agents.deepkalpose.cob import LearnedCOB
 from agents.deepkalpose.shipped import training_cost
 from agents.edlkf.network import EDLKF, Carry, run_batched
@@ -32,6 +51,16 @@ def _obs_tensors(observation: ObsDict) -> tuple[Tensor, Tensor, Tensor, bool]:
     window, mask = check_windows(window, mask)
     w = torch.as_tensor(window, dtype=torch.float32)
     return w, torch.as_tensor(mask), torch.as_tensor(step), single
+
+
+def _backward_rows(observation: ObsDict, b: int, who: str) -> npt.NDArray[np.bool_]:
+    backward = observation_backward(observation, b)
+    if backward is None:
+        raise ValueError(
+            f"{who} needs the stream direction: the observation has no {OBS_DIRECTION!r} entry "
+            "(KalPose-v0 observations carry it: 0 forward, 1 backward)"
+        )
+    return backward
 
 
 def _reset_rows(step: Tensor, episode_start: npt.NDArray[np.bool_] | None) -> Tensor:
@@ -104,8 +133,20 @@ class EDLKFAgent(LoggedTraining):
         episode_start: npt.NDArray[np.bool_] | None = None,
         deterministic: bool = False,
     ) -> tuple[npt.NDArray[np.float32], Any]:
-        """One EDLKF step per env; ``state`` is the :class:`~agents.edlkf.Carry` as numpy arrays."""
+        """One EDLKF step per env; ``state`` is the :class:`~agents.edlkf.Carry` as numpy arrays.
+
+        Refuses (ValueError) an observation streamed against this branch's direction; an
+        observation without ``direction`` is taken as this branch's.
+        """
         w, m, k, single = _obs_tensors(observation)
+        backward = observation_backward(observation, w.shape[0])
+        if backward is not None and bool((backward != (self.branch == "backward")).any()):
+            other = "forward" if self.branch == "backward" else "backward"
+            raise ValueError(
+                f"{self.name} is the {self.branch} EDLKF branch but the env streams {other} "
+                f"episodes: use direction={self.branch!r} (or the {other} branch, or DeepKalPose "
+                "with kalpose_env.env.BidirectionalEpisodes for both)"
+            )
         carry = _carry_from_state(state, w.shape[0])
         x, carry = self.model.step_window(carry, w, m, k, _reset_rows(k, episode_start))
         out = x.numpy().astype(np.float32)
@@ -116,9 +157,10 @@ class DeepKalPoseAgent(LoggedTraining):
     """Forward + backward EDLKF and a COB (``"empirical"`` or a :class:`LearnedCOB`).
 
     ``estimate_arrays(meas, detected)`` (forward time): forward net on the windows, backward net on
-    the reversed windows (flipped back), then the COB. ``predict`` steps the episodes of
-    :class:`~kalpose_env.env.BidirectionalEpisodes`: the first episode of each env is a forward
-    one, and each new episode switches branch (state carries the branch and both carries).
+    the reversed windows (flipped back), then the COB. ``predict`` steps each episode with the
+    branch of the observation's ``direction`` (module doc): the episodes of
+    :class:`~kalpose_env.env.BidirectionalEpisodes` give both branches, whose COB that wrapper
+    applies; on a one-direction env it is that single branch.
     """
 
     def __init__(self, forward: EDLKF, backward: EDLKF, cob: LearnedCOB | None = None) -> None:
@@ -152,17 +194,16 @@ class DeepKalPoseAgent(LoggedTraining):
         episode_start: npt.NDArray[np.bool_] | None = None,
         deterministic: bool = False,
     ) -> tuple[npt.NDArray[np.float32], Any]:
-        """Step the current branch; state = (branch (B,), forward carry…, backward carry…)."""
+        """Step the branch of each env's stream direction; state = (backward (B,), forward
+        carry…, backward carry…). An observation without ``direction`` is refused."""
         w, m, k, single = _obs_tensors(observation)
         b = w.shape[0]
         reset = _reset_rows(k, episode_start)
+        branch = torch.as_tensor(_backward_rows(observation, b, self.name))
         n = len(Carry._fields)
         if state is None or len(state) != 1 + 2 * n or np.asarray(state[0]).shape[0] != b:
-            branch = torch.zeros(b, dtype=torch.bool)  # first episode: forward
             fc = bc = None
         else:
-            branch = torch.as_tensor(np.asarray(state[0], dtype=bool))
-            branch = torch.where(reset, ~branch, branch)
             fc, bc = _carry_from_state(state[1 : 1 + n], b), _carry_from_state(state[1 + n :], b)
         xf, fc = self.forward_model.step_window(fc, w, m, k, reset)
         xb, bc = self.backward_model.step_window(bc, w, m, k, reset)

@@ -43,6 +43,8 @@ from agents.base import (
     BoolArray,
     FloatArray,
     ObsDict,
+    episode_starts,
+    observation_steps,
     register_agent,
 )
 from agents.inputs import first_valid
@@ -122,8 +124,9 @@ class KalmanAgent(Agent):
         """One KF step per call: predict, update with ``measurement`` where ``detected``.
 
         ``state`` is the :class:`KFState` returned by the previous call (None: start new
-        tracks); ``episode_start`` (n_envs,) resets the tracks whose episode begins with this
-        observation. Returns the filtered pose (4,) or (n_envs, 4), float32, and the new state.
+        tracks); the tracks of envs whose observation has ``step`` 0 or whose ``episode_start``
+        (n_envs,) is set restart (both autoreset modes, :mod:`agents.base`). Returns the
+        filtered pose (4,) or (n_envs, 4), float32, and the new state.
         """
         if self.smoother:
             return super().predict(observation, state, episode_start, deterministic)
@@ -132,13 +135,18 @@ class KalmanAgent(Agent):
         z = z.reshape(-1, POSE_DIM)
         n = len(z)
         det = np.asarray(observation[OBS_DETECTED]).reshape(n) > 0.5
+        t = (
+            np.asarray(observation[OBS_WINDOW]).reshape(n, -1, POSE_DIM).shape[1]
+            if OBS_WINDOW in observation
+            else None
+        )
+        start = episode_starts(observation_steps(observation, n, t), episode_start, n)
         spec = self.spec
         if not isinstance(state, KFState) or len(state.x) != n or len(state.P) != n:
             st = spec.reset(n)
         else:
             st = KFState(state.x.copy(), state.P.copy(), state.started.copy(), state.fresh.copy())
-            if episode_start is not None:
-                st.reset_where(np.asarray(episode_start, dtype=bool).reshape(n), spec)
+            st.reset_where(start, spec)
         spec_step(spec, st, z, det)
         pose = spec.pose(st.x)
         if not st.started.all():
@@ -265,10 +273,23 @@ def make_tuned(
     return KalmanAgent(spec_for(nz, s), smoother=smoother)
 
 
-def make_true(*, smoother: bool = False, model: Any = None, **_: Any) -> KalmanAgent:
+def make_true(
+    *, smoother: bool = False, model: Any = None, scenario: str | None = None, train: Any = None, **_: Any
+) -> KalmanAgent:
     """KF / RTS with the linear-gaussian source's true model (default: the source's default
-    ``LinearGaussianModel()``, which ``build_windows("linear-gaussian")`` uses)."""
+    ``LinearGaussianModel()``, which ``build_windows("linear-gaussian")`` uses).
+
+    Only the linear-gaussian source has a true model: without ``model=``, a ``scenario`` (or
+    ``train`` windows) of another source is refused rather than filtered with a made-up model.
+    """
     if model is None:
+        sc = resolve_scenario(scenario, train)
+        if (scenario is not None or train is not None) and sc != "linear-gaussian":
+            what = f"scenario {scenario!r}" if scenario is not None else f"{train.config.source} windows"
+            raise ValueError(
+                f"kf-true / rts-true use the source's true model, and only the linear-gaussian "
+                f"scenario has one (got {what}); use kf-cv-tuned / rts-cv-tuned"
+            )
         model = LinearGaussianModel()
     return KalmanAgent(spec_from_linear_gaussian(model), smoother=smoother)
 

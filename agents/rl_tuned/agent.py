@@ -39,6 +39,8 @@ from agents.base import (
     BoolArray,
     FloatArray,
     ObsDict,
+    episode_starts,
+    observation_steps,
     register_agent,
 )
 from agents.inputs import check_windows, first_valid
@@ -52,7 +54,7 @@ from agents.rl_tuned.policies import (
     model_stem,
     read_meta,
 )
-from agents.rl_tuned.tuner import NoiseTuner, TunerConfig, spec_from_dict
+from agents.rl_tuned.tuner import OBS_FEATURES, NoiseTuner, TunerConfig, spec_from_dict
 from kalpose_env.geometry import POSE_DIM
 
 
@@ -122,14 +124,16 @@ class RLTunedAgent(Agent):
     ) -> tuple[npt.NDArray[np.float32], Any]:
         """One step on a KalPose-v0 observation (→ pose) or a tuning observation (→ noise action).
 
-        ``state`` is the :class:`RLState` of the previous call (None: new tracks);
-        ``episode_start`` (n_envs,) restarts the filter and the policy of those envs.
+        ``state`` is the :class:`RLState` of the previous call (None: new tracks); the filter
+        and the policy of envs at step 0 (``step`` of a KalPose-v0 observation, ``step_fraction``
+        0 of a tuning one) or flagged by ``episode_start`` (n_envs,) restart (:mod:`agents.base`).
         """
         if not isinstance(observation, dict):
             obs = np.asarray(observation, np.float32)
             single = obs.ndim == 1
             obs2 = obs.reshape(-1, obs.shape[-1])
-            start = _starts(episode_start, len(obs2), state is None)
+            first = obs2[:, _STEP_FRACTION] == 0.0 if obs2.shape[-1] == len(OBS_FEATURES) else None
+            start = _starts(episode_start, len(obs2), state is None, first)
             act, new = self.policy.act(obs2, state, start)
             return (act[0] if single else act), new
         z = np.asarray(observation[OBS_MEASUREMENT], dtype=np.float64)
@@ -139,9 +143,12 @@ class RLTunedAgent(Agent):
         det = np.asarray(observation[OBS_DETECTED]).reshape(n) > 0.5
         window = np.asarray(observation[OBS_WINDOW], dtype=np.float64).reshape(n, -1, POSE_DIM)
         t = window.shape[1]
-        k = np.asarray(observation[OBS_STEP], dtype=np.float64).reshape(n)
+        steps = observation_steps(observation, n, t)
+        if steps is None:
+            raise ValueError(f"the observation has no {OBS_STEP!r} entry (KalPose-v0 observations do)")
+        k = steps.astype(np.float64)
         fresh = not isinstance(state, RLState) or len(state.kf.x) != n
-        start = _starts(episode_start, n, fresh)
+        start = _starts(episode_start, n, fresh, steps == 0)
         if fresh:
             kf, pstate = self.tuner.reset(n), None
         else:
@@ -162,12 +169,18 @@ class RLTunedAgent(Agent):
         return (out[0] if single else out), RLState(kf, pstate)
 
 
-def _starts(episode_start: npt.NDArray[np.bool_] | None, n: int, fresh: bool) -> npt.NDArray[np.bool_]:
+#: Index of ``step_fraction`` (k / (T − 1), 0 at an episode's first step) in a tuning observation.
+_STEP_FRACTION = OBS_FEATURES.index("step_fraction")
+
+
+def _starts(
+    episode_start: npt.NDArray[np.bool_] | None, n: int, fresh: bool, first: BoolArray | None = None
+) -> npt.NDArray[np.bool_]:
+    """Envs that start an episode: all on a fresh state, else ``first`` (step 0) or ``episode_start``."""
     if fresh:
         return np.ones(n, dtype=bool)
-    if episode_start is None:
-        return np.zeros(n, dtype=bool)
-    return np.asarray(episode_start, dtype=bool).reshape(n)
+    step0 = None if first is None else np.where(first, 0, 1).astype(np.int64)
+    return episode_starts(step0, episode_start, n)
 
 
 def _backfill(est: FloatArray, started: BoolArray) -> FloatArray:

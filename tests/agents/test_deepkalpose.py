@@ -191,3 +191,47 @@ def test_training_seeds_are_found_and_loaded(tmp_path, monkeypatch) -> None:
 
     with pytest.raises(Exception, match="training seed 1"):
         make_agent("edlkf-forward", scenario="kitti-mono", train_seed=1)
+
+
+@pytest.mark.parametrize("direction", ["forward", "backward"])
+def test_deepkalpose_on_a_one_direction_env_runs_that_branch_every_episode(ds: Any, direction: str) -> None:
+    """Before, each new episode switched branch: on a forward env, episodes 2, 4, ... ran the
+    backward network on forward streams. Now the branch is the observation's direction."""
+    from stable_baselines3.common.evaluation import evaluate_policy
+    from stable_baselines3.common.monitor import Monitor
+
+    agent = DeepKalPoseAgent(model(ds, 1), model(ds, 2))
+    fwd, bwd = agent.branches(ds.meas, ds.detected)
+    branch = fwd if direction == "forward" else bwd
+    env = KalPoseEnv(dataset=ds, direction=direction)
+    state = None
+    for i in range(4):
+        _, state, info = rollout(env, agent, state)
+        np.testing.assert_allclose(info["estimates"], branch[i], atol=1e-4)
+    rewards, _ = evaluate_policy(
+        agent,
+        Monitor(KalPoseEnv(dataset=ds, direction=direction)),
+        n_eval_episodes=4,
+        return_episode_rewards=True,
+    )
+    expected = [-paper_loss(branch[i], ds.gt[i]).sum() for i in range(4)]
+    np.testing.assert_allclose(rewards, expected, rtol=1e-4, atol=1e-3)
+    with pytest.raises(ValueError, match="needs the stream direction"):
+        obs, _ = env.reset()
+        agent.predict({k: v for k, v in obs.items() if k != "direction"})
+
+
+def test_one_branch_agent_refuses_the_other_direction(ds: Any) -> None:
+    from stable_baselines3.common.evaluation import evaluate_policy
+
+    back = EDLKFAgent(model(ds, 2), branch="backward")
+    back.name = "edlkf-backward"
+    with pytest.raises(
+        ValueError, match="edlkf-backward is the backward EDLKF branch but the env streams forward"
+    ):
+        evaluate_policy(back, KalPoseEnv(dataset=ds), n_eval_episodes=1)
+    fwd = EDLKFAgent(model(ds, 1))
+    with pytest.raises(ValueError, match="forward EDLKF branch but the env streams backward"):
+        rollout(KalPoseEnv(dataset=ds, direction="backward"), fwd)
+    _, _, info = rollout(BidirectionalEpisodes(KalPoseEnv(dataset=ds)), fwd)  # its forward episode is fine
+    np.testing.assert_allclose(info["estimates"], fwd.estimate(ds)[0], atol=1e-4)

@@ -579,3 +579,13 @@ def test_tuned_agent_honours_explicit_flip_option() -> None:
     off = make_agent("kf-cv-tuned", scenario="kitti-mono", heading_flip=False)
     assert isinstance(on, KalmanAgent) and isinstance(off, KalmanAgent)
     assert on.spec.heading_flip and not off.spec.heading_flip
+
+
+def test_true_model_agents_only_where_the_source_has_one(lg_val):
+    for name in ("kf-true", "rts-true"):
+        with pytest.raises(ValueError, match=r"only the linear-gaussian scenario has one.*'synthetic-mono'"):
+            make_agent(name, scenario="synthetic-mono")
+        with pytest.raises(ValueError, match="kitti windows"):
+            make_agent(name, train=build_windows("kitti", "gaussian", split="subval"))
+        assert isinstance(make_agent(name, scenario="linear-gaussian"), KalmanAgent)
+        assert isinstance(make_agent(name, scenario="synthetic-mono", model=lg_val.model), KalmanAgent)

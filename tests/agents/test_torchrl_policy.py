@@ -63,3 +63,18 @@ def test_vectorised_rollout_equals_batched_edlkf(windows):
     for i, h in enumerate(halves):
         act = td["action"][i].reshape(6, windows.window, 4).numpy()
         np.testing.assert_allclose(act, _batched(model, h), rtol=1e-5, atol=1e-4)
+
+
+def test_missing_is_init_raises_instead_of_resetting_every_step(windows):
+    """Without InitTracker the module used to reset at every step (actions off by up to 1.44 m)."""
+    model = EDLKF(EDLKFConfig())
+    module = EDLKFModule(model)
+    plain = TransformedEnv(GymEnv("KalPose-v0", dataset=windows), module.make_tensordict_primer())
+    td = plain.reset()
+    assert "is_init" not in td.keys()
+    with pytest.raises(KeyError, match="InitTracker"):
+        module(td)
+    tracked = TransformedEnv(GymEnv("KalPose-v0", dataset=windows), InitTracker())
+    tracked.append_transform(module.make_tensordict_primer())
+    td = module(tracked.reset())
+    assert td["action"].shape == (4,)
