@@ -220,8 +220,12 @@ def agent_names() -> list[str]:
     return sorted(_REGISTRY)
 
 
-def make_agent(name: str, **kwargs: Any) -> Agent:
+def make_agent(name: str, frame: str | None = None, **kwargs: Any) -> Agent:
     """Make an agent by name. Unknown names raise ValueError listing the valid ones.
+
+    ``frame``: ``"camera"`` or ``"world"`` (filter with the ego motion removed, score in the
+    camera frame: :mod:`agents.frame`); None: the agent's default
+    (:data:`agents.frame.DEFAULT_FRAMES`).
 
     Common keyword arguments (each agent takes what it needs and ignores the rest):
     ``scenario`` (e.g. ``"synthetic-mono"``), ``train`` (a training WindowsDataset for agents
@@ -229,6 +233,9 @@ def make_agent(name: str, **kwargs: Any) -> Agent:
     """
     if name not in _REGISTRY:
         raise ValueError(f"unknown agent {name!r}; valid agents: {', '.join(agent_names())}")
+    from agents.frame import check_frame, default_frame, in_frame  # the frame wrapper imports the agents
+
+    chosen = check_frame(frame) if frame is not None else default_frame(name)
     agent = _REGISTRY[name](**kwargs)
     agent.name = name
-    return agent
+    return in_frame(agent, chosen)

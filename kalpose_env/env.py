@@ -24,6 +24,8 @@ SAMPLINGS: Final[tuple[str, ...]] = ("sequential", "random")
 RESET_OPTIONS: Final[tuple[str, ...]] = ("index", "direction")
 #: Bound of the pose boxes (metres / radians): wide enough for any detection, finite for samplers.
 POSE_BOUND: Final[float] = 1000.0
+#: Bound of the ego-pose boxes (``ego_pose=True``): rotation entries and translations in metres.
+EGO_BOUND: Final[float] = 1.0e5
 
 ObsType = dict[str, npt.NDArray[np.float32]]
 
@@ -63,6 +65,15 @@ class KalPoseEnv(gym.Env[ObsType, npt.NDArray[np.float32]]):
     | `window_mask` | (T,)   | 1 where `window` holds a visible detection                       |
     | `step`        | (1,)   | index k of the current frame in the stream, 0 … T-1              |
     | `direction`   | (1,)   | stream direction of the episode: 0 forward, 1 backward           |
+
+    With ``ego_pose=True`` two more keys carry the camera's pose in the sequence's world frame
+    (``WindowsDataset.T_world_cam``; what a world-frame agent needs, :mod:`agents.frame`):
+
+    | Key                  | Shape     | Meaning                                                |
+    |----------------------|-----------|--------------------------------------------------------|
+    | `T_world_cam`        | (4, 4)    | camera pose at the current frame                       |
+    | `window_T_world_cam` | (T, 4, 4) | camera pose at each frame of `window` (identity where  |
+    |                      |           | not yet revealed)                                      |
 
     With ``context="window"`` (the paper's offline smoother) the whole window is visible at every
     step; with ``context="causal"`` (online) entries after step ``k`` are masked out.
@@ -129,7 +140,7 @@ class KalPoseEnv(gym.Env[ObsType, npt.NDArray[np.float32]]):
       (``kitti_root``, ``sequences``, ``detections``, ``score_threshold``, ...).
     * ``dataset``: a ready :class:`~kalpose_env.windows.WindowsDataset` (overrides the above).
     * ``direction``, ``context``, ``sampling``, ``shards``: see above. ``render_mode``: ``ansi``
-      or ``rgb_array``.
+      or ``rgb_array``. ``ego_pose``: add the ego-pose keys to the observation (default off).
     * Any other keyword raises ``TypeError`` naming it (a typo such as ``spilt=`` must not
       silently give the default split).
 
@@ -154,6 +165,7 @@ class KalPoseEnv(gym.Env[ObsType, npt.NDArray[np.float32]]):
         render_mode: str | None = None,
         dataset: WindowsDataset | None = None,
         shards: int = 1,
+        ego_pose: bool = False,
         **options: Any,
     ) -> None:
         check_options(options, "KalPoseEnv()")
@@ -193,6 +205,11 @@ class KalPoseEnv(gym.Env[ObsType, npt.NDArray[np.float32]]):
                 "direction": spaces.Box(0.0, 1.0, (1,), np.float32),
             }
         )
+        self.ego_pose = bool(ego_pose)
+        if self.ego_pose:
+            eb = np.float32(EGO_BOUND)
+            self.observation_space.spaces["T_world_cam"] = spaces.Box(-eb, eb, (4, 4), np.float32)
+            self.observation_space.spaces["window_T_world_cam"] = spaces.Box(-eb, eb, (t, 4, 4), np.float32)
         self.action_space = spaces.Box(-bound, bound, (POSE_DIM,), np.float32)
         # Episode state (set by reset). The shard is known after a seeded reset (or when unsharded).
         self._shard: int | None = 0 if self.shards == 1 else None
@@ -208,6 +225,8 @@ class KalPoseEnv(gym.Env[ObsType, npt.NDArray[np.float32]]):
         self._mask = np.zeros(t, np.float32)
         self._est = np.zeros((t, POSE_DIM), np.float64)
         self._order = np.arange(t)
+        self._ego = np.tile(np.eye(4, dtype=np.float32), (t, 1, 1))
+        self._win_ego = self._ego.copy()
 
     # ------------------------------------------------------------------ episode control
     def reset(
@@ -251,12 +270,15 @@ class KalPoseEnv(gym.Env[ObsType, npt.NDArray[np.float32]]):
         self._meas[self._det == 0] = 0.0
         self._gt = np.asarray(ds.gt[index][self._order], dtype=np.float64)
         self._est = np.zeros((t, POSE_DIM), np.float64)
+        self._ego = ds.T_world_cam[index][self._order].astype(np.float32)
         if self.context == "window":
             self._win = self._meas.copy()
             self._mask = self._det.copy()
+            self._win_ego = self._ego.copy()
         else:
             self._win = np.zeros((t, POSE_DIM), np.float32)
             self._mask = np.zeros(t, np.float32)
+            self._win_ego = np.tile(np.eye(4, dtype=np.float32), (t, 1, 1))
             self._reveal(0)
         info: dict[str, Any] = {"index": index, "direction": direction, "ids": ds.ids(index)}
         if lap is not None:
@@ -266,10 +288,11 @@ class KalPoseEnv(gym.Env[ObsType, npt.NDArray[np.float32]]):
     def _reveal(self, k: int) -> None:
         self._win[k] = self._meas[k]
         self._mask[k] = self._det[k]
+        self._win_ego[k] = self._ego[k]
 
     def _obs(self) -> ObsType:
         k = min(self._k, self.T - 1)
-        return {
+        obs = {
             "measurement": self._meas[k].copy(),
             "detected": self._det[k : k + 1].copy(),
             "window": self._win.copy(),
@@ -277,6 +300,10 @@ class KalPoseEnv(gym.Env[ObsType, npt.NDArray[np.float32]]):
             "step": np.array([k], dtype=np.float32),
             "direction": np.array([float(self._ep_direction == "backward")], dtype=np.float32),
         }
+        if self.ego_pose:
+            obs["T_world_cam"] = self._ego[k].copy()
+            obs["window_T_world_cam"] = self._win_ego.copy()
+        return obs
 
     def step(self, action: npt.ArrayLike) -> tuple[ObsType, SupportsFloat, bool, bool, dict[str, Any]]:
         if self._index < 0:

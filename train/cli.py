@@ -33,6 +33,7 @@ def _compare(ns: argparse.Namespace) -> int:
         seed=ns.seed,
         kitti_root=ns.kitti_root,
         window=ns.window,
+        frame=ns.frame,
     )
     result = run_compare(args)
     print(format_table(result))
@@ -193,6 +194,13 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--sequences", nargs="*", default=None, help="sequence indices, e.g. 1 4 11")
     c.add_argument("--windows", type=int, default=None, help="score N evenly spread windows")
     c.add_argument("--window", type=int, default=20, help="frames per window T (paper: 20)")
+    c.add_argument(
+        "--frame",
+        choices=("camera", "world"),
+        default=None,
+        help="filter every agent in the camera or the world frame (ego motion removed; scores stay "
+        "in the camera frame); default: each agent's own default frame",
+    )
     c.add_argument("--seed", type=int, default=0, help="data (scene and detector) seed")
     c.add_argument("--kitti-root", default=None, help="KITTI tracking root (or KALPOSE_KITTI_ROOT)")
     c.add_argument("--json", default=None, help="write results JSON here")

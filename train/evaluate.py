@@ -33,6 +33,8 @@ class CompareArgs:
     seed: int = 0
     kitti_root: str | None = None
     window: int = 20
+    frame: str | None = None
+    """``camera`` or ``world`` for every agent (None: each agent's default, :mod:`agents.frame`)."""
 
 
 def scenario_windows(args: CompareArgs, split: str | None = None) -> WindowsDataset:
@@ -76,11 +78,14 @@ def run_compare(args: CompareArgs) -> dict[str, Any]:
         if train_ds is None and name != "raw":
             train_ds = scenario_windows(args, split=train_split)
         t0 = time.perf_counter()
-        agent = make_agent(name, scenario=args.scenario, train=train_ds, model=ds.model, seed=args.seed)
+        agent = make_agent(
+            name, scenario=args.scenario, train=train_ds, model=ds.model, seed=args.seed, frame=args.frame
+        )
         est = agent.estimate(ds)
         elapsed = time.perf_counter() - t0
         res = evaluate(est, ds.gt, ds.detected, ds.depth, ds.occlusion, args.protocol)
         res["seconds"] = elapsed
+        res["frame"] = agent.frame
         results[name] = res
     return {
         "scenario": args.scenario,
@@ -107,6 +112,8 @@ def run_full_report(
     ds = subsample(scenario_windows(args), args.windows)
     train_ds = scenario_windows(args, split="subtrain") if any(a != "raw" for a in args.agents) else None
     kwargs = {"scenario": args.scenario, "train": train_ds, "model": ds.model, "seed": args.seed}
+    if args.frame is not None:
+        kwargs["frame"] = args.frame
     kwargs.update(agent_kwargs or {})
     runs = report.run_agents(
         args.agents, ds, kwargs, train_seeds, progress=lambda n: console.print(f"  running {n} …")
@@ -185,6 +192,9 @@ def format_table(result: dict[str, Any]) -> str:
         f"{result['scenario']} · split {result['split']} · protocol {result['protocol']} · "
         f"{result['n_windows']} windows"
     )
+    frames = sorted({str(r["frame"]) for r in result["agents"].values() if "frame" in r})
+    if frames:
+        title += f" · frame {', '.join(frames)}"
     return title + "\n\n" + "\n".join(rows) + "\n"
 
 

@@ -11,6 +11,13 @@ without an estimate yet is initialised from its first valid measurement
 :func:`kf_filter` loops over the T frames only; every frame is vectorised over the N windows.
 With a fixed R the covariances depend only on each window's pattern of valid measurements, so
 they are computed once per distinct pattern and shared (exact, and much faster on many windows).
+
+**Another frame than the detector's** (the world frame of :mod:`agents.frame`): the measurement
+noise is a property of the detector, in the camera frame. Given the camera's pose in the filter's
+frame at every frame (``T_filter_cam``), :class:`MeasurementFrame` evaluates a depth-dependent R at
+the *camera* depth of the prediction and moves it into the filter's frame, ``R_f = J R(z_cam) Jᵀ``
+(``J`` the pose Jacobian, :func:`kalpose_env.ego.pose_jacobian`); an initialisation from a
+measurement uses the same ``R_f``. Covariances are then per window (never shared).
 """
 
 from __future__ import annotations
@@ -26,10 +33,47 @@ from agents.inputs import check_windows
 from agents.kalman.equations import kf_gain, kf_mean_update
 from agents.kalman.linalg import RowMap
 from agents.kalman.spec import KFSpec, KFState
-from kalpose_env.geometry import wrap_angle
+from kalpose_env.ego import check_poses, invert_poses, pose_jacobian
+from kalpose_env.geometry import POSE_DIM, Z, wrap_angle
 
 FloatArray = npt.NDArray[np.float64]
 BoolArray = npt.NDArray[np.bool_]
+
+
+@dataclass(frozen=True)
+class MeasurementFrame:
+    """Where the detector's camera is, for N tracks at one frame, when the filter runs in another
+    frame (module docstring).
+
+    ``J`` (N, m, m): Jacobian of the camera → filter map of a measurement (``R_f = J R Jᵀ``);
+    ``depth`` (N, m + 1): the camera depth of a filter-frame measurement vector ``h`` (N, m) is
+    ``depth[:, :m] · h + depth[:, m]``.
+    """
+
+    J: FloatArray
+    depth: FloatArray
+
+    @classmethod
+    def from_poses(cls, T_filter_cam: npt.ArrayLike) -> MeasurementFrame:
+        """From the camera poses (..., 4, 4) in the filter's frame, for pose measurements
+        ``[x, y, z, yaw]`` (``m = 4``)."""
+        T = check_poses(T_filter_cam, "T_filter_cam")
+        inv = invert_poses(T)
+        depth = np.zeros((*T.shape[:-2], POSE_DIM + 1))
+        depth[..., :3] = inv[..., Z, :3]
+        depth[..., POSE_DIM] = inv[..., Z, 3]
+        return cls(pose_jacobian(T), depth)
+
+    def at(self, index: Any) -> MeasurementFrame:
+        """The rows selected by ``index`` (for (N, T, …) arrays, frame k: ``(slice(None), k)``)."""
+        return MeasurementFrame(self.J[index], self.depth[index])
+
+    def noise(self, spec: KFSpec, h: FloatArray) -> FloatArray:
+        """``J R(z_cam) Jᵀ`` (N, m, m) for filter-frame measurement vectors ``h`` (N, m)."""
+        m = self.J.shape[-1]
+        z_cam = np.einsum("nm,nm->n", self.depth[:, :m], h) + self.depth[:, m]
+        R = spec.R_at(z_cam)
+        return np.asarray(self.J @ R @ np.swapaxes(self.J, -1, -2))
 
 
 @dataclass(frozen=True)
@@ -57,6 +101,7 @@ def spec_step(
     rep: npt.NDArray[np.intp] | None = None,
     *,
     checked: bool = False,
+    frame: MeasurementFrame | None = None,
 ) -> StepOutput:
     """Advance N tracks by one frame in place (the one recursion of filter and agents).
 
@@ -68,6 +113,9 @@ def spec_step(
     ``rows`` and ``rep`` (U,) share covariances between tracks with the same pattern of valid
     measurements (fixed R only): track n uses ``state.P[rows.index[n]]``, and ``rep[u]`` is one
     track of pattern u. None: U = N, one covariance per track.
+
+    ``frame`` (N rows): the filter runs in another frame than the detector's; R is moved into it
+    (:class:`MeasurementFrame`; needs U = N).
     """
     z = np.asarray(z, dtype=np.float64)
     if checked:
@@ -78,6 +126,8 @@ def spec_step(
     shared = rows is not None and rows.index is not None and rep is not None
     if shared and spec.r_depth is not None:
         raise ValueError("shared covariances need a fixed R (no r_depth)")
+    if shared and frame is not None:
+        raise ValueError("shared covariances need the detector's frame (no measurement frame)")
     started = state.started
     pm = started & ~state.fresh
     upd = det & started
@@ -92,7 +142,10 @@ def spec_step(
         xp = np.where(pm[:, None], xp, state.x)
         Pp = np.where(pm_u[:, None, None], Pp, state.P)
     # update
-    R = spec.R if spec.r_depth is None else spec.R_at(xp[:, spec.depth_index])
+    if frame is not None:
+        R = frame.noise(spec, spec.pose(xp))
+    else:
+        R = spec.R if spec.r_depth is None else spec.R_at(xp[:, spec.depth_index])
     g = kf_gain(Pp, spec.H, R)
     xn, x_prior, y, ll, flipped = kf_mean_update(
         xp,
@@ -114,6 +167,9 @@ def spec_step(
     # initialise tracks at their first valid measurement
     if init.any():
         xi, Pi = spec.init_from(z[init])
+        if frame is not None:
+            m = spec.meas_dim
+            Pi[:, :m, :m] = frame.at(init).noise(spec, z[init])
         if spec.wrap_yaw:
             xi[:, spec.yaw_index] = wrap_angle(xi[:, spec.yaw_index])
         x[init] = xi
@@ -209,6 +265,7 @@ def kf_filter(
     spec: KFSpec,
     *,
     share_cov: bool | None = None,
+    T_filter_cam: npt.ArrayLike | None = None,
 ) -> FilterResult:
     """Filter N windows at once: ``meas`` (N, T, m), ``detected`` (N, T) → :class:`FilterResult`.
 
@@ -219,13 +276,24 @@ def kf_filter(
     pattern of valid measurements instead of once per window — exact, because with fixed F, Q,
     H, R the covariances P, P⁻, S and the gains K do not depend on the measured values (heading
     flips and angle wrapping change only means). A depth-dependent R makes them data-dependent.
+
+    ``T_filter_cam`` (N, T, 4, 4): the measurements are poses in another frame than the camera
+    that detected them, with the camera's pose in that frame per frame; R is moved into it
+    (:class:`MeasurementFrame`, module docstring). Covariances are then per window.
     """
     z, valid = check_windows(meas, detected, spec.meas_dim)
     n, t, m = z.shape
     d = spec.state_dim
-    share = spec.r_depth is None if share_cov is None else bool(share_cov)
+    frames = None
+    if T_filter_cam is not None:
+        frames = MeasurementFrame.from_poses(T_filter_cam)
+        if frames.J.shape != (n, t, m, m):
+            raise ValueError(f"T_filter_cam must have shape ({n}, {t}, 4, 4) for pose measurements")
+    share = (spec.r_depth is None and frames is None) if share_cov is None else bool(share_cov)
     if share and spec.r_depth is not None:
         raise ValueError("share_cov=True needs a fixed R (no r_depth)")
+    if share and frames is not None:
+        raise ValueError("share_cov=True needs the detector's frame (no T_filter_cam)")
     if share and n > 1:
         rep, cov_index = _patterns(valid)
     if not share or n <= 1 or len(rep) == n:  # nothing shared: one covariance per window
@@ -250,7 +318,8 @@ def kf_filter(
     zt = np.moveaxis(z, 1, 0)
     vt = np.moveaxis(valid, 1, 0)
     for k in range(t):
-        out = spec_step(spec, state, zt[k], vt[k], rows, rep, checked=True)
+        fk = None if frames is None else frames.at((slice(None), k))
+        out = spec_step(spec, state, zt[k], vt[k], rows, rep, checked=True, frame=fk)
         xs[k] = state.x
         Ps[k] = state.P
         xps[k] = out.x_prior

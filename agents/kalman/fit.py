@@ -11,6 +11,12 @@ Two objectives over the log noise scales θ = log([q_std, r_std, (r_depth), init
   detected frames (Nelder–Mead, started from the ML solution, r_std held at the ML value:
   the estimates depend only on the noise ratios per axis).
 
+Fits in the world frame (``T_world_cam=`` / ``--frame world``): the filter runs on the
+measurements moved into each window's first camera frame with its R moved along
+(:func:`~agents.kalman.estimate.estimate_poses_world`); the likelihood is the world-frame filter's,
+the paper loss is scored on the estimates moved back into the camera frame. Stored under the key
+``SCENARIO@world`` (:func:`agents.kalman.params.frame_key`).
+
 The fitted values are stored in ``agents/params/kf_tuned.json`` (:mod:`agents.kalman.params`).
 Regenerate them with ``python -m agents.kalman linear-gaussian --models cv ca`` (or
 :func:`fit_and_store`).
@@ -29,7 +35,7 @@ import numpy as np
 import numpy.typing as npt
 from scipy import optimize
 
-from agents.kalman.estimate import estimate_poses
+from agents.kalman.estimate import estimate_poses, pose_fallback
 from agents.kalman.filter import kf_filter
 from agents.kalman.models import FIXED_NOISE, MONO_NOISE, KFNoise
 from agents.kalman.params import (
@@ -37,9 +43,11 @@ from agents.kalman.params import (
     FitResult,
     FitSettings,
     default_settings,
+    frame_key,
     spec_for,
     store_fit,
 )
+from kalpose_env.ego import check_frame, poses_to_camera, poses_to_world, relative_to_first
 from kalpose_env.geometry import POSE_DIM
 from kalpose_env.metrics import paper_loss
 from kalpose_env.windows import scenario_windows
@@ -88,11 +96,27 @@ def theta_to_noise(theta: FloatArray, settings: FitSettings, base: KFNoise, *, f
     )
 
 
+def world_inputs(
+    meas: npt.ArrayLike, detected: npt.ArrayLike, T_world_cam: npt.ArrayLike
+) -> tuple[FloatArray, FloatArray]:
+    """``(meas_ref, T_ref_cam)``: the measurements moved into each window's first camera frame
+    (0 where not detected) and the camera poses in it, as the world-frame filters use them."""
+    T_ref = relative_to_first(T_world_cam)
+    det = np.asarray(detected, dtype=bool)
+    z = np.where(det[..., None], np.asarray(meas, dtype=np.float64), 0.0)
+    return np.where(det[..., None], poses_to_world(z, T_ref), 0.0), T_ref
+
+
 def negative_loglik(
-    noise: KFNoise, settings: FitSettings, meas: FloatArray, detected: npt.NDArray[np.bool_]
+    noise: KFNoise,
+    settings: FitSettings,
+    meas: FloatArray,
+    detected: npt.NDArray[np.bool_],
+    T_filter_cam: FloatArray | None = None,
 ) -> float:
-    """Mean negative innovation log-likelihood per updated frame."""
-    r = kf_filter(meas, detected, spec_for(noise, settings))
+    """Mean negative innovation log-likelihood per updated frame (``T_filter_cam``: ``meas`` are
+    poses in that frame, :func:`world_inputs`)."""
+    r = kf_filter(meas, detected, spec_for(noise, settings), T_filter_cam=T_filter_cam)
     n = max(int(r.updated.sum()), 1)
     return float(-r.loglik.sum() / n)
 
@@ -106,9 +130,16 @@ def mean_paper_loss(
     *,
     smoother: bool,
     mask: npt.NDArray[np.bool_] | None = None,
+    T_filter_cam: FloatArray | None = None,
 ) -> float:
-    """Mean paper loss of the filter (or smoother) output over ``mask`` (default: detected)."""
-    est = estimate_poses(spec_for(noise, settings), meas, detected, smoother=smoother)
+    """Mean paper loss of the filter (or smoother) output over ``mask`` (default: detected),
+    against camera-frame ``gt``; with ``T_filter_cam`` the filter runs on ``meas`` in that frame
+    (:func:`world_inputs`) and its output is moved back into the camera frame first."""
+    spec = spec_for(noise, settings)
+    est = estimate_poses(spec, meas, detected, smoother=smoother, T_filter_cam=T_filter_cam)
+    if T_filter_cam is not None:
+        est = poses_to_camera(est, T_filter_cam)
+        est[~np.asarray(detected, dtype=bool).any(axis=1)] = pose_fallback(spec)
     loss = paper_loss(est, gt)
     sel = np.asarray(detected, dtype=bool) if mask is None else mask
     return float(loss[sel].mean()) if sel.any() else float(loss.mean())
@@ -123,6 +154,7 @@ def fit_noise(
     objective: str = "ml",
     init: KFNoise | None = None,
     maxiter: int = 200,
+    T_world_cam: npt.ArrayLike | None = None,
 ) -> FitResult:
     """Fit the noise scales of a model-based KF on training windows.
 
@@ -133,17 +165,22 @@ def fit_noise(
         init: starting noise (default: the generic defaults; paper objectives start from an ML
             fit when not given).
         maxiter: optimiser iterations.
+        T_world_cam: (N, T, 4, 4) ego poses: fit the filter run in the world frame (module
+            docstring); None: in the camera frame.
     """
     if objective not in OBJECTIVES:
         raise ValueError(f"unknown objective {objective!r}; valid: {', '.join(OBJECTIVES)}")
     t0 = time.perf_counter()
     z = np.asarray(meas, dtype=np.float64)
     det = np.asarray(detected, dtype=bool)
+    T_ref: FloatArray | None = None
+    if T_world_cam is not None:
+        z, T_ref = world_inputs(z, det, T_world_cam)
     base = init or (MONO_NOISE if settings.depth_dependent else FIXED_NOISE)
     if objective == "ml":
 
         def f(theta: FloatArray) -> float:
-            return negative_loglik(theta_to_noise(theta, settings, base), settings, z, det)
+            return negative_loglik(theta_to_noise(theta, settings, base), settings, z, det, T_ref)
 
         th0 = noise_to_theta(base, settings)
         res = optimize.minimize(
@@ -158,12 +195,14 @@ def fit_noise(
             raise ValueError(f"objective {objective!r} needs the ground truth gt")
         g = np.asarray(gt, dtype=np.float64)
         if init is None:
-            base = fit_noise(z, det, None, settings, objective="ml", maxiter=maxiter).noise
+            base = fit_noise(
+                meas, det, None, settings, objective="ml", maxiter=maxiter, T_world_cam=T_world_cam
+            ).noise
         smoother = objective == "paper-rts"
 
         def f(theta: FloatArray) -> float:
             noise = theta_to_noise(theta, settings, base, fit_r=False)
-            return mean_paper_loss(noise, settings, z, det, g, smoother=smoother)
+            return mean_paper_loss(noise, settings, z, det, g, smoother=smoother, T_filter_cam=T_ref)
 
         th0 = noise_to_theta(base, settings, fit_r=False)
         res = optimize.minimize(
@@ -188,27 +227,33 @@ def fit_and_store(
     max_windows: int | None = 2000,
     maxiter: int = 200,
     path: str | os.PathLike[str] = PARAMS_PATH,
+    frame: str = "camera",
     **options: Any,
 ) -> dict[str, dict[str, FitResult]]:
     """Fit the noise of each model × objective on the scenario's ``subtrain`` split and store it.
 
     ``max_windows`` subsamples the training windows (evenly, deterministic) to bound the time;
+    ``frame="world"`` fits the world-frame filter (stored under ``SCENARIO@world``);
     ``options`` go to ``build_windows``.
     """
+    check_frame(frame)
     ds = scenario_windows(scenario, "subtrain", seed=seed, **options).spread(max_windows)
     meas, det, gt = ds.meas, ds.detected, ds.gt
+    poses = ds.T_world_cam if frame == "world" else None
     out: dict[str, dict[str, FitResult]] = {}
     for model in models:
         settings = default_settings(scenario, model)
-        ml = fit_noise(meas, det, gt, settings, objective="ml", maxiter=maxiter)
+        ml = fit_noise(meas, det, gt, settings, objective="ml", maxiter=maxiter, T_world_cam=poses)
         out[model] = {}
         for obj in objectives:
             fit = (
                 ml
                 if obj == "ml"
-                else fit_noise(meas, det, gt, settings, objective=obj, init=ml.noise, maxiter=maxiter)
+                else fit_noise(
+                    meas, det, gt, settings, objective=obj, init=ml.noise, maxiter=maxiter, T_world_cam=poses
+                )
             )
-            store_fit(scenario, fit, split="subtrain", seed=seed, path=path)
+            store_fit(frame_key(scenario, frame), fit, split="subtrain", seed=seed, path=path)
             out[model][obj] = fit
     return out
 
@@ -223,6 +268,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--max-windows", type=int, default=2000)
     ap.add_argument("--maxiter", type=int, default=200)
     ap.add_argument("--path", default=str(PARAMS_PATH))
+    ap.add_argument(
+        "--frame", default="camera", choices=("camera", "world"), help="fit the camera- or world-frame filter"
+    )
     a = ap.parse_args(argv)
     res = fit_and_store(
         a.scenario,
@@ -232,6 +280,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         max_windows=a.max_windows,
         maxiter=a.maxiter,
         path=a.path,
+        frame=a.frame,
     )
     for model, fits in res.items():
         for obj, fit in fits.items():

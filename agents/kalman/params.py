@@ -9,8 +9,9 @@ in ``agents/params/kf_tuned.json``, an artefact of kind ``kf-fits`` in :mod:`kal
                                                            "value": float, "n_windows": int,
                                                            "split": "subtrain", "seed": int}}}}}
 
-read with :func:`read_params` / :func:`load_tuned` / :func:`fit_cost` and merged with
-:func:`store_fit` (the store's atomic write). The fitting itself is
+``SCENARIO`` is a scenario name, or ``SCENARIO@world`` for fits of the filter run in the world
+frame (:func:`frame_key`). Read with :func:`read_params` / :func:`load_tuned` / :func:`fit_cost`
+and merged with :func:`store_fit` (the store's atomic write). The fitting itself is
 :mod:`agents.kalman.fit` (and, with exact gradients, :mod:`agents.kalman.fastfit`).
 
 A fit may record ``data_sha256``, the :func:`data_sha256` of the windows, settings, objective
@@ -100,6 +101,14 @@ def default_settings(scenario: str | None, model: str = "cv", yaw_order: int = 0
         heading_flip=real,
         flip_mode="prediction",
     )
+
+
+def frame_key(scenario: str, frame: str = "camera") -> str:
+    """The entry of a scenario's fits for the filter run in ``frame``: ``SCENARIO`` (camera, the
+    paper) or ``SCENARIO@world`` (ego motion removed, :mod:`agents.frame`)."""
+    if frame not in ("camera", "world"):
+        raise ValueError(f"unknown frame {frame!r}; valid frames: camera, world")
+    return scenario if frame == "camera" else f"{scenario}@world"
 
 
 def spec_for(noise: KFNoise, settings: FitSettings) -> KFSpec:
