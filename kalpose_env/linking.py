@@ -23,6 +23,11 @@ Two ways to link, chosen per row:
   unmatched starts a new track; a track not matched for more than ``max_gap`` frames ends. New ids
   start above the file's largest id. Headings play no part (monocular headings flip).
 
+The gates must suit the detector: :data:`LINK_PRESETS` holds ``mono`` (the defaults, for
+image-based detectors whose depth errors reach 5–15 % of the depth) and ``lidar`` (1 m across, 5 %
+of the depth along: LiDAR detectors such as PointRCNN are 5–10× more precise, and wide gates
+there chain false positives onto real cars).
+
 Either way, a track becomes the consecutive frames from its first to its last detection, missed
 frames inside it masked (``detected = False``, measurement 0, as in the windows dataset); a gap of
 more than ``max_gap`` missed frames splits it.
@@ -97,6 +102,13 @@ class LinkedTrack:
 
     def __len__(self) -> int:
         return len(self.frames)
+
+
+#: Link settings per kind of detector (module docstring).
+LINK_PRESETS: Final[dict[str, LinkSettings]] = {
+    "mono": LinkSettings(),
+    "lidar": LinkSettings(gate_m=1.0, gate_rel=0.05),
+}
 
 
 def associate(

@@ -34,6 +34,7 @@ def _compare(ns: argparse.Namespace) -> int:
         kitti_root=ns.kitti_root,
         window=ns.window,
         frame=ns.frame,
+        train_sequences=parse_sequences(ns.train_sequences),
     )
     result = run_compare(args)
     print(format_table(result))
@@ -44,7 +45,7 @@ def _compare(ns: argparse.Namespace) -> int:
         from train.evaluate import run_full_report
 
         seeds = tuple(int(s) for s in ns.train_seeds.split(",") if s.strip())
-        run_full_report(args, ns.out, seeds, figures=not ns.no_figures)
+        run_full_report(args, ns.out, seeds, figures=not ns.no_figures, ap=not ns.no_ap)
         print(f"wrote {ns.out}/results.json, {ns.out}/results.md and figures")
     return 0
 
@@ -207,6 +208,17 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--out", default=None, help="write results.json, results.md (tables 2-5) and figures here")
     c.add_argument("--train-seeds", default="0,1,2", help="training seeds of learned agents (with --out)")
     c.add_argument("--no-figures", action="store_true", help="skip the PNG figures (with --out)")
+    c.add_argument(
+        "--no-ap",
+        action="store_true",
+        help="skip Table 1, the KITTI AP of raw and smoothed detections (with --out)",
+    )
+    c.add_argument(
+        "--train-sequences",
+        nargs="*",
+        default=None,
+        help="sequences of the training windows (default: as --sequences)",
+    )
     c.set_defaults(func=_compare)
 
     w = sub.add_parser("windows", help="build a windows dataset and print its summary")

@@ -35,14 +35,20 @@ class CompareArgs:
     window: int = 20
     frame: str | None = None
     """``camera`` or ``world`` for every agent (None: each agent's default, :mod:`agents.frame`)."""
+    train_sequences: tuple[int, ...] | None = None
+    """Sequences of the training windows (``split="subtrain"``) when they must differ from
+    ``sequences``, e.g. a held-out subset of a detections folder that holds subtrain files only."""
 
 
 def scenario_windows(args: CompareArgs, split: str | None = None) -> WindowsDataset:
-    """The windows dataset of a scenario and split (default: the scenario's evaluation split)."""
+    """The windows dataset of a scenario and split (default: the scenario's evaluation split).
+    The training windows (``split="subtrain"``) use ``args.train_sequences`` when given."""
     options: dict[str, Any] = {}
     if args.kitti_root is not None:
         options["kitti_root"] = args.kitti_root
-    if args.sequences:
+    if split == "subtrain" and args.train_sequences:
+        options["sequences"] = list(args.train_sequences)
+    elif args.sequences:
         options["sequences"] = list(args.sequences)
     return windows.scenario_windows(
         args.scenario,
@@ -102,8 +108,11 @@ def run_full_report(
     train_seeds: Sequence[int] = (0, 1, 2),
     figures: bool = True,
     agent_kwargs: dict[str, Any] | None = None,
+    ap: bool = True,
 ) -> dict[str, Any]:
-    """``kalpose compare --out DIR``: both protocols, seeds of learned agents, tables 2–5, figures."""
+    """``kalpose compare --out DIR``: both protocols, seeds of learned agents, tables 2–5, figures;
+    for KITTI scenarios (unless ``ap`` is False) Table 1, the AP of raw and smoothed detections
+    (:mod:`train.ap_table`, ``result["ap"]``)."""
     from rich.console import Console
 
     from train import report
@@ -135,6 +144,12 @@ def run_full_report(
         rl_fig = rl_curves(args.scenario, args.agents, out_dir / "fig_rl_curves.png")
         if rl_fig is not None:
             result["figures"].append(str(rl_fig))
+    from train import ap_table
+
+    if ap and ap_table.applies(args.scenario):
+        result["ap"] = ap_table.ap_results(
+            args, kwargs, out_dir, train_seeds, progress=lambda n: console.print(f"  {n} …")
+        )
     report.write_report(result, out_dir)
     return result
 

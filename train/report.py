@@ -308,6 +308,13 @@ def format_report(result: Mapping[str, Any]) -> str:
                     "× T for the KF noise fits; RL env steps: environment steps of the RL tuners and of "
                     "RL fine-tuning.\n\n" + cost
                 )
+    if result.get("ap"):
+        from train.ap_table import format_ap_section
+
+        parts.append(
+            "\n## Table 1 — KITTI 3D detection AP (Car, R40) of raw and smoothed detections\n\n"
+            + format_ap_section(result["ap"])
+        )
     if result.get("figures"):
         parts.append(
             "\n## Figures\n\n"

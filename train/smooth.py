@@ -1,14 +1,15 @@
 """``kalpose smooth``: refine a detector's KITTI tracking result files with any agent, no ground truth.
 
     kalpose smooth --detections DIR --agent rts-cv-tuned [--scenario kitti-mono] [--weights RUN]
-                   [--sequences 1 4] [--window 20] [--max-gap 5] --out OUT
+                   [--sequences 1 4] [--window 20] [--link mono|lidar] [--max-gap 5] --out OUT
 
 What happens to each ``DIR/NNNN.txt``:
 
 1. **link** — its Car rows become tracks (:mod:`kalpose_env.linking`): by the file's track ids where
-   they are ≥ 0, else by gated constant-velocity association with Hungarian matching; a track spans
-   its first to its last detection, missed frames inside masked, split at gaps of more than
-   ``max_gap`` frames.
+   they are ≥ 0, else by gated constant-velocity association with Hungarian matching (``--link``:
+   the gates of a monocular detector, the default, or the tighter ones of a LiDAR detector); a
+   track spans its first to its last detection, missed frames inside masked, split at gaps of more
+   than ``max_gap`` frames.
 2. **estimate** — the agent runs over each track's measurements ``[x, y, z, rotation_y]``:
 
    * agents that take any length (the Kalman filters and RTS smoothers, ``raw``) run once over the
@@ -45,7 +46,7 @@ import logging
 import time
 from collections import defaultdict
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -57,7 +58,7 @@ from agents.base import Agent
 from agents.kalman.agent import KalmanAgent
 from agents.raw import RawAgent
 from kalpose_env.detection_files import read_result_file, sequence_files, write_text
-from kalpose_env.linking import LinkedTrack, LinkSettings, link_tracks
+from kalpose_env.linking import LINK_PRESETS, LinkedTrack, LinkSettings, link_tracks
 
 logger = logging.getLogger(__name__)
 
@@ -296,6 +297,12 @@ def add_smooth_parser(subparsers: Any) -> argparse.ArgumentParser:
     p.add_argument("--sequences", type=int, nargs="+", default=None, help="only these sequences")
     p.add_argument("--window", type=int, default=20, help="frames per window T of windowed agents")
     p.add_argument(
+        "--link",
+        choices=sorted(LINK_PRESETS),
+        default="mono",
+        help="association gates: mono (image-based detectors, default) or lidar (tighter)",
+    )
+    p.add_argument(
         "--max-gap", type=int, default=LinkSettings.max_gap, help="missed frames bridged in a track"
     )
     p.add_argument("--train-seed", type=int, default=0, help="training seed of shipped learned weights")
@@ -309,7 +316,8 @@ def run_smooth(ns: argparse.Namespace) -> int:
     if ns.train_seed:
         kwargs["train_seed"] = ns.train_seed
     agent = make_agent(ns.agent, **kwargs)
-    settings = SmoothSettings(window=ns.window, link=LinkSettings(max_gap=ns.max_gap))
+    link = replace(LINK_PRESETS[ns.link], max_gap=ns.max_gap)
+    settings = SmoothSettings(window=ns.window, link=link)
     stats = smooth_directory(agent, ns.detections, ns.out, ns.sequences, settings)
     print(stats.summary())
     print(f"wrote {stats.files} files to {ns.out}")

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from kalpose_env.kitti import KittiFormatError, KittiObjects, parse_kitti_file
-from kalpose_env.linking import LinkSettings, associate, link_ids, link_tracks
+from kalpose_env.linking import LINK_PRESETS, LinkSettings, associate, link_ids, link_tracks
 
 #: Label sequences whose every Car track piece the association recovers exactly. Over all 21
 #: sequences 577 of the 581 pieces are recovered; 4 pieces of sequences 0004, 0014 and 0018 are
@@ -85,3 +85,17 @@ def test_file_ids_win_and_new_ids_do_not_collide() -> None:
         link_tracks(_objects([0, 0], pose[:2], [7, 7]), 0, source="x.txt")
     with pytest.raises(ValueError, match="max_gap"):
         LinkSettings(max_gap=-1)
+
+
+def test_lidar_gates_are_tighter() -> None:
+    import os
+
+    data = Path(
+        os.environ.get("KALPOSE_SHARED_DATA", Path(__file__).resolve().parents[2].parent / "shared" / "data")
+    )
+    det = parse_kitti_file(data / "detections" / "pointrcnn" / "0005.txt", with_score=True)
+    mono = link_tracks(det, 5, LINK_PRESETS["mono"])
+    lidar = link_tracks(det, 5, LINK_PRESETS["lidar"])
+    assert LINK_PRESETS["lidar"].gate_m < LINK_PRESETS["mono"].gate_m
+    assert len(lidar) > len(mono)  # fewer false positives chained onto cars
+    assert sum(int(t.detected.sum()) for t in lidar) == sum(int(t.detected.sum()) for t in mono) == len(det)
