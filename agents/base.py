@@ -23,7 +23,7 @@ A ``step`` outside ``[0, T - 1]`` or not an integer is refused (:func:`observati
 
 from __future__ import annotations
 
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from typing import Any, Final, Literal, Protocol, runtime_checkable
 
 import numpy as np
@@ -208,11 +208,37 @@ class Agent:
 
 AgentFactory = Callable[..., Agent]
 _REGISTRY: dict[str, AgentFactory] = {}
+_KEYWORDS: dict[str, tuple[str, ...]] = {}
+#: Keywords every agent accepts and uses only if it needs them: callers such as ``kalpose compare``
+#: and ``kalpose smooth`` hand the same ones to every agent. ``train_seed`` and where trained
+#: artefacts live (``checkpoint``: EDLKF / COB weights, ``params_path``: KF noise fits,
+#: ``model_dir``: RL models) matter to the agents that load them.
+COMMON_KEYWORDS: Final[tuple[str, ...]] = (
+    "scenario",
+    "train",
+    "model",
+    "seed",
+    "train_seed",
+    "checkpoint",
+    "params_path",
+    "model_dir",
+)
 
 
-def register_agent(name: str, factory: AgentFactory) -> None:
-    """Register ``factory(**kwargs) -> Agent`` under ``name`` (re-registering replaces it)."""
+def register_agent(name: str, factory: AgentFactory, keywords: Iterable[str] = ()) -> None:
+    """Register ``factory(**kwargs) -> Agent`` under ``name`` (re-registering replaces it).
+
+    ``keywords``: the agent's own keyword arguments besides :data:`COMMON_KEYWORDS`;
+    :func:`make_agent` refuses any other (a typo such as ``chekpoint=`` must not load the
+    shipped weights silently).
+    """
     _REGISTRY[name] = factory
+    _KEYWORDS[name] = tuple(keywords)
+
+
+def agent_keywords(name: str) -> tuple[str, ...]:
+    """Every keyword argument :func:`make_agent` accepts for agent ``name``."""
+    return (*COMMON_KEYWORDS, *_KEYWORDS.get(name, ()))
 
 
 def agent_names() -> list[str]:
@@ -229,10 +255,20 @@ def make_agent(name: str, frame: str | None = None, **kwargs: Any) -> Agent:
 
     Common keyword arguments (each agent takes what it needs and ignores the rest):
     ``scenario`` (e.g. ``"synthetic-mono"``), ``train`` (a training WindowsDataset for agents
-    that fit something), ``model`` (the linear-gaussian source's true model), ``seed``.
+    that fit something), ``model`` (the linear-gaussian source's true model), ``seed``,
+    ``train_seed``, ``checkpoint``, ``params_path``, ``model_dir`` (:data:`COMMON_KEYWORDS`);
+    besides them an agent takes only its own (:func:`agent_keywords`): any other keyword raises
+    TypeError naming it.
     """
     if name not in _REGISTRY:
         raise ValueError(f"unknown agent {name!r}; valid agents: {', '.join(agent_names())}")
+    allowed = agent_keywords(name)
+    for key in kwargs:
+        if key not in allowed:
+            raise TypeError(
+                f"make_agent({name!r}) got an unexpected keyword argument {key!r}; "
+                f"{name} takes: {', '.join(allowed)}"
+            )
     from agents.frame import check_frame, default_frame, in_frame  # the frame wrapper imports the agents
 
     chosen = check_frame(frame) if frame is not None else default_frame(name)

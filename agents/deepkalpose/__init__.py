@@ -29,9 +29,12 @@ tables) and ``training_cost()`` (wall time and frames, read from the logs beside
 
 Each is batched (``estimate_arrays``) and a recurrent SB3-style policy (``predict``) that steps on
 KalPose-v0; the two give the same numbers. A bidirectional agent steps the forward episode with
-the forward network and the backward episode with the backward one (episodes alternate, as
-:class:`kalpose_env.env.BidirectionalEpisodes` runs them); pass ``agent.cob`` to that wrapper so it
-applies this agent's COB.
+the forward network and the backward episode with the backward one (the branch is the
+observation's ``direction``, so on a one-direction env it runs that one branch, without COB);
+:class:`kalpose_env.env.BidirectionalEpisodes` runs both episodes of each window: pass
+``agent.cob`` to that wrapper so it applies this agent's COB. A one-branch agent refuses episodes
+streamed in the other direction, and every factory refuses a checkpoint that is not a network of
+its role (direction, STFEM, context: :func:`~agents.deepkalpose.factories.check_role`).
 
 The modules: :mod:`~agents.deepkalpose.cob` (the learned COB network and its checkpoints),
 :mod:`~agents.deepkalpose.shipped` (where the shipped weights live, their seeds and training

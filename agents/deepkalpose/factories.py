@@ -9,6 +9,7 @@ from pathlib import Path
 from typing import Any, Final
 
 from agents.base import Agent, Direction, register_agent
+from agents.checkpoint import CheckpointError
 from agents.deepkalpose.agent import DeepKalPoseAgent, EDLKFAgent, LoggedTraining
 from agents.deepkalpose.cob import load_cob
 from agents.deepkalpose.shipped import role_path, shipped_seeds
@@ -16,8 +17,31 @@ from agents.edlkf.checkpoints import load_edlkf
 from agents.edlkf.network import EDLKF
 
 
+def check_role(role: str, model: EDLKF, meta: dict[str, Any], path: Path) -> None:
+    """Refuse a checkpoint that is not a network of ``role``: its recorded ``direction``, its
+    STFEM switch and its context must be the role's (``online``: forward, causal; ``*-no-stfem``:
+    without STFEM; the rest: with STFEM, window context). A fine-tuned ``forward-rl`` network is
+    a ``forward`` one, so the two may stand in for each other."""
+    want = {
+        "direction": "backward" if role.startswith("backward") else "forward",
+        "use_stfem": not role.endswith("-no-stfem"),
+        "context": "causal" if role == "online" else "window",
+    }
+    have = {
+        "direction": meta.get("direction", want["direction"]),
+        "use_stfem": model.config.use_stfem,
+        "context": model.config.context,
+    }
+    wrong = [f"{k}={have[k]!r} (a {role!r} network has {want[k]!r})" for k in want if have[k] != want[k]]
+    if wrong:
+        recorded = f" (recorded role {meta['role']!r})" if "role" in meta else ""
+        raise CheckpointError(f"{path}{recorded} is not a {role!r} EDLKF: {'; '.join(wrong)}")
+
+
 def _load(role: str, scenario: str | None, checkpoint: str | Path | None, train_seed: int = 0) -> EDLKF:
-    model, _ = load_edlkf(role_path(role, scenario, checkpoint, train_seed))
+    path = role_path(role, scenario, checkpoint, train_seed)
+    model, meta = load_edlkf(path)
+    check_role(role, model, meta, path)
     return model
 
 
@@ -37,7 +61,7 @@ def _single(role: str, branch: Direction) -> Any:
         scenario: str | None = None, checkpoint: str | Path | None = None, train_seed: int = 0, **_: Any
     ) -> Agent:  # train=, model=, seed= are accepted and unused: the weights are trained offline
         path = role_path(role, scenario, checkpoint, train_seed)
-        model, _meta = load_edlkf(path)
+        model = _load(role, scenario, checkpoint, train_seed)
         return _with_seeds(
             EDLKFAgent(model, branch, source=str(path)), scenario, checkpoint, [role], train_seed
         )

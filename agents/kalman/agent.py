@@ -11,7 +11,7 @@
 ``rts-true``        RTS with the true model: with the KF, the exact MMSE estimators
 =================== =========================================================================
 
-Factory keyword arguments (all optional, unknown ones ignored): ``scenario`` (e.g.
+Factory keyword arguments (all optional; :func:`agents.make_agent` refuses unknown ones): ``scenario`` (e.g.
 ``"linear-gaussian"``, ``"synthetic-mono"``), ``train`` (a training WindowsDataset), ``model``
 (a LinearGaussianModel), ``noise`` (a :class:`KFNoise` or its dict), ``wrap_yaw``,
 ``heading_flip``, ``flip_mode``, ``depth_dependent``, ``yaw_order``, ``objective``,
@@ -294,12 +294,18 @@ def make_true(
     return KalmanAgent(spec_from_linear_gaussian(model), smoother=smoother)
 
 
+#: The keyword arguments of the model-based and the tuned factories (besides the common ones).
+SETTING_KEYWORDS = ("wrap_yaw", "heading_flip", "flip_mode", "depth_dependent", "yaw_order")
+MODEL_BASED_KEYWORDS = ("noise", *SETTING_KEYWORDS)
+TUNED_KEYWORDS = ("objective", "maxiter", "fit_cache", *SETTING_KEYWORDS)
+
+
 def _register() -> None:
-    register_agent("kf-cv", lambda **kw: make_model_based("cv", **kw))
-    register_agent("kf-ca", lambda **kw: make_model_based("ca", **kw))
-    register_agent("rts-cv", lambda **kw: make_model_based("cv", smoother=True, **kw))
-    register_agent("kf-cv-tuned", lambda **kw: make_tuned("cv", **kw))
-    register_agent("rts-cv-tuned", lambda **kw: make_tuned("cv", smoother=True, **kw))
+    register_agent("kf-cv", lambda **kw: make_model_based("cv", **kw), MODEL_BASED_KEYWORDS)
+    register_agent("kf-ca", lambda **kw: make_model_based("ca", **kw), MODEL_BASED_KEYWORDS)
+    register_agent("rts-cv", lambda **kw: make_model_based("cv", smoother=True, **kw), MODEL_BASED_KEYWORDS)
+    register_agent("kf-cv-tuned", lambda **kw: make_tuned("cv", **kw), TUNED_KEYWORDS)
+    register_agent("rts-cv-tuned", lambda **kw: make_tuned("cv", smoother=True, **kw), TUNED_KEYWORDS)
     register_agent("kf-true", lambda **kw: make_true(**kw))
     register_agent("rts-true", lambda **kw: make_true(smoother=True, **kw))
 

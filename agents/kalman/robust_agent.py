@@ -73,9 +73,13 @@ def make_robust(
     return RobustAgent(model, smoother=smoother)
 
 
+#: The factory's keyword arguments besides the common ones (:func:`agents.make_agent` refuses others).
+ROBUST_KEYWORDS = ("ar1", "heavy_tail", "motion", "bias", "yaw_clean", "max_windows")
+
+
 def _register() -> None:
-    register_agent("rts-robust-tuned", lambda **kw: make_robust(smoother=True, **kw))
-    register_agent("kf-robust-tuned", lambda **kw: make_robust(smoother=False, **kw))
+    register_agent("rts-robust-tuned", lambda **kw: make_robust(smoother=True, **kw), ROBUST_KEYWORDS)
+    register_agent("kf-robust-tuned", lambda **kw: make_robust(smoother=False, **kw), ROBUST_KEYWORDS)
 
 
 _register()

@@ -15,7 +15,8 @@ windows without any detection output zeros.
 
 Factory keywords: ``scenario`` (selects the shipped model), ``train_seed`` (which shipped training
 seed: 0 in ``agents/rl_models/``, K > 0 in ``agents/rl_models/seedK/``), ``model_dir`` (a directory
-of trained models, e.g. ``kalpose tune-rl --out DIR``; overrides ``train_seed``), others ignored.
+of trained models, e.g. ``kalpose tune-rl --out DIR``; overrides ``train_seed``); the other common
+keywords of :func:`agents.make_agent` are ignored, any other is refused.
 Agents loaded from the shipped models expose ``train_seeds`` (every shipped seed of that algorithm
 and scenario), so ``kalpose compare`` reports them as mean ± std over seeds like the EDLKF agents.
 """

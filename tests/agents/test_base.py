@@ -113,3 +113,25 @@ def test_observation_steps_checks_shape_and_range() -> None:
     with pytest.raises(ValueError, match="one entry per env"):
         observation_steps(obs, 3, 20)
     assert observation_steps({"step": np.array([50.0])}, 1) is not None  # no window: only >= 0
+
+
+def test_make_agent_refuses_unknown_keywords() -> None:
+    from agents import agent_names
+    from agents.base import COMMON_KEYWORDS, agent_keywords
+
+    with pytest.raises(
+        TypeError, match="make_agent\\('edlkf-forward'\\) got an unexpected keyword argument 'chekpoint'"
+    ):
+        make_agent("edlkf-forward", scenario=SCENARIO, chekpoint="runs/x")
+    with pytest.raises(TypeError, match=r"'noize'.*kf-cv takes: scenario, train, model, seed"):
+        make_agent("kf-cv", scenario=SCENARIO, noize=None)
+    with pytest.raises(TypeError, match="'modeldir'"):
+        make_agent("rl-ppo", scenario=SCENARIO, modeldir="x")
+    with pytest.raises(TypeError, match="'scenaro'"):
+        make_agent("raw", scenaro=SCENARIO)
+    for name in agent_names():
+        assert set(COMMON_KEYWORDS) <= set(agent_keywords(name)), name
+    # the common keywords reach every agent (kalpose compare and the demo pass them to all)
+    for name in ("raw", "kf-cv", "kf-cv-tuned", "rl-ppo"):
+        make_agent(name, scenario=SCENARIO, train=None, model=None, seed=0, train_seed=0, checkpoint=None)
+    assert make_agent("kf-cv", scenario=SCENARIO, heading_flip=False).spec is not None

@@ -235,3 +235,22 @@ def test_one_branch_agent_refuses_the_other_direction(ds: Any) -> None:
         rollout(KalPoseEnv(dataset=ds, direction="backward"), fwd)
     _, _, info = rollout(BidirectionalEpisodes(KalPoseEnv(dataset=ds)), fwd)  # its forward episode is fine
     np.testing.assert_allclose(info["estimates"], fwd.estimate(ds)[0], atol=1e-4)
+
+
+def test_a_checkpoint_of_another_role_is_refused(ds: Any, tmp_path: Path) -> None:
+    shipped = WEIGHTS_DIR / "synthetic-mono_forward-no-stfem.json"
+    with pytest.raises(CheckpointError, match=r"recorded role 'forward-no-stfem'.*use_stfem=False"):
+        make_agent("edlkf-forward", checkpoint=shipped)
+    with pytest.raises(CheckpointError, match=r"direction='forward' \(a 'backward' network has 'backward'\)"):
+        make_agent("edlkf-backward", checkpoint=WEIGHTS_DIR / "synthetic-mono_forward.json")
+    with pytest.raises(CheckpointError, match="use_stfem=True"):
+        make_agent("edlkf-backward-no-stfem", checkpoint=WEIGHTS_DIR / "synthetic-mono_backward.json")
+    save_edlkf(tmp_path / "online", model(ds, 3, context="causal"))
+    with pytest.raises(CheckpointError, match="context='causal'"):
+        make_agent("edlkf-forward", checkpoint=tmp_path / "online.json")
+    # a fine-tuned forward network is a forward network; the run directory's own roles still load
+    assert (
+        make_agent("edlkf-forward", checkpoint=WEIGHTS_DIR / "synthetic-mono_forward-rl.json").model.stfem
+        is not None
+    )
+    assert make_agent("edlkf-online", checkpoint=tmp_path / "online.json").model.causal
