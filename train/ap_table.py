@@ -15,7 +15,7 @@ scenario, with the evaluated sequences (``--sequences``, else the split's):
    (:data:`~kalpose_env.linking.LINK_PRESETS`): ``mono`` for the simulated mono detector; for result
    files, ``lidar`` when the training windows' median relative depth error is below
    :data:`LIDAR_DEPTH_ERROR` (LiDAR-grade: PointRCNN's is 0.2–0.4 %, a monocular detector's ≈ 3 %),
-   else ``mono``.
+   else ``mono``. World-frame agents (``compare --frame world``) read the KITTI root's ``ego_poses/``.
 3. **AP** — :func:`kalpose_env.kitti_ap.evaluate_kitti_ap` against ``label_02`` of the evaluated
    sequences (every frame an image): AP_3D and AP_BEV at IoU 0.7 and 0.5, easy / moderate / hard,
    R40 (R11 too in ``results.json``). Learned agents: mean ± std over training seeds.
@@ -35,6 +35,7 @@ from typing import Any, Final
 import numpy as np
 
 from agents import make_agent
+from agents.frame import WorldFrameAgent
 from kalpose_env.detection_files import sequence_files
 from kalpose_env.geometry import Z
 from kalpose_env.kitti_ap import DIFFICULTIES, PROTOCOLS, evaluate_kitti_ap
@@ -145,7 +146,8 @@ def ap_results(
                     else make_agent(name, **make_kwargs, train_seed=s)
                 )
                 d = out / "detections" / name / (f"seed{s}" if s is not None and len(seeds) > 1 else "")
-                stats = smooth_directory(a, raw_dir, d, sequences, settings)
+                ego = root / "ego_poses" if isinstance(a, WorldFrameAgent) else None
+                stats = smooth_directory(a, raw_dir, d, sequences, settings, ego_poses=ego)
                 per_seed.append(evaluate_kitti_ap(root, d, sequences).to_dict())
                 dirs.append(str(d))
                 smoothed.append(stats.smoothed / max(stats.detections, 1))

@@ -1,7 +1,8 @@
 """``kalpose smooth``: refine a detector's KITTI tracking result files with any agent, no ground truth.
 
     kalpose smooth --detections DIR --agent rts-cv-tuned [--scenario kitti-mono] [--weights RUN]
-                   [--sequences 1 4] [--window 20] [--link mono|lidar] [--max-gap 5] --out OUT
+                   [--sequences 1 4] [--window 20] [--link mono|lidar] [--max-gap 5]
+                   [--frame world --ego-poses DIR] --out OUT
 
 What happens to each ``DIR/NNNN.txt``:
 
@@ -14,6 +15,10 @@ What happens to each ``DIR/NNNN.txt``:
 
    * agents that take any length (the Kalman filters and RTS smoothers, ``raw``) run once over the
      **whole track**;
+   * a world-frame agent (``--frame world``, :mod:`agents.frame`) filters with the ego motion
+     removed, reading ``T_world_cam`` of each frame from ``--ego-poses DIR`` (``DIR/NNNN.txt``, one
+     row-major 3×4 pose per frame, as ``kitti_tracking/ego_poses``); estimates come back in the
+     camera frame;
    * every other agent (the learned EDLKF / DeepKalPose family, the RL-tuned filters) runs on the
      track's **windows of T frames, stride 1** — exactly the windows the windows dataset would cut —
      and frame ``k`` of a track of ``L ≥ T`` frames takes the estimate of the window in which it is
@@ -55,9 +60,11 @@ import numpy.typing as npt
 
 from agents import make_agent
 from agents.base import Agent
+from agents.frame import WorldFrameAgent
 from agents.kalman.agent import KalmanAgent
 from agents.raw import RawAgent
 from kalpose_env.detection_files import read_result_file, sequence_files, write_text
+from kalpose_env.kitti import KittiFormatError, parse_ego_poses
 from kalpose_env.linking import LINK_PRESETS, LinkedTrack, LinkSettings, link_tracks
 
 logger = logging.getLogger(__name__)
@@ -94,8 +101,10 @@ class SmoothSettings:
 
 
 def takes_whole_tracks(agent: Agent) -> bool:
-    """Whether an agent runs over a track of any length as one sequence (Kalman/RTS, raw)."""
-    return isinstance(agent, KalmanAgent | RawAgent)
+    """Whether an agent runs over a track of any length as one sequence (Kalman/RTS, raw; in either
+    frame)."""
+    inner = agent.inner if isinstance(agent, WorldFrameAgent) else agent
+    return isinstance(inner, KalmanAgent | RawAgent)
 
 
 def central_window_start(length: int, window: int) -> IntArray:
@@ -106,21 +115,33 @@ def central_window_start(length: int, window: int) -> IntArray:
     return np.clip(np.arange(length) - window // 2, 0, length - window).astype(np.int64)
 
 
-def _batched(agent: Agent, meas: FloatArray, detected: npt.NDArray[np.bool_]) -> FloatArray:
-    parts = [
-        agent.estimate_arrays(meas[i : i + BATCH_WINDOWS], detected[i : i + BATCH_WINDOWS])
-        for i in range(0, len(meas), BATCH_WINDOWS)
-    ]
+def _batched(
+    agent: Agent, meas: FloatArray, detected: npt.NDArray[np.bool_], poses: FloatArray | None
+) -> FloatArray:
+    """The agent over windows (N, T, 4) in chunks; a world-frame agent with the ego poses (N, T, 4, 4)."""
+    parts = []
+    for i in range(0, len(meas), BATCH_WINDOWS):
+        sl = slice(i, i + BATCH_WINDOWS)
+        if isinstance(agent, WorldFrameAgent):
+            if poses is None:
+                raise ValueError("a world-frame agent needs the ego poses (--ego-poses DIR)")
+            parts.append(agent.estimate_world(meas[sl], detected[sl], poses[sl]))
+        else:
+            parts.append(agent.estimate_arrays(meas[sl], detected[sl]))
     return np.concatenate(parts, axis=0)
 
 
 def estimate_tracks(
-    agent: Agent, tracks: Sequence[LinkedTrack], settings: SmoothSettings | None = None
+    agent: Agent,
+    tracks: Sequence[LinkedTrack],
+    settings: SmoothSettings | None = None,
+    poses: Sequence[FloatArray] | None = None,
 ) -> list[FloatArray | None]:
     """The agent's estimate (L, 4) for every track, None for tracks left unchanged (module docstring).
 
     Whole-track agents run on the tracks grouped by length (one batched call per length, no
-    padding); windowed agents run on every window of every track in batched calls.
+    padding); windowed agents run on every window of every track in batched calls. ``poses``: the
+    ego poses ``T_world_cam`` (L, 4, 4) of every track (world-frame agents need them).
     """
     s = settings or SmoothSettings()
     whole = takes_whole_tracks(agent) if s.whole_track is None else s.whole_track
@@ -137,12 +158,13 @@ def estimate_tracks(
         for members in by_len.values():
             meas = np.stack([tracks[i].meas for i in members])
             det = np.stack([tracks[i].detected for i in members])
-            est = _batched(agent, meas, det)
+            T_wc = np.stack([poses[i] for i in members]) if poses is not None else None
+            est = _batched(agent, meas, det, T_wc)
             for k, i in enumerate(members):
                 out[i] = est[k]
         return out
     T = s.window
-    metas, meas_w, det_w = [], [], []
+    metas, meas_w, det_w, poses_w = [], [], [], []
     offset = 0
     for i in eligible:
         t = tracks[i]
@@ -150,11 +172,15 @@ def estimate_tracks(
         idx = starts[:, None] + np.arange(T)[None, :]
         meas_w.append(t.meas[idx])
         det_w.append(t.detected[idx])
+        if poses is not None:
+            poses_w.append(poses[i][idx])
         metas.append((i, offset))
         offset += len(starts)
     if not metas:
         return out
-    est = _batched(agent, np.concatenate(meas_w), np.concatenate(det_w))
+    est = _batched(
+        agent, np.concatenate(meas_w), np.concatenate(det_w), np.concatenate(poses_w) if poses_w else None
+    )
     for i, off in metas:
         L = len(tracks[i])
         start = central_window_start(L, T)
@@ -192,9 +218,18 @@ class SmoothStats:
 
 
 def smooth_file(
-    agent: Agent, path: Path, sequence: int, settings: SmoothSettings | None = None
+    agent: Agent,
+    path: Path,
+    sequence: int,
+    settings: SmoothSettings | None = None,
+    T_world_cam: FloatArray | None = None,
 ) -> tuple[str, SmoothStats]:
-    """The smoothed text of one result file and what was done (module docstring)."""
+    """The smoothed text of one result file and what was done (module docstring); ``T_world_cam``
+    (F, 4, 4): the sequence's ego pose of every frame, for world-frame agents.
+
+    Raises:
+        KittiFormatError: a detection in a frame the ego poses do not cover.
+    """
     s = settings or SmoothSettings()
     rf = read_result_file(path)
     stats = SmoothStats(files=1, detections=len(rf.objects))
@@ -203,7 +238,13 @@ def smooth_file(
         stats.empty_files.append(str(path))
         return rf.text, stats
     tracks = link_tracks(rf.objects, sequence, s.link, source=str(path))
-    estimates = estimate_tracks(agent, tracks, s)
+    track_poses = None
+    if T_world_cam is not None:
+        last = int(rf.objects.frame.max())
+        if last >= len(T_world_cam):
+            raise KittiFormatError(f"{path}: frame {last} has no ego pose ({len(T_world_cam)} frames given)")
+        track_poses = [T_world_cam[t.frames] for t in tracks]
+    estimates = estimate_tracks(agent, tracks, s, track_poses)
     rows: list[IntArray] = []
     poses: list[FloatArray] = []
     stats.tracks = len(tracks)
@@ -228,13 +269,16 @@ def smooth_directory(
     out: str | Path,
     sequences: Sequence[int] | None = None,
     settings: SmoothSettings | None = None,
+    ego_poses: str | Path | None = None,
 ) -> SmoothStats:
-    """Smooth every ``NNNN.txt`` of ``detections`` (or those of ``sequences``) into ``out``.
+    """Smooth every ``NNNN.txt`` of ``detections`` (or those of ``sequences``) into ``out``;
+    ``ego_poses``: the folder of per-sequence ego-pose files a world-frame agent reads.
 
     Raises:
         FileNotFoundError: the directory is missing, holds no ``NNNN.txt`` file, or lacks the file
-            of a requested sequence.
-        ValueError: ``out`` is the detections directory itself.
+            of a requested sequence; an ego-pose file is missing.
+        ValueError: ``out`` is the detections directory itself; a world-frame agent without
+            ``ego_poses``.
     """
     t0 = time.perf_counter()
     det_dir, out_dir = Path(detections), Path(out)
@@ -255,9 +299,21 @@ def smooth_directory(
                 f"(it has {', '.join(f'{q:04d}' for q in files)})"
             )
         files = {int(q): files[int(q)] for q in sequences}
+    world = isinstance(agent, WorldFrameAgent)
+    if world and ego_poses is None:
+        raise ValueError(
+            "a world-frame agent needs the ego poses: pass --ego-poses DIR "
+            "(e.g. ../shared/data/kitti_tracking/ego_poses) or filter in the camera frame"
+        )
     total = SmoothStats()
     for seq, path in files.items():
-        text, st = smooth_file(agent, path, seq, settings)
+        T_wc = None
+        if world and ego_poses is not None:
+            pose_path = Path(ego_poses) / f"{seq:04d}.txt"
+            if not pose_path.is_file():
+                raise FileNotFoundError(f"ego-pose file not found for sequence {seq:04d}: {pose_path}")
+            T_wc = parse_ego_poses(pose_path)
+        text, st = smooth_file(agent, path, seq, settings, T_wc)
         write_text(out_dir / path.name, text)
         total.add(st)
     total.seconds = time.perf_counter() - t0
@@ -306,6 +362,13 @@ def add_smooth_parser(subparsers: Any) -> argparse.ArgumentParser:
         "--max-gap", type=int, default=LinkSettings.max_gap, help="missed frames bridged in a track"
     )
     p.add_argument("--train-seed", type=int, default=0, help="training seed of shipped learned weights")
+    p.add_argument(
+        "--frame",
+        choices=("camera", "world"),
+        default=None,
+        help="filter in the camera or the world frame (world needs --ego-poses); default: the agent's",
+    )
+    p.add_argument("--ego-poses", type=Path, default=None, help="folder of NNNN.txt ego poses (T_world_cam)")
     p.set_defaults(func=run_smooth)
     return p
 
@@ -315,10 +378,10 @@ def run_smooth(ns: argparse.Namespace) -> int:
     kwargs: dict[str, Any] = {"scenario": ns.scenario, **weights_kwargs(ns.weights)}
     if ns.train_seed:
         kwargs["train_seed"] = ns.train_seed
-    agent = make_agent(ns.agent, **kwargs)
+    agent = make_agent(ns.agent, frame=ns.frame, **kwargs)
     link = replace(LINK_PRESETS[ns.link], max_gap=ns.max_gap)
     settings = SmoothSettings(window=ns.window, link=link)
-    stats = smooth_directory(agent, ns.detections, ns.out, ns.sequences, settings)
+    stats = smooth_directory(agent, ns.detections, ns.out, ns.sequences, settings, ns.ego_poses)
     print(stats.summary())
     print(f"wrote {stats.files} files to {ns.out}")
     return 0

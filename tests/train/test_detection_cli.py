@@ -63,6 +63,13 @@ def test_detection_directory_mistakes(tmp_path: Path, capsys: pytest.CaptureFixt
     assert "detection file not found for sequence 1" in capsys.readouterr().err.replace("\n", "")
     assert main(["smooth", "--detections", str(pointrcnn), "--agent", "raw", "--out", str(pointrcnn)]) == 2
     assert "must differ" in capsys.readouterr().err
+    assert (
+        main(
+            ["smooth", "--detections", str(pointrcnn), "--agent", "rts-cv", "--frame", "world", "--out", out]
+        )
+        == 2
+    )
+    assert "--ego-poses" in capsys.readouterr().err.replace("\n", "")
     (empty / "0004.txt").write_text("\n")
     assert main(["smooth", "--detections", str(empty), "--agent", "raw", "--out", out]) == 0
     assert "0004.txt" in capsys.readouterr().out

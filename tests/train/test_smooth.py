@@ -12,6 +12,7 @@ import pytest
 
 from agents import make_agent
 from agents.base import Agent
+from agents.frame import WorldFrameAgent
 from kalpose_env.detection_files import ALPHA_FIELD, POSE_FIELDS, observation_angle
 from kalpose_env.detectors import MonoDetector
 from kalpose_env.kitti import load_kitti_tracks, parse_kitti_file
@@ -118,20 +119,24 @@ def _runs(ds) -> list[tuple[int, int]]:  # type: ignore[no-untyped-def]
     return runs
 
 
-@pytest.mark.parametrize(("agent_name", "tol"), [("deepkalpose", 1e-4), ("rts-cv-tuned", 2e-6)])
+@pytest.mark.parametrize(
+    ("agent_name", "frame", "tol"),
+    [("deepkalpose", "camera", 1e-4), ("rts-cv-tuned", "camera", 2e-6), ("rts-cv-tuned", "world", 2e-6)],
+)
 def test_smoothed_files_scored_give_compares_estimates(
-    kitti_root: Path, tmp_path: Path, agent_name: str, tol: float
+    kitti_root: Path, tmp_path: Path, agent_name: str, frame: str, tol: float
 ) -> None:
     """Files of the simulated detector (with track ids) → smooth → scored through the windows path
     with the file detector, against the labels: on every track piece whose detections span it (its
     first and last frames detected, no gap longer than the linking's max_gap), each frame is the
     estimate compare computes on the kitti-mono windows of that piece — from the window where the
     frame is most central for a windowed agent, from the whole piece for a whole-track one — and
-    the metrics are the same numbers."""
+    the metrics are the same numbers. A world-frame agent reads the sequences' ego poses."""
     seqs, seed, T = [4, 12, 18], 0, 20
     write_mono_detections(tmp_path / "det", kitti_root, seqs, seed, model=MonoFileModel(write_track_ids=True))
-    agent = make_agent(agent_name, scenario="kitti-mono")
-    smooth_directory(agent, tmp_path / "det", tmp_path / "sm")
+    agent = make_agent(agent_name, scenario="kitti-mono", frame=frame)
+    ego = kitti_root / "ego_poses" if frame == "world" else None
+    smooth_directory(agent, tmp_path / "det", tmp_path / "sm", ego_poses=ego)
     ds = build_windows("kitti", "mono", T, 1, "all", seed, sequences=seqs)  # compare's windows
     scored = build_windows(
         "kitti", "file", T, 1, "all", seed, sequences=seqs, detections=str(tmp_path / "sm")
@@ -139,25 +144,37 @@ def test_smoothed_files_scored_give_compares_estimates(
     gt_tracks = load_kitti_tracks(kitti_root, seqs)
     detections = MonoDetector().detect(gt_tracks, seed)  # the draw the windows were cut from
     tracks = {
-        (t.sequence, t.track_id, int(t.frames[0])): md for t, md in zip(gt_tracks, detections, strict=True)
+        (t.sequence, t.track_id, int(t.frames[0])): (*md, t.T_world_cam)
+        for t, md in zip(gt_tracks, detections, strict=True)
     }
     est = agent.estimate(ds)  # what compare scores
     oracle = np.zeros_like(ds.meas)
     spanned = np.zeros(ds.n_windows, dtype=bool)
     for i, n in _runs(ds):
-        meas, det = tracks[(int(ds.sequence[i]), int(ds.track[i]), int(ds.first_frame[i]))]
+        meas, det, T_wc = tracks[(int(ds.sequence[i]), int(ds.track[i]), int(ds.first_frame[i]))]
         frames = np.flatnonzero(det)
         spanned[i : i + n] = det[0] and det[-1] and np.diff(frames).max(initial=1) - 1 <= 5
         L = n + T - 1
         assert len(det) == L
         if takes_whole_tracks(agent):
-            comb = agent.estimate_arrays(np.where(det[:, None], meas, 0.0)[None], det[None])[0]
+            z = np.where(det[:, None], meas, 0.0)[None]
+            if frame == "world":
+                assert isinstance(agent, WorldFrameAgent)
+                comb = agent.estimate_world(z, det[None], T_wc[None])[0]
+            else:
+                comb = agent.estimate_arrays(z, det[None])[0]
         else:
             s = central_window_start(L, T)
             comb = est[i + s, np.arange(L) - s]
         for w in range(n):
             oracle[i + w] = comb[w : w + T]
     assert spanned.sum() > 300
+    if frame == "world":  # the ego motion matters: the camera-frame smoother gives other poses
+        smooth_directory(make_agent(agent_name, scenario="kitti-mono"), tmp_path / "det", tmp_path / "cam")
+        cam = build_windows(
+            "kitti", "file", T, 1, "all", seed, sequences=seqs, detections=str(tmp_path / "cam")
+        )
+        assert np.abs(cam.meas - scored.meas)[spanned].max() > 0.1
     sub = spanned[:, None] & ds.detected
     np.testing.assert_array_equal(scored.detected[spanned], ds.detected[spanned])  # every detection found
     yaw = np.angle(np.exp(1j * (scored.meas[..., 3] - oracle[..., 3])))
@@ -185,6 +202,10 @@ def test_directory_errors_and_empty_file_warning(tmp_path: Path, caplog: pytest.
         smooth_directory(agent, POINTRCNN, tmp_path / "o", sequences=[1])
     with pytest.raises(ValueError, match="must differ"):
         smooth_directory(agent, POINTRCNN, POINTRCNN)
+    with pytest.raises(ValueError, match="needs the ego poses"):
+        smooth_directory(make_agent("rts-cv", frame="world"), POINTRCNN, tmp_path / "o")
+    with pytest.raises(FileNotFoundError, match="ego-pose file not found for sequence 0006"):
+        smooth_directory(make_agent("rts-cv", frame="world"), POINTRCNN, tmp_path / "o", [6], ego_poses=empty)
     (empty / "0003.txt").write_text("")
     (empty / "0004.txt").write_text("0 -1 Pedestrian -1 -1 0 1 2 3 4 1.7 0.6 0.8 1 1.6 9 0.1 0.9\n")
     with caplog.at_level("WARNING"):
