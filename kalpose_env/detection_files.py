@@ -1,7 +1,7 @@
 """KITTI tracking result files as text: read them keeping every byte, rewrite poses, write new ones.
 
-A result file ``NNNN.txt`` holds one detection per line (18 space-separated fields, an optional 19th
-ignored, as :mod:`kalpose_env.kitti` parses them)::
+A result file ``NNNN.txt`` holds one detection per line (exactly 18 space-separated fields, as
+:mod:`kalpose_env.kitti` parses them)::
 
     frame track_id type truncated occluded alpha x1 y1 x2 y2 h w l x y z rotation_y score
       0       1     2      3         4      5    6  7  8  9 10 11 12 13 14 15    16       17

@@ -9,7 +9,13 @@ Detection result line (KITTI tracking result format, 18 fields; ``track_id`` may
     frame track_id type truncated occluded alpha x1 y1 x2 y2 h w l x y z rotation_y score
 
 Only ``Car`` objects are used. A gap in a GT track splits it (a window never spans a missing frame).
-Malformed lines raise :class:`KittiFormatError` naming ``file:line``.
+Malformed lines raise :class:`KittiFormatError` naming ``file:line``: a wrong number of fields (a
+result line has exactly 18: one extra column is refused, not ignored, since nothing says which
+column it is), a non-numeric or non-finite value, and a depth ``z <= 0`` on a line that does not
+mark the object truncated. An object at or behind the camera plane can only be partly in view (the
+labels hold a few such truncated cars, vans and trucks passing the camera; ``DontCare`` regions sit
+at z = -1 and are exempt), so an untruncated one, or a detection of unknown truncation (-1), is
+most likely a file in another frame (LiDAR: z up, z < 0 for every car).
 
 Ego poses (``ego_poses/SSSS.txt``, optional): one line per frame, the 12 numbers of the row-major
 3×4 ``T_world_cam`` (camera 2 → the first frame's camera 2; ORB-SLAM3 stereo, metric). Tracks carry
@@ -83,11 +89,23 @@ class KittiObjects:
 N_OBJECT_LABEL_FIELDS: Final[int] = 15
 
 
+#: Type of the regions the labels leave unannotated (their 3D fields are placeholders).
+DONT_CARE: Final[str] = "DontCare"
+
+
 def _parse_rows(
-    path: Path, allowed: tuple[int, ...], n_fields: int, type_col: int, types: Iterable[str] | None, what: str
+    path: Path,
+    allowed: tuple[int, ...],
+    n_fields: int,
+    type_col: int,
+    types: Iterable[str] | None,
+    what: str,
+    depth_cols: tuple[int, int] | None = None,
 ) -> tuple[list[str], FloatArray]:
     """Type names and numeric columns (all fields but the type, the first ``n_fields`` kept) of the
-    lines of ``path`` whose type is in ``types`` (``None``: every type)."""
+    lines of ``path`` whose type is in ``types`` (``None``: every type). ``depth_cols`` = (z,
+    truncated) columns of the numeric row: a row with z <= 0 that is not marked truncated is
+    refused (module doc)."""
     want = None if types is None else set(types)
     names: list[str] = []
     rows: list[list[float]] = []
@@ -111,6 +129,14 @@ def _parse_rows(
             raise KittiFormatError(f"{path}:{lineno}: non-finite value: {line.strip()!r}")
         if type_col > 0 and (vals[0] < 0 or vals[0] != int(vals[0])):
             raise KittiFormatError(f"{path}:{lineno}: frame must be a non-negative integer: {parts[0]!r}")
+        if depth_cols is not None and parts[type_col] != DONT_CARE:
+            z, trunc = vals[depth_cols[0]], vals[depth_cols[1]]
+            if z <= 0 and not trunc > 0:
+                raise KittiFormatError(
+                    f"{path}:{lineno}: depth z = {z:g} <= 0 with truncated = {trunc:g}: an object not "
+                    "marked truncated lies in front of the camera (KITTI rectified camera-2 frame, "
+                    f"z forward; is the file in another frame, e.g. LiDAR?): {line.strip()!r}"
+                )
         names.append(parts[type_col])
         rows.append(vals)
     a = np.asarray(rows, dtype=np.float64) if rows else np.zeros((0, n_fields - 1))
@@ -141,11 +167,13 @@ def parse_kitti_file(path: Path, with_score: bool, types: Iterable[str] | None =
 
     Raises:
         FileNotFoundError: if ``path`` does not exist.
-        KittiFormatError: on a line with the wrong number of fields or a non-numeric value.
+        KittiFormatError: on a line with the wrong number of fields, a non-numeric value or a depth
+            z <= 0 of an object not marked truncated (module doc).
     """
     n_fields = N_RESULT_FIELDS if with_score else N_LABEL_FIELDS
-    allowed = (n_fields, n_fields + 1) if with_score else (n_fields,)
-    names, a = _parse_rows(path, allowed, n_fields, 2, types, "result" if with_score else "label")
+    what = "result" if with_score else "label"
+    # numeric columns: 0 frame 1 id 2 truncated 3 occluded 4 alpha 5-8 bbox 9-11 hwl 12 x 13 y 14 z ...
+    names, a = _parse_rows(path, (n_fields,), n_fields, 2, types, what, depth_cols=(14, 2))
     return _objects(names, a[:, 2:], a[:, 0], a[:, 1], with_score)
 
 

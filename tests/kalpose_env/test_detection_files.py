@@ -32,7 +32,7 @@ ODD = (
     "\n"
     "0  3\tPedestrian -1 -1 0.5 1 2 3 4 1.7 0.6 0.8 1.0 1.6 9.0 0.1 0.9\n"
     "1 7 Car 0 1 0.25 10.5 20.25 30.125 40.0 1.5 1.6 3.9 2.0 1.7 20.0 0.3 0.75   \n"
-    "2 7 Car 0 1 0.25 10.5 20.25 30.125 40.0 1.5 1.6 3.9 2.5 1.7 21.0 3.1 0.5 extra"
+    "2 7 Car 0 1 0.25 10.5 20.25 30.125 40.0 1.5 1.6 3.9 2.5 1.7 21.0 3.1 0.5"
 )
 
 
@@ -70,7 +70,7 @@ def test_with_poses_changes_only_pose_and_alpha(tmp_path: Path) -> None:
         want[3] = (want[3] + np.pi) % (2 * np.pi) - np.pi  # 4.0 rad wraps to 4 − 2π
         np.testing.assert_allclose(pose, want, atol=5e-7)
         np.testing.assert_allclose(float(b[ALPHA_FIELD]), observation_angle(want), atol=5e-7)
-    assert out[0].endswith("\r\n") and out[4].endswith(" extra")  # separators and tail kept
+    assert out[0].endswith("\r\n") and out[4].endswith(" 0.5")  # separators and tail kept
     # the separators between fields are the original ones
     assert out[0].count(" ") == orig[0].count(" ")
     write_text(tmp_path / "out" / "0003.txt", text)
@@ -110,7 +110,7 @@ def test_formatted_lines_parse_back(tmp_path: Path) -> None:
         truncated=np.full(n, -1.0),
         occluded=np.full(n, -1, dtype=np.int64),
         dims=rng.uniform(1, 4, (n, 3)),
-        pose=rng.uniform(-3, 3, (n, 4)),
+        pose=rng.uniform(-3, 3, (n, 4)) + np.array([0.0, 0.0, 4.0, 0.0]),  # in front of the camera
         score=rng.random(n),
         type_name=np.full(n, "Car"),
         alpha=rng.uniform(-3, 3, n),

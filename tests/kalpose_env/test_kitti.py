@@ -106,3 +106,33 @@ def test_file_detector_association(kitti_root: Path, tmp_path: Path) -> None:
     _write(bad, f"{seq:04d}.txt", "0 -1 Car 0 0 0 1 1 5 5 1.5 1.6 3.9 0 1.6 30 0\n")
     with pytest.raises(KittiFormatError, match=r"0012\.txt:1: expected 18 fields"):
         FileDetector(bad).detect(tracks, 0)
+
+
+def test_one_extra_column_in_a_result_line_is_refused(tmp_path: Path) -> None:
+    det = "0 -1 Car -1 -1 -1.5 10 10 50 50 1.5 1.6 3.9 1.0 1.6 20.0 -1.57 0.9"
+    p = _write(tmp_path, "0000.txt", det + "\n" + det + " 0.5\n")
+    with pytest.raises(KittiFormatError, match=r"0000\.txt:2: expected 18 fields \(result format\), got 19"):
+        parse_kitti_file(p, with_score=True)
+    p = _write(tmp_path, "0001.txt", det + "\n" + det.rsplit(" ", 1)[0] + "\n")  # a label line: no score
+    with pytest.raises(KittiFormatError, match=r"0001\.txt:2: expected 18 fields \(result format\), got 17"):
+        parse_kitti_file(p, with_score=True)
+    assert len(parse_kitti_file(_write(tmp_path, "0002.txt", det + "\n"), with_score=True)) == 1
+
+
+def test_depth_behind_the_camera_is_refused_unless_truncated(kitti_root: Path, tmp_path: Path) -> None:
+    label = "0 1 Car {t} 0 -1.5 10 10 50 50 1.5 1.6 3.9 1.0 1.6 {z} -1.57"
+    p = _write(tmp_path, "l.txt", label.format(t=0, z=20.0) + "\n" + label.format(t=0, z=-0.5) + "\n")
+    with pytest.raises(KittiFormatError, match=r"l\.txt:2: depth z = -0\.5 <= 0 with truncated = 0"):
+        parse_kitti_file(p, with_score=False)
+    p = _write(tmp_path, "z.txt", label.format(t=0, z=0.0) + "\n")
+    with pytest.raises(KittiFormatError, match=r"z\.txt:1: depth z = 0 <= 0"):
+        parse_kitti_file(p, with_score=False)
+    det = "0 -1 Car -1 -1 -1.5 10 10 50 50 1.5 1.6 3.9 1.0 1.6 {z} -1.57 0.9"
+    p = _write(tmp_path, "d.txt", det.format(z=12.0) + "\n" + det.format(z=-1.7) + "\n")  # LiDAR-like z
+    with pytest.raises(KittiFormatError, match=r"d\.txt:2: depth z = -1\.7 <= 0 with truncated = -1"):
+        parse_kitti_file(p, with_score=True)
+    # a truncated car passing the camera (KITTI 0009:2628 is one) and DontCare regions still load
+    dont_care = "0 -1 DontCare -1 -1 -10 1 1 5 5 -1 -1 -1 -1000 -1000 -1000 -10\n"
+    ok = label.format(t=2, z=-0.18) + "\n" + dont_care
+    assert len(parse_kitti_file(_write(tmp_path, "ok.txt", ok), with_score=False, types=None)) == 2
+    assert len(parse_kitti_file(kitti_root / "label_02" / "0009.txt", with_score=False, types=None)) > 0
