@@ -10,7 +10,10 @@ file, empty when nothing was detected). ``kalpose detect`` is the command line.
 **3D pose** — exactly the windows' measurements: the same tracks (``label_02`` split at gaps), the
 same ``MonoDetector.detect(tracks, seed)`` draw, so ``x y z rotation_y`` of the line of frame ``t``
 of a track is ``meas[t]`` of :func:`~kalpose_env.windows.build_windows` (``source="kitti"``,
-``detector="mono"``, same seed), and the missed frames (``detected = False``) have no line. Tracks
+``detector="mono"``, same seed), and the missed frames (``detected = False``) have no line — nor
+would a detection at or behind the camera plane (z ≤ 0: possible in principle for a truncated car
+passing the camera, never drawn with seeds 0–2 on the 21 sequences), which no image-based detector
+outputs and result files refuse (:func:`~kalpose_env.kitti.parse_kitti_file`). Tracks
 shorter than a window are written too (the windows drop them; AP counts them). Everything this
 module adds is drawn from its own generators (``track_rng(seed, track, DIMS_TAG)`` per track and one
 per sequence for the false positives), so it never shifts the detector's draw.
@@ -194,7 +197,7 @@ def _track_rows(
         - model.score_error * rel_err
         + model.score_noise * noise
     )
-    sel = np.flatnonzero(det)
+    sel = np.flatnonzero(det & (meas[:, Z] > 0))
     pose = meas[sel]
     tid = track.track_id if model.write_track_ids else -1
     m = len(sel)

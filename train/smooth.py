@@ -32,7 +32,8 @@ What happens to each ``DIR/NNNN.txt``:
 **Left unchanged** (line written as it was): rows of other types; detections of tracks with fewer
 than ``min_detections`` (2) detections — a single detection has nothing to be smoothed with — and,
 for windowed agents, of tracks shorter than T frames (no full window); detections whose estimate
-equals the measurement exactly (so ``raw`` reproduces the input file byte for byte).
+equals the measurement exactly (so ``raw`` reproduces the input file byte for byte); detections
+whose estimate lies at or behind the camera plane (z ≤ 0, which result files refuse).
 
 Agents are made by name as ``kalpose compare`` makes them: ``--scenario`` picks the shipped weights
 and stored noise fits (default ``kitti-mono``), ``--weights RUN`` loads them from a training-run
@@ -64,6 +65,7 @@ from agents.frame import WorldFrameAgent
 from agents.kalman.agent import KalmanAgent
 from agents.raw import RawAgent
 from kalpose_env.detection_files import read_result_file, sequence_files, write_text
+from kalpose_env.geometry import Z
 from kalpose_env.kitti import KittiFormatError, parse_ego_poses
 from kalpose_env.linking import LINK_PRESETS, LinkedTrack, LinkSettings, link_tracks
 
@@ -254,7 +256,8 @@ def smooth_file(
         stats.tracks_smoothed += 1
         at = np.flatnonzero(t.detected)
         e = est[at]
-        changed = np.any(e != t.meas[at], axis=1)
+        # an estimate at or behind the camera plane would not be a valid result line: keep the pose
+        changed = np.any(e != t.meas[at], axis=1) & (e[:, Z] > 0)
         rows.append(t.rows[at][changed])
         poses.append(e[changed])
     r = np.concatenate(rows) if rows else np.zeros(0, dtype=np.int64)
