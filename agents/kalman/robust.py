@@ -207,8 +207,8 @@ def axis_filter(
         init = vk & ~started
         if init.any():
             xi = np.zeros((n, POSE_DIM, s))
-            zi = wrap_angle(zk) if wrap_yaw else zk
-            xi[..., 0] = np.where(yaw, zi, zk) if wrap_yaw else zk
+            zi = np.where(yaw, wrap_angle(zk), zk) if wrap_yaw else zk
+            xi[..., 0] = zi
             Pi = np.zeros((n, POSE_DIM, s, s))
             idx = np.arange(s)
             Pi[..., idx, idx] = init_var
