@@ -218,12 +218,12 @@ class Evaluator:
 def write_meta(
     args: Args, spec: KFSpec, source: str, stem: Path, summary: dict[str, Any], actor: dict[str, Any] | None
 ) -> Path:
-    """The JSON sidecar ``<stem>.json`` that :func:`agents.rl_tuned.load_rl_agent` reads."""
+    """The sidecar ``<stem>.json`` that :func:`agents.rl_tuned.load_rl_agent` reads (after the model
+    file: the store hashes both, :mod:`kalpose_env.store`)."""
+    from agents.rl_tuned.policies import payload_suffix, save_rl_model
     from agents.rl_tuned.tuner import TunerConfig, spec_to_dict
-    from kalpose_env.atomic import atomic_write_json
 
     meta: dict[str, Any] = {
-        "format": 1,
         "algo": args.algo,
         "scenario": args.scenario,
         "tuner": TunerConfig(args.action_scale, args.flip_gate).to_dict(),
@@ -235,7 +235,8 @@ def write_meta(
     }
     if actor is not None:
         meta["actor"] = actor
-    return atomic_write_json(stem.with_suffix(".json"), meta)
+    # the model file was written first; the store re-reads it so the sidecar carries its hash
+    return save_rl_model(stem, meta, stem.with_suffix(payload_suffix(args.algo)).read_bytes())
 
 
 # --------------------------------------------------------------------------------------------

@@ -53,7 +53,7 @@ from agents.rl_tuned.policies import (
     ZeroPolicy,
     load_policy,
     model_stem,
-    read_meta,
+    read_model,
 )
 from agents.rl_tuned.tuner import OBS_FEATURES, NoiseTuner, TunerConfig, spec_from_dict
 from kalpose_env.geometry import POSE_DIM
@@ -222,10 +222,11 @@ def load_rl_agent(
     """The trained agent of ``algo`` for ``scenario`` from ``model_dir`` (default: the shipped
     model of training seed ``train_seed``)."""
     stem = model_stem(algo, scenario, model_dir or seed_model_dir(train_seed))
-    meta = read_meta(stem)
+    art = read_model(stem)
+    meta = art.meta
     spec = spec_from_dict(meta["base_spec"])
-    config = TunerConfig.from_dict(meta["tuner"])
-    agent = RLTunedAgent(spec, load_policy(algo, stem, meta), config)
+    config = TunerConfig.from_dict(meta["tuner"], f"{art.path}: tuner")
+    agent = RLTunedAgent(spec, load_policy(algo, art), config)
     agent.name = ALGOS[algo]
     agent.train_seed = train_seed if model_dir is None else int(meta["args"].get("seed", 0))
     agent.train_seeds = [] if model_dir is not None else shipped_rl_seeds(algo, scenario)

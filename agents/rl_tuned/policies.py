@@ -13,11 +13,14 @@ once, carrying a recurrent state between frames. Three kinds, one per training a
 
 Every model file has a JSON sidecar ``<stem>.json`` with the tuner config, the base filter spec it
 was trained on and the training summary, so the agent rebuilds exactly the filter the policy saw.
+Both are one artefact of :mod:`kalpose_env.store` (kind ``rl-tuner``): written atomically, the
+model file and the sidecar hashed, a flipped byte or a truncated zip refused before SB3 or
+safetensors parse anything.
 """
 
 from __future__ import annotations
 
-import json
+import io
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Final, Protocol
@@ -25,9 +28,13 @@ from typing import Any, Final, Protocol
 import numpy as np
 import numpy.typing as npt
 import torch
+from safetensors import SafetensorError
+from safetensors.torch import load as st_load
+from safetensors.torch import save as st_save
 from torch import Tensor, nn
 
 from agents.rl_tuned.tuner import OBS_CLIP, OBS_DIM, TunerConfig
+from kalpose_env import store
 from kalpose_env.serial import config_from_dict, config_to_dict
 
 #: Directory of the shipped trained models: ``<algo>-<scenario>.{zip,safetensors}`` + ``.json``.
@@ -167,17 +174,35 @@ def model_stem(algo: str, scenario: str, directory: str | Path = MODELS_DIR) -> 
     return Path(directory) / f"{algo}-{scenario}"
 
 
-def read_meta(stem: Path) -> dict[str, Any]:
-    """The JSON sidecar of a model (tuner config, base spec, training summary)."""
-    path = stem.with_suffix(".json")
+#: Artefact kind of a trained RL tuner in :mod:`kalpose_env.store`.
+RL_KIND: Final[str] = "rl-tuner"
+
+
+def payload_suffix(algo: str) -> str:
+    """The model file of ``algo``: SB3's ``.zip`` or the torchrl actor's ``.safetensors``."""
+    return ".safetensors" if algo == "torchrl-ppo" else ".zip"
+
+
+def save_rl_model(stem: Path, meta: dict[str, Any], data: bytes) -> Path:
+    """Store a trained model: ``<stem>.zip`` / ``.safetensors`` (``data``) then ``<stem>.json``
+    (``meta``: algo, tuner config, base spec, training summary), atomically, everything hashed."""
+    return store.write_artifact(stem, RL_KIND, meta, {payload_suffix(str(meta["algo"])): data})
+
+
+def read_model(stem: Path) -> store.Artifact:
+    """The verified stored model at ``stem`` (sidecar and model file checked against their hashes)."""
+    path = store.sidecar_path(stem)
     if not path.exists():
         raise FileNotFoundError(f"no RL-tuned model at {path} (train one: kalpose tune-rl ...)")
-    with path.open() as fh:
-        meta: dict[str, Any] = json.load(fh)
-    return meta
+    return store.read_artifact(path, kind=RL_KIND)
 
 
-def load_sb3(algo: str, path: str | Path, action_dim: int | None = None) -> Any:
+def read_meta(stem: Path) -> dict[str, Any]:
+    """The JSON sidecar of a model (tuner config, base spec, training summary), verified."""
+    return read_model(stem).meta
+
+
+def load_sb3(algo: str, path: str | Path | bytes, action_dim: int | None = None) -> Any:
     """Load an SB3 zip for ``algo`` "ppo" or "recurrent-ppo" on CPU (SB3's own loader).
 
     The entries SB3 stores as pickled objects that inference does not need or that are known
@@ -190,14 +215,15 @@ def load_sb3(algo: str, path: str | Path, action_dim: int | None = None) -> Any:
     if action_dim is not None:
         const["observation_space"] = spaces.Box(-OBS_CLIP, OBS_CLIP, (OBS_DIM,), np.float32)
         const["action_space"] = spaces.Box(-1.0, 1.0, (action_dim,), np.float32)
+    source: Any = io.BytesIO(path) if isinstance(path, bytes) else str(path)
     if algo == "ppo":
         from stable_baselines3 import PPO
 
-        return PPO.load(str(path), device="cpu", custom_objects=const)
+        return PPO.load(source, device="cpu", custom_objects=const)
     if algo == "recurrent-ppo":
         from sb3_contrib import RecurrentPPO
 
-        return RecurrentPPO.load(str(path), device="cpu", custom_objects=const)
+        return RecurrentPPO.load(source, device="cpu", custom_objects=const)
     raise ValueError(f"{algo!r} is not an SB3 algorithm")
 
 
@@ -205,28 +231,46 @@ def _zero(_: float) -> float:
     return 0.0
 
 
-def save_torch_actor(actor: RecurrentActor, stem: Path) -> Path:
-    """Write the actor's weights to ``<stem>.safetensors`` atomically; returns the path."""
-    from safetensors.torch import save
-
-    from kalpose_env.atomic import atomic_write_bytes
-
+def actor_bytes(actor: RecurrentActor) -> bytes:
+    """The actor's weights as safetensors bytes (store them with :func:`save_rl_model`)."""
     tensors = {k: v.detach().cpu().contiguous() for k, v in actor.state_dict().items()}
-    return atomic_write_bytes(stem.with_suffix(".safetensors"), save(tensors))
+    return bytes(st_save(tensors))
 
 
-def load_torch_actor(stem: Path, config: ActorConfig) -> RecurrentActor:
-    """A :class:`RecurrentActor` with the weights of ``<stem>.safetensors`` (no pickle)."""
-    from safetensors.torch import load_file
-
+def actor_from_bytes(data: bytes, config: ActorConfig, source: str = "actor") -> RecurrentActor:
+    """A :class:`RecurrentActor` with the weights in ``data`` (no pickle)."""
     actor = RecurrentActor(config)
-    actor.load_state_dict(load_file(str(stem.with_suffix(".safetensors"))))
+    try:
+        actor.load_state_dict(st_load(data))
+    except (SafetensorError, RuntimeError) as exc:
+        raise store.ArtifactError(f"{source}: weights do not fit the actor config: {exc}") from exc
     return actor.eval()
 
 
-def load_policy(algo: str, stem: Path, meta: dict[str, Any]) -> NoisePolicy:
-    """The :class:`NoisePolicy` stored at ``stem`` for ``algo``."""
+def load_policy(algo: str, art: store.Artifact) -> NoisePolicy:
+    """The :class:`NoisePolicy` of the verified stored model ``art``."""
+    meta = art.meta
+    data = art.payload(payload_suffix(algo))
     if algo == "torchrl-ppo":
-        return TorchPolicy(load_torch_actor(stem, ActorConfig.from_dict(meta["actor"])))
-    action_dim = TunerConfig.from_dict(meta["tuner"]).action_dim
-    return SB3Policy(load_sb3(algo, stem.with_suffix(".zip"), action_dim))
+        cfg = ActorConfig.from_dict(meta["actor"], f"{art.path}: actor")
+        return TorchPolicy(actor_from_bytes(data, cfg, str(art.payload_path(".safetensors"))))
+    action_dim = TunerConfig.from_dict(meta["tuner"], f"{art.path}: tuner").action_dim
+    try:
+        model = load_sb3(algo, data, action_dim)
+    except Exception as exc:  # SB3 raises assorted errors on a zip that is not its own
+        raise store.ArtifactError(f"{art.payload_path('.zip')}: not a loadable SB3 model: {exc}") from exc
+    return SB3Policy(model)
+
+
+def save_torch_actor(actor: RecurrentActor, stem: Path) -> Path:
+    """Write the actor's weights to ``<stem>.safetensors`` atomically (the sidecar, written last by
+    :func:`save_rl_model`, records their hash); returns the path."""
+    from kalpose_env.atomic import atomic_write_bytes
+
+    return atomic_write_bytes(stem.with_suffix(".safetensors"), actor_bytes(actor))
+
+
+def load_torch_actor(stem: Path, config: ActorConfig) -> RecurrentActor:
+    """The :class:`RecurrentActor` stored at ``stem``, verified against its sidecar (no pickle)."""
+    art = read_model(stem)
+    return actor_from_bytes(art.payload(".safetensors"), config, str(art.payload_path(".safetensors")))
