@@ -177,3 +177,25 @@ def test_same_seed_same_weights() -> None:
     sa, sb, sc = a.state_dict(), b.state_dict(), c.state_dict()
     assert all(torch.equal(sa[k], sb[k]) for k in sa)
     assert not all(torch.equal(sa[k], sc[k]) for k in sa)
+
+
+def test_nan_normalisation_in_a_checkpoint_is_refused(tmp_path) -> None:
+    """A NaN typed into the JSON (outside the weights) used to load and give NaN estimates."""
+    import json
+
+    from agents.checkpoint import CheckpointError
+    from agents.edlkf import load_edlkf, save_edlkf
+
+    ds = build_windows("linear-gaussian", split="subval", n_tracks=10)
+    model = EDLKF(EDLKFConfig(hidden=8), Normalisation.fit(ds.meas, ds.detected))
+    js = save_edlkf(tmp_path / "net", model)
+    assert load_edlkf(js)[0].norm == model.norm
+    doc = json.loads(js.read_text())
+    doc["normalisation"]["std"][1] = float("nan")
+    js.write_text(json.dumps(doc))  # json writes NaN as the bare token NaN
+    with pytest.raises(CheckpointError, match=r"net\.json.*non-finite"):
+        load_edlkf(js)
+    with pytest.raises(ValueError, match=r"Normalisation\.std\[1\]: nan is not finite"):
+        Normalisation.from_dict({"std": [1.0, float("nan"), 1.0]})
+    with pytest.raises(ValueError, match="finite and positive"):
+        Normalisation.from_dict({"std": [1.0, -1.0, 1.0]})
