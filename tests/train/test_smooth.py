@@ -63,10 +63,12 @@ def test_round_trip_keeps_untouched_fields_byte_for_byte(tmp_path: Path, agent_n
             assert abs(float(fb[ALPHA_FIELD]) - observation_angle(pose)) < 1e-6
             assert -np.pi <= pose[3] < np.pi
     assert changed == stats.smoothed
-    # the raw agent changes nothing: the output is the input, byte for byte
-    raw = smooth_directory(make_agent("raw"), POINTRCNN, tmp_path / "raw", sequences=[6, 17])
-    assert raw.smoothed == 0
-    for name in ("0006.txt", "0017.txt"):
+    # the raw agent changes nothing: one output file per input file, each the input byte for byte
+    raw = smooth_directory(make_agent("raw"), POINTRCNN, tmp_path / "raw")
+    names = sorted(p.name for p in POINTRCNN.glob("*.txt"))
+    assert raw.smoothed == 0 and raw.files == len(names) == 13
+    assert sorted(p.name for p in (tmp_path / "raw").iterdir()) == names
+    for name in names:
         assert (tmp_path / "raw" / name).read_bytes() == (POINTRCNN / name).read_bytes()
 
 
