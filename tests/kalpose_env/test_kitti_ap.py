@@ -12,16 +12,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from kalpose_env.ap_inputs import load_eval_set, load_object_dirs
 from kalpose_env.boxes import bev_iou, image_iou, iou3d
 from kalpose_env.kitti import KittiFormatError
-from kalpose_env.kitti_ap import (
-    RESULT_KEYS,
-    evaluate,
-    evaluate_kitti_ap,
-    get_thresholds,
-    load_eval_set,
-    load_object_dirs,
-)
+from kalpose_env.kitti_ap import RESULT_KEYS, evaluate, evaluate_kitti_ap, get_thresholds
 
 DATA = Path(
     os.environ.get("KALPOSE_SHARED_DATA", Path(__file__).resolve().parents[2].parent / "shared" / "data")
