@@ -19,9 +19,10 @@ import time
 
 import torch
 
-from agents.kalman.fastfit import evaluate_objective, fit_noise_fast
+from agents.kalman.fastfit import fit_noise_fast
 from agents.kalman.fit import fit_noise, mean_paper_loss, negative_loglik
 from agents.kalman.params import default_settings
+from agents.kalman.torch_filter import evaluate_objective
 from kalpose_env.windows import scenario_windows
 
 

@@ -6,17 +6,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from agents.kalman.fastfit import (
-    AxisLayout,
-    Windows,
-    evaluate_objective,
-    fit_noise_fast,
-    fit_or_reuse,
-    objective_and_grad,
-)
+from agents.kalman.fastfit import fit_noise_fast, fit_or_reuse
 from agents.kalman.fit import mean_paper_loss, negative_loglik, noise_to_theta
 from agents.kalman.models import KFNoise
 from agents.kalman.params import FitSettings, data_sha256, default_settings, read_params
+from agents.kalman.torch_filter import AxisLayout, Windows, evaluate_objective, objective_and_grad
 from kalpose_env.windows import build_windows
 
 
