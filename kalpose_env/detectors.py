@@ -127,6 +127,28 @@ def _profile(values: Sequence[float], depth: FloatArray) -> FloatArray:
     return np.interp(depth, MONO_DEPTH_KNOTS, np.asarray(values, dtype=np.float64))
 
 
+#: Yaw modes of :class:`MonoHidden` (``yaw_mode``).
+YAW_CORE, YAW_FLIP, YAW_OUTLIER = 0, 1, 2
+
+
+@dataclass(frozen=True)
+class MonoHidden:
+    """The hidden per-frame states of one track's mono measurements (arrays (L,)).
+
+    ``tail`` the heavy-tail state ``s_t = tail_scale``; ``error_scale`` the frame's error
+    multiplier ``k_t`` (occlusion × truncation × tail); ``yaw_mode`` :data:`YAW_CORE`,
+    :data:`YAW_FLIP` or :data:`YAW_OUTLIER` and ``yaw_offset`` its yaw offset (π, the outlier's
+    ``a_t``, or 0); ``fx`` the track's focal length (pixels). Not the unit AR(1) draws ``e_t``:
+    knowing them would be knowing the errors themselves.
+    """
+
+    tail: BoolArray
+    error_scale: FloatArray
+    yaw_mode: npt.NDArray[np.int8]
+    yaw_offset: FloatArray
+    fx: FloatArray
+
+
 @dataclass(frozen=True)
 class MonoDetector:
     r"""A monocular (image-based) 3D car detector, calibrated to real MonoDLE errors on KITTI.
@@ -322,6 +344,21 @@ class MonoDetector:
 
     def detect_track(self, track: Track, seed: int) -> Detection:
         """``(meas (L, 4), detected (L,))`` of one track (see the class docstring)."""
+        meas, detected, _ = self.detect_track_with_states(track, seed)
+        return meas, detected
+
+    def hidden_track(self, track: Track, seed: int) -> MonoHidden:
+        """The hidden per-frame states behind :meth:`detect_track`'s measurements of this track.
+
+        The same draws in the same order (one shared code path), so these states belong to
+        exactly the measurements ``detect_track(track, seed)`` returns. Only the oracle agent
+        (``rts-oracle``, :mod:`agents.kalman.oracle`) reads them; no window array holds them.
+        """
+        return self.detect_track_with_states(track, seed)[2]
+
+    def detect_track_with_states(self, track: Track, seed: int) -> tuple[FloatArray, BoolArray, MonoHidden]:
+        """``(meas, detected, hidden states)`` of one track from one set of draws (class docstring):
+        :meth:`detect_track` returns the first two, :meth:`hidden_track` the last."""
         n = len(track)
         rng = track_rng(seed, track, self.TAG)
         # every random number of the track, drawn in one fixed order
@@ -337,7 +374,8 @@ class MonoDetector:
         x, y, z = gt[:, 0], gt[:, 1], gt[:, 2]
         e = ar1_unit(w, self.error_correlation)
         k = self.error_scale(track.occlusion, track.truncation)
-        k = k * np.where(u_tail < self.tail_prob, self.tail_scale, 1.0)
+        tail = u_tail < self.tail_prob
+        k = k * np.where(tail, self.tail_scale, 1.0)
 
         eps = _profile(self.depth_bias, z) + _profile(self.depth_rel_std, z) * k * e[:, 0]
         ray = self.ray_coupling * eps
@@ -361,7 +399,52 @@ class MonoDetector:
 
         detected = u_det < self.recall(z, track.occlusion, track.truncation)
         meas[~detected] = 0.0
-        return meas, detected
+        hidden = MonoHidden(
+            tail=tail,
+            error_scale=k,
+            yaw_mode=np.where(is_flip, YAW_FLIP, np.where(is_outlier, YAW_OUTLIER, YAW_CORE)).astype(np.int8),
+            yaw_offset=offset,
+            fx=np.full(n, float(track.fx)),
+        )
+        return meas, detected, hidden
+
+    def error_model(
+        self, pose: npt.ArrayLike, box_height: npt.ArrayLike, fx: npt.ArrayLike, error_scale: npt.ArrayLike
+    ) -> tuple[FloatArray, FloatArray]:
+        """Mean and std (..., 4) of each axis's measurement error at a pose (..., 4).
+
+        From the class docstring, with ``b = depth_bias(z)``, ``σ_r = depth_rel_std(z)`` and the
+        frame's error scale ``k`` (``error_scale``: occlusion, truncation and tail state)::
+
+            mean = (z b,  γ b x,  γ b (y − h/2),  0)
+            std  = (z σ_r k,  k sqrt(σ_x² + (γ σ_r x)²),  k sqrt(σ_y² + (γ σ_r (y − h/2))²),  yaw_std k)
+
+        (x and y also carry the ray-coupled share of the depth error; the yaw's flip / outlier
+        offset is a mode, not part of this model). Evaluated at an *estimated* pose, this is the
+        error model a smoother that knows the detector can use (the true pose is not needed).
+        """
+        p = np.asarray(pose, dtype=np.float64)
+        h = np.asarray(box_height, dtype=np.float64)
+        k = np.asarray(error_scale, dtype=np.float64)
+        x, y, z = p[..., 0], p[..., 1], p[..., 2]
+        b = _profile(self.depth_bias, z)
+        sr = _profile(self.depth_rel_std, z)
+        zf = np.abs(z) / np.asarray(fx, dtype=np.float64)
+        sx = np.hypot(self.lateral_std_m, zf * self.lateral_std_px)
+        sy = np.hypot(self.vertical_std_m, zf * self.vertical_std_px)
+        g = self.ray_coupling
+        yc = y - 0.5 * h
+        mean = np.stack([g * b * x, g * b * yc, z * b, np.zeros_like(z)], axis=-1)
+        std = np.stack(
+            [
+                k * np.hypot(sx, g * sr * x),
+                k * np.hypot(sy, g * sr * yc),
+                np.abs(z) * sr * k,
+                self.yaw_std * k,
+            ],
+            axis=-1,
+        )
+        return mean, std
 
     def detect(self, tracks: Sequence[Track], seed: int) -> list[Detection]:
         """Measure every track independently; see the class docstring for the model."""

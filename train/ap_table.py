@@ -135,6 +135,9 @@ def ap_results(
             entry = {**res.to_dict(), "n_seeds": 1, "train_seeds": [], "dir": str(raw_dir)}
         else:
             agent = make_agent(name, **make_kwargs)
+            if not getattr(agent, "smooths_files", True):  # rts-oracle: needs hidden detector states
+                logger.info("Table 1: %s cannot smooth detection files; left out", name)
+                continue
             available = list(agent.train_seeds)
             seeds = ([s for s in train_seeds if s in available] or available[:1]) if available else []
             per_seed, dirs, smoothed = [], [], []

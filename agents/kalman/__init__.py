@@ -21,8 +21,11 @@ The modules, in import order (each imports only the ones above it):
 * :mod:`agents.kalman.robust` (engine: AR(1) error states, heavy-tail weights, yaw clean-up),
   :mod:`agents.kalman.robust_fit` (its model fitted on subtrain) and
   :mod:`agents.kalman.robust_agent` — ``rts-robust-tuned``, ``kf-robust-tuned``.
+* :mod:`agents.kalman.oracle` — ``rts-oracle``: the robust smoother given the simulated mono
+  detector's true error model and hidden per-frame states (the mono scenarios' bound).
 """
 
+from agents.kalman import oracle as _oracle  # noqa: F401  (registers rts-oracle)
 from agents.kalman import robust_agent as _robust_agent  # noqa: F401  (registers the robust agents)
 from agents.kalman.agent import KalmanAgent, make_model_based, make_true, make_tuned
 from agents.kalman.equations import UpdateResult, kf_predict, kf_step, kf_update

@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import logging
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from typing import Any, Final
 
@@ -103,18 +104,28 @@ class RobustModel:
 
 @dataclass(frozen=True)
 class KnownErrors:
-    """The detector's true per-frame error model (the oracle's; every array (N, T) or (N, T, 4)):
-    ``sigma`` absolute error std per axis at the true error scale (tail and occlusion included,
-    a function of depth evaluated by ``sigma_fn``), ``yaw_offset`` the flip / outlier offset,
-    ``rho`` (4,), relative depth ``bias_fn`` and ``ray_coupling`` γ."""
+    """The detector's true error model and hidden per-frame states (:mod:`agents.kalman.oracle`).
 
-    scale: FloatArray
+    ``error_model(pose (N, T, 4), box_height, fx, error_scale) -> (mean, std)`` (N, T, 4) is
+    the detector's per-axis error mean (bias) and std at a pose
+    (:meth:`~kalpose_env.detectors.MonoDetector.error_model`), evaluated at the *estimated* pose;
+    ``error_scale`` (N, T) the frame's error multiplier (occlusion, truncation and the heavy-tail
+    state), ``yaw_offset`` (N, T) the flip / outlier offset, ``fx`` and ``box_height`` (N, T) the
+    camera's focal length and the box height the model needs; ``rho`` the true AR(1) coefficient
+    of every axis.
+    """
+
+    error_model: Callable[..., tuple[FloatArray, FloatArray]]
+    error_scale: FloatArray
     yaw_offset: FloatArray
-    rho: FloatArray
-    sigma_fn: Any
-    bias_fn: Any
-    ray_coupling: float
-    dims_h: FloatArray
+    fx: FloatArray
+    box_height: FloatArray
+    rho: float
+
+
+#: The oracle's white share of the error variance: the detector's errors are pure AR(1); a tiny
+#: white part keeps every innovation variance positive.
+_ORACLE_WHITE: Final[float] = 1e-4
 
 
 def _bins(depth: FloatArray) -> npt.NDArray[np.intp]:
@@ -189,17 +200,15 @@ def estimate_robust(
     depth = np.where(valid, z[..., Z], np.nan)
     depth = _ffill(np.nan_to_num(depth, nan=20.0), valid)
     res: AxisResult | None = None
+    pose = np.stack([_ffill(np.where(valid, z[..., a], 0.0), valid) for a in range(3)], axis=-1)
+    pose[..., Z] = depth
     for _ in range(2):
         zz = zc.copy()
         if known is not None:
-            b = known.bias_fn(depth)
-            zz[..., Z] = z[..., Z] / (1.0 + b)
-            sig = known.sigma_fn(depth) * known.scale[..., None]
-            eps = z[..., Z] / np.maximum(depth, 1e-3) - 1.0  # relative depth error at the estimate
-            g = known.ray_coupling
-            zz[..., 0] = z[..., 0] - g * eps * z[..., 0] / (1.0 + g * eps)
-            zz[..., 1] = z[..., 1] - g * eps * (z[..., 1] - 0.5 * known.dims_h) / (1.0 + g * eps)
-            white = 1e-3
+            at = np.concatenate([pose, np.zeros_like(pose[..., :1])], axis=-1)
+            mean, sig = known.error_model(at, known.box_height, known.fx, known.error_scale)
+            zz[..., :3] = z[..., :3] - mean[..., :3]
+            white = _ORACLE_WHITE
         else:
             if sw.bias:
                 zz[..., Z] = z[..., Z] / (1.0 + model.bias_at(depth))
@@ -229,6 +238,8 @@ def estimate_robust(
         assert xs is not None
         new_depth = xs[..., Z, 0]
         depth = np.where(res.started[..., Z], np.clip(new_depth, 1.0, None), depth)
+        pose = np.where(res.started[..., :3], xs[..., :3, 0], pose)
+        pose[..., Z] = depth
     assert res is not None
     return _poses(res.xs if smoother else res.x, res.started, smoother)
 
@@ -361,7 +372,7 @@ def fit_robust(
     z, valid = check_windows(meas, detected)
     g = np.asarray(gt, dtype=np.float64)
     centres, sigma, bias, r = error_profiles(z, valid, g)
-    rho = lag1_rho(r)
+    rho = lag1_rho(r) if known is None else np.full(POSE_DIM, known.rho)
     tail = fit_tail(r)
     vel = np.diff(g, axis=1) / DT
     vel[..., YAW] = wrap_angle(np.diff(g[..., YAW], axis=1)) / DT
