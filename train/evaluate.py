@@ -193,15 +193,21 @@ HEADLINE = (
 
 
 def format_table(result: dict[str, Any]) -> str:
-    """A Markdown table of the headline metrics, one row per agent."""
+    """A Markdown table of the headline metrics, one row per agent (with ``rts-oracle`` among
+    them, each agent's ARED × the oracle's in a last column)."""
+    oracle = result["agents"].get("rts-oracle")  # the mono scenarios' bound: each agent's ARED × it
     head = "| agent | " + " | ".join(h for h, _, _ in HEADLINE) + " |"
-    sep = "|---|" + "---:|" * len(HEADLINE)
+    if oracle:
+        head += " ARED ×rts-oracle |"
+    sep = "|---|" + "---:|" * (len(HEADLINE) + (1 if oracle else 0))
     rows = [head, sep]
     for name, res in result["agents"].items():
         cells = []
         for _, key, fmt in HEADLINE:
             v = res[key]
             cells.append(fmt.format(int(v)) if key == "n_frames" else fmt.format(float(v)))
+        if oracle:
+            cells.append(f"{float(res['ared_pct']) / float(oracle['ared_pct']):.3f}")
         rows.append(f"| {name} | " + " | ".join(cells) + " |")
     title = (
         f"{result['scenario']} · split {result['split']} · protocol {result['protocol']} · "

@@ -8,6 +8,11 @@ Writes ``DIR/results.json`` and ``DIR/results.md`` (and PNG figures) with:
 * Table 3 — by KITTI occlusion level; Table 4 — by depth (0–40 m, 40 m+); Table 5 — the ablation
   (STFEM on/off × forward/backward/both), when its agents are in the list.
 * On ``linear-gaussian``: the MSE (dB) of every agent and its gap to the true-model KF and RTS.
+* On the mono scenarios, when ``rts-oracle`` (the smoother told the simulated detector's hidden
+  states, :mod:`agents.kalman.oracle`) is among the agents: the gap of every agent to it — a
+  section per protocol (ARED, Mederr, Acc(π/6) minus the oracle's, ARED × the oracle's, and the
+  share of raw's ARED gap to the oracle an agent leaves) and an ``ARED ×rts-oracle`` column in
+  Tables 2–5. Without ``rts-oracle`` every table is exactly as before.
 """
 
 from __future__ import annotations
@@ -44,6 +49,8 @@ COLUMN_TITLES = {
 }
 OCCLUSION_NAMES = {"0": "0 visible", "1": "1 partly", "2": "2 largely", "3": "3 fully/unknown"}
 TUNED_KF = "kf-cv-tuned"
+#: The mono scenarios' bound (:mod:`agents.kalman.oracle`): agents' gap to it is reported.
+ORACLE = "rts-oracle"
 ABLATION = (
     ("edlkf-forward", "forward", "on"),
     ("edlkf-backward", "backward", "on"),
@@ -179,10 +186,21 @@ def _cell(rows: Mapping[str, Mapping[str, Any]], name: str, key: str, marks: Map
     return s
 
 
+def _ratio(r: Mapping[str, Any], ref: Mapping[str, Any], key: str = "ared_pct") -> str:
+    """``r[key] / ref[key]`` to 3 decimals ("–" where undefined)."""
+    a, b = r.get(key), ref.get(key)
+    if a is None or b is None or not math.isfinite(float(a)) or not math.isfinite(float(b)) or float(b) == 0:
+        return "–"
+    return f"{float(a) / float(b):.3f}"
+
+
 def table_main(rows: Mapping[str, Mapping[str, Any]], keys: Sequence[str] = HEADLINE_KEYS[:4]) -> str:
     """Table 2: every agent with ranks and ratios to raw and to the tuned KF."""
     marks = {k: _ranked(rows, k) for k in keys}
     head = ["agent", *[COLUMN_TITLES[k] for k in keys], "ARED ×raw", f"ARED ×{TUNED_KF}", "ΔAcc(π/6) vs raw"]
+    oracle = rows.get(ORACLE)
+    if oracle:
+        head.append(f"ARED ×{ORACLE}")
     lines = ["| " + " | ".join(head) + " |", "|---|" + "---:|" * (len(head) - 1)]
     raw = rows.get("raw")
     kf = rows.get(TUNED_KF)
@@ -191,16 +209,22 @@ def table_main(rows: Mapping[str, Mapping[str, Any]], keys: Sequence[str] = HEAD
         cells.append(f"{r['ared_pct'] / raw['ared_pct']:.3f}" if raw else "–")
         cells.append(f"{r['ared_pct'] / kf['ared_pct']:.3f}" if kf else "–")
         cells.append(f"{r['acc_pi6_pct'] - raw['acc_pi6_pct']:+.2f}" if raw else "–")
+        if oracle:
+            cells.append(_ratio(r, oracle))
         lines.append(f"| {name} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
 
 def table_breakdown(rows: Mapping[str, Mapping[str, Any]], group: str, names: Mapping[str, str]) -> str:
-    """Tables 3 and 4: ARED and Acc(π/6) per bin (occlusion level or depth)."""
+    """Tables 3 and 4: ARED and Acc(π/6) per bin (occlusion level or depth); with ``rts-oracle``
+    among the rows, each agent's ARED × the oracle's per bin after them."""
     bins = [b for b in names if any(r[group][b]["n_frames"] for r in rows.values())]
     head = ["agent"]
     for b in bins:
         head += [f"ARED % {names[b]}", f"Acc(π/6) % {names[b]}"]
+    oracle = ORACLE in rows
+    if oracle:
+        head += [f"ARED ×{ORACLE} {names[b]}" for b in bins]
     lines = ["| " + " | ".join(head) + " |", "|---|" + "---:|" * (len(head) - 1)]
     sub = {b: {n: r[group][b] for n, r in rows.items()} for b in bins}
     for name in rows:
@@ -208,6 +232,8 @@ def table_breakdown(rows: Mapping[str, Mapping[str, Any]], group: str, names: Ma
         for b in bins:
             for k in ("ared_pct", "acc_pi6_pct"):
                 cells.append(_cell(sub[b], name, k, _ranked(sub[b], k)))
+        if oracle:
+            cells += [_ratio(sub[b][name], sub[b][ORACLE]) for b in bins]
         lines.append(f"| {name} | " + " | ".join(cells) + " |")
     frames = ", ".join(f"{names[b]}: {next(iter(rows.values()))[group][b]['n_frames']}" for b in bins)
     return "\n".join(lines) + f"\n\nframes per bin: {frames}\n"
@@ -221,12 +247,17 @@ def table_ablation(rows: Mapping[str, Mapping[str, Any]]) -> str | None:
     keys = HEADLINE_KEYS[:4]
     sub = {n: rows[n] for n, _, _ in present}
     marks = {k: _ranked(sub, k) for k in keys}
+    oracle = rows.get(ORACLE)
+    extra = f" ARED ×{ORACLE} |" if oracle else ""
     lines = [
-        "| branch | STFEM | " + " | ".join(COLUMN_TITLES[k] for k in keys) + " |",
-        "|---|---|" + "---:|" * len(keys),
+        "| branch | STFEM | " + " | ".join(COLUMN_TITLES[k] for k in keys) + " |" + extra,
+        "|---|---|" + "---:|" * (len(keys) + (1 if oracle else 0)),
     ]
     for n, d, s in present:
-        lines.append(f"| {d} | {s} | " + " | ".join(_cell(sub, n, k, marks[k]) for k in keys) + " |")
+        cells = [_cell(sub, n, k, marks[k]) for k in keys]
+        if oracle:
+            cells.append(_ratio(rows[n], oracle))
+        lines.append(f"| {d} | {s} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
 
@@ -240,6 +271,53 @@ def optimality_section(rows: Mapping[str, Mapping[str, Any]]) -> str | None:
         g1 = f"{r['mse_db'] - kf['mse_db']:+.3f}" if kf else "–"
         g2 = f"{r['mse_db'] - rts['mse_db']:+.3f}" if rts else "–"
         lines.append(f"| {name} | {_fmt(r, 'mse_db')} | {g1} | {g2} |")
+    return "\n".join(lines) + "\n"
+
+
+def oracle_section(rows: Mapping[str, Mapping[str, Any]]) -> str | None:
+    """On the mono scenarios: every agent's gap to ``rts-oracle`` (None without it).
+
+    ΔARED, ΔMederr and ΔAcc(π/6) are the agent's value minus the oracle's (percentage points,
+    degrees); ``ARED ×oracle`` the ratio; ``raw's gap left`` = (ARED − oracle's) / (raw's ARED −
+    oracle's): 100 % for raw, 0 % for an agent as good as the oracle."""
+    o = rows.get(ORACLE)
+    if o is None:
+        return None
+    raw = rows.get("raw")
+    head = [
+        "agent",
+        "ARED %",
+        "ΔARED pp",
+        f"ARED ×{ORACLE}",
+        "raw's gap left",
+        "Mederr °",
+        "ΔMederr °",
+        "Acc(π/6) %",
+        "ΔAcc(π/6) pp",
+    ]
+    lines = ["| " + " | ".join(head) + " |", "|---|" + "---:|" * (len(head) - 1)]
+
+    def diff(r: Mapping[str, Any], key: str) -> str:
+        a, b = r.get(key), o.get(key)
+        if a is None or b is None or not (math.isfinite(float(a)) and math.isfinite(float(b))):
+            return "–"
+        return f"{float(a) - float(b):+.3f}"
+
+    for name, r in rows.items():
+        left = "–"
+        if raw is not None and float(raw["ared_pct"]) != float(o["ared_pct"]):
+            left = f"{100.0 * (r['ared_pct'] - o['ared_pct']) / (raw['ared_pct'] - o['ared_pct']):.1f} %"
+        cells = [
+            _fmt(r, "ared_pct"),
+            diff(r, "ared_pct"),
+            _ratio(r, o),
+            left,
+            _fmt(r, "mederr_deg"),
+            diff(r, "mederr_deg"),
+            _fmt(r, "acc_pi6_pct"),
+            diff(r, "acc_pi6_pct"),
+        ]
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
 
@@ -286,6 +364,12 @@ def format_report(result: Mapping[str, Any]) -> str:
         opt = optimality_section(rows)
         if opt and p == "detected":
             parts.append("\n## Physical limit — MSE against the true-model KF / RTS\n\n" + opt)
+        gap = oracle_section(rows)
+        if gap:
+            parts.append(
+                f"\n## Gap to the oracle ({ORACLE}: the smoother told the detector's hidden states), "
+                f"{label}\n\n" + gap
+            )
         if p == "detected":
             parts.append(
                 "\n## Table 3 — by occlusion level, detected frames\n\n"
