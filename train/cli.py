@@ -11,6 +11,10 @@ from collections.abc import Sequence
 
 from rich.console import Console
 
+# The top of train/'s import flow: the parser is built from the small commands below and from the
+# *_cli.py modules that wire each trainer's subcommands (supervised_cli, rl_cli). No module of
+# train/ imports this one; only the entry points do (the `kalpose` script, train/__main__.py).
+
 
 def _compare(ns: argparse.Namespace) -> int:
     from train.evaluate import (
@@ -262,14 +266,11 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--retrain", action="store_true", help="retrain the EDLKF branches quickly first")
     d.add_argument("--retrain-iterations", type=int, default=300)
     d.set_defaults(func=_demo)
-    from train.supervised import add_cli
+    from train.rl_cli import add_finetune_cli, add_tune_cli
+    from train.supervised_cli import add_cli as add_train_cli
 
-    add_cli(sub)
-    from train.rl_sb3 import add_cli as add_rl_cli
-
-    add_rl_cli(sub)
-    from train.rl_finetune import add_cli as add_finetune_cli
-
+    add_train_cli(sub)
+    add_tune_cli(sub)
     add_finetune_cli(sub)
     from train.ap_cli import add_ap_parser
     from train.detect_cli import add_detect_parser

@@ -10,20 +10,16 @@ the KalPose-v0 reward improve the learned filter? Reads top to bottom:
 2. Envs — ``GymEnv("KalPose-v0")`` × ``n_envs`` in a ``SerialEnv`` with ``InitTracker`` (episode
    starts reset the EDLKF carry), ``RewardSum`` and the carry primer of
    :class:`~agents.torchrl_policy.EDLKFModule`.
-3. Actor — a Gaussian around the EDLKF estimate::
-
-       a_k ~ N(μ_θ(o_0:k), diag σ²),   μ_θ = EDLKF estimate x̂_k,   σ = exp(log σ) (learned)
-
-   The filter's own recursion carries x̂_k (never the sampled a_k), so an action changes only its
-   own reward: the problem is a contextual bandit per frame and the right discount is γ = 0
-   (A_k = r_k − V(s_k)). The objective E_ε[−ℓ(μ + σε, gt)] is the supervised loss ℓ smoothed by
-   the exploration noise, so RL can at best match a gradient the supervised trainer already had
-   exactly; what it adds is that it optimises the reward of the env as streamed.
-   In the PPO update the actor replays each collected episode as a whole window
-   (:meth:`~agents.edlkf.EDLKF.forward` on the window), which is exact back-propagation through the
-   recursion, not a one-step truncation.
-4. Critic — an MLP on what the env shows at the frame (normalised measurement, cos/sin yaw,
-   detected, step fraction) predicting the frame's reward.
+3. Actor — a Gaussian around the EDLKF estimate, N(μ_θ = EDLKF estimate x̂_k, diag σ²) with
+   learned σ (:mod:`train.rl_finetune_policy`). The filter's own recursion carries x̂_k (never the
+   sampled a_k), so an action changes only its own reward: a contextual bandit per frame, γ = 0.
+   The objective E_ε[−ℓ(μ + σε, gt)] is the supervised loss ℓ smoothed by the exploration noise,
+   so RL can at best match a gradient the supervised trainer already had exactly; what it adds is
+   that it optimises the reward of the env as streamed. In the PPO update the actor replays each
+   collected episode as a whole window: exact back-propagation through the recursion, not a
+   one-step truncation.
+4. Critic — an MLP on what the env shows at the frame predicting the frame's reward
+   (:class:`~train.rl_finetune_policy.CriticNet`).
 5. ``Collector`` → ``GAE(γ=0)`` → ``ClipPPOLoss`` on whole episodes; every ``eval_every`` frames
    the deterministic policy (μ) is scored on the held-out tracks; the checkpoint kept is the best
    of that curve *including step 0 = the supervised weights*, so the result file says honestly
@@ -39,7 +35,6 @@ Outputs (``--out DIR``): ``ROLE-rl.safetensors/.json`` (an EDLKF checkpoint any 
 
 from __future__ import annotations
 
-import argparse
 import csv
 import math
 import time
@@ -48,17 +43,16 @@ from pathlib import Path
 from typing import Any, Final
 
 import torch
-from torch import Tensor, nn
+from torch import Tensor
 
 from agents.edlkf import EDLKF
 from kalpose_env.atomic import atomic_write_csv, atomic_write_json
 from kalpose_env.geometry import POSE_DIM
 from kalpose_env.windows import WindowsDataset
+from train.rl_finetune_policy import CriticNet, GaussianEDLKF, build_actor, build_critic
+from train.supervised import LOG_FIELDS, Batchable, TrainArgs, mean_loss, split_by_track, training_windows
 
 ROLES: Final[tuple[str, ...]] = ("forward", "backward")
-LOC_KEY: Final[str] = "loc"
-SCALE_KEY: Final[str] = "scale"
-VALUE_KEY: Final[str] = "state_value"
 CURVE_FIELDS: Final[tuple[str, ...]] = (
     "env_steps",
     "wall_s",
@@ -147,116 +141,13 @@ def check_args(args: FinetuneArgs) -> None:
 
 def split_windows(args: FinetuneArgs) -> tuple[WindowsDataset, WindowsDataset]:
     """``(train, val)``: the supervised run's track split of the scenario's subtrain windows."""
-    from train.supervised import TrainArgs, split_by_track, training_windows
-
     ds = training_windows(TrainArgs(scenario=args.scenario, max_windows=args.max_windows))
     return split_by_track(ds, args.val_fraction, args.train_seed)
 
 
 def val_loss(model: EDLKF, ds: WindowsDataset, direction: str) -> float:
     """Paper loss of the deterministic EDLKF over ``ds`` streamed in ``direction``."""
-    from train.supervised import Batchable, mean_loss
-
     return mean_loss(model, Batchable.of(ds, direction))
-
-
-# --------------------------------------------------------------------------------------------
-# 3–4. actor and critic
-# --------------------------------------------------------------------------------------------
-
-
-class GaussianEDLKF(nn.Module):
-    """μ = the EDLKF estimate, σ = exp(log σ): ``(loc, scale)`` for a step or a whole episode.
-
-    ``step`` mode (collection, tensordict batch ``[n_envs]``): one
-    :meth:`~agents.edlkf.EDLKF.step_window` from the carry in the tensordict.
-    ``episode`` mode (PPO update, batch ``[episodes, T]`` aligned so that column 0 is each
-    episode's first step): :meth:`~agents.edlkf.EDLKF.forward` on the full window shown at the
-    last step (the whole window in both contexts), i.e. exact BPTT through the recursion.
-    """
-
-    def __init__(self, edlkf: EDLKF, init_std: tuple[float, ...]) -> None:
-        super().__init__()
-        self.edlkf = edlkf
-        self.log_std = nn.Parameter(torch.log(torch.tensor(init_std, dtype=torch.float32)))
-        self.episode_mode = False
-
-    def scale(self, like: Tensor) -> Tensor:
-        return self.log_std.exp().expand_as(like)
-
-
-def build_actor(net: GaussianEDLKF, action_spec: Any = None) -> Any:
-    """A torchrl ``ProbabilisticActor`` (IndependentNormal) around :class:`GaussianEDLKF`."""
-    from tensordict import TensorDictBase
-    from tensordict.nn import TensorDictModuleBase
-    from torchrl.modules import IndependentNormal, ProbabilisticActor
-
-    from agents.torchrl_policy import CARRY_KEYS, IS_INIT_KEY, MASK_KEY, STEP_KEY, WINDOW_KEY, EDLKFModule
-
-    step_module = EDLKFModule(net.edlkf)
-
-    class LocScale(TensorDictModuleBase):
-        def __init__(self) -> None:
-            super().__init__()
-            self.net = net
-            self.in_keys = [WINDOW_KEY, MASK_KEY, STEP_KEY, IS_INIT_KEY, *CARRY_KEYS]
-            nexts: list[Any] = [("next", k) for k in CARRY_KEYS]
-            self.out_keys = [LOC_KEY, SCALE_KEY, *nexts]
-
-        def forward(self, td: TensorDictBase) -> TensorDictBase:
-            if net.episode_mode:
-                init = td.get(IS_INIT_KEY).squeeze(-1).to(torch.bool)
-                if td.batch_dims != 2 or not bool(init[:, 0].all()) or bool(init[:, 1:].any()):
-                    raise ValueError("episode mode needs [episodes, T] batches that start at is_init")
-                window = td.get(WINDOW_KEY)[:, -1].to(torch.float32)
-                mask = td.get(MASK_KEY)[:, -1] > 0.5
-                loc = net.edlkf(window, mask)
-            else:
-                with torch.no_grad():
-                    step_module(td)
-                loc = td.get("action").clone()
-            td.set(LOC_KEY, loc)
-            td.set(SCALE_KEY, net.scale(loc))
-            return td
-
-    return ProbabilisticActor(
-        LocScale(),
-        in_keys=[LOC_KEY, SCALE_KEY],
-        out_keys=["action"],
-        spec=action_spec,
-        distribution_class=IndependentNormal,
-        return_log_prob=True,
-    )
-
-
-class CriticNet(nn.Module):
-    """V(s_k) from the frame's measurement, detection flag and step fraction (γ = 0: E[r_k])."""
-
-    def __init__(self, edlkf: EDLKF, window: int, hidden: int = 64) -> None:
-        super().__init__()
-        self.mean: Tensor
-        self.std: Tensor
-        self.register_buffer("mean", torch.as_tensor(edlkf.norm.mean, dtype=torch.float32).clone())
-        self.register_buffer("std", torch.as_tensor(edlkf.norm.std, dtype=torch.float32).clone())
-        self.window = window
-        self.mlp = nn.Sequential(
-            nn.Linear(7, hidden), nn.Tanh(), nn.Linear(hidden, hidden), nn.Tanh(), nn.Linear(hidden, 1)
-        )
-
-    def forward(self, meas: Tensor, detected: Tensor, step: Tensor) -> Tensor:
-        m = meas.to(torch.float32)
-        d = detected.to(torch.float32)
-        xyz = (m[..., :3] - self.mean) / self.std * d
-        yaw = m[..., 3:4]
-        feats = [xyz, torch.cos(yaw) * d, torch.sin(yaw) * d, d, step.to(torch.float32) / self.window]
-        out: Tensor = self.mlp(torch.cat(feats, dim=-1))
-        return out
-
-
-def build_critic(critic: CriticNet) -> Any:
-    from torchrl.modules import ValueOperator
-
-    return ValueOperator(critic, in_keys=["measurement", "detected", "step"], out_keys=[VALUE_KEY])
 
 
 # --------------------------------------------------------------------------------------------
@@ -283,7 +174,7 @@ def make_env(args: FinetuneArgs, train: WindowsDataset, edlkf: EDLKF) -> Any:
 
 
 # --------------------------------------------------------------------------------------------
-# 5. training
+# 3–5. actor and critic (train.rl_finetune_policy) → collector → PPO → model selection
 # --------------------------------------------------------------------------------------------
 
 
@@ -454,8 +345,6 @@ def finetune(args: FinetuneArgs) -> dict[str, Any]:
 
 def _ship_curve(curve: Path, dest: Path) -> None:
     """The shipped ``.log.csv`` in the supervised log's columns (iteration = env steps)."""
-    from train.supervised import LOG_FIELDS
-
     with curve.open(newline="") as fh:
         rows = [r for r in csv.DictReader(fh) if r.get("val_loss")]
     shipped = [
@@ -468,74 +357,3 @@ def _ship_curve(curve: Path, dest: Path) -> None:
         for r in rows
     ]
     atomic_write_csv(dest, LOG_FIELDS, shipped)
-
-
-# --------------------------------------------------------------------------------------------
-# command line
-# --------------------------------------------------------------------------------------------
-
-
-def _cmd(ns: argparse.Namespace) -> int:
-    from rich.console import Console
-
-    roles = ROLES if ns.role == "both" else (ns.role,)
-    for role in roles:
-        args = FinetuneArgs(
-            scenario=ns.scenario,
-            role=role,
-            train_seed=ns.train_seed,
-            seed=ns.seed,
-            steps=ns.steps,
-            n_envs=ns.n_envs,
-            lr=ns.lr,
-            episodes_per_env=ns.episodes_per_env,
-            minibatch_episodes=ns.minibatch_episodes,
-            n_epochs=ns.n_epochs,
-            critic_warmup=ns.critic_warmup,
-            eval_every=ns.eval_every,
-            out=ns.out,
-            ship=ns.ship,
-            progress=not ns.no_progress,
-        )
-        s = finetune(args)
-        verdict = (
-            f"improved at {s['best_env_steps']} env steps"
-            if s["improved"]
-            else "no improvement: kept the supervised weights"
-        )
-        Console().print(
-            f"[bold]{role}[/] on {args.scenario}: {s['env_steps']} env steps in {s['wall_s']:.0f} s; "
-            f"held-out val loss supervised {s['val_loss_supervised']:.4f} → final "
-            f"{s['val_loss_final']:.4f}, best {s['val_loss_best']:.4f} ({verdict}); wrote {args.out}"
-        )
-    return 0
-
-
-def add_cli(subparsers: Any) -> None:
-    """Add ``finetune-rl`` to ``kalpose``'s subparsers."""
-    d = FinetuneArgs()
-    p = subparsers.add_parser("finetune-rl", help="fine-tune a supervised EDLKF branch with torchrl PPO")
-    p.add_argument("--scenario", default=d.scenario)
-    p.add_argument("--role", default=d.role, choices=[*ROLES, "both"])
-    p.add_argument("--train-seed", type=int, default=d.train_seed, help="shipped supervised seed to start")
-    p.add_argument("--seed", type=int, default=d.seed)
-    p.add_argument("--steps", type=int, default=d.steps, help="environment steps (frames)")
-    p.add_argument("--n-envs", type=int, default=d.n_envs)
-    p.add_argument("--lr", type=float, default=d.lr, help="EDLKF learning rate")
-    p.add_argument("--episodes-per-env", type=int, default=d.episodes_per_env)
-    p.add_argument("--minibatch-episodes", type=int, default=d.minibatch_episodes)
-    p.add_argument("--n-epochs", type=int, default=d.n_epochs)
-    p.add_argument("--critic-warmup", type=int, default=d.critic_warmup, help="critic-only batches first")
-    p.add_argument("--eval-every", type=int, default=d.eval_every)
-    p.add_argument("--out", default=d.out)
-    p.add_argument("--ship", action="store_true", help="copy to agents/weights/SCENARIO_ROLE-rl.*")
-    p.add_argument("--no-progress", action="store_true")
-    p.set_defaults(func=_cmd)
-
-
-if __name__ == "__main__":
-    import sys
-
-    from train.cli import main
-
-    sys.exit(main(["finetune-rl", *sys.argv[1:]]))

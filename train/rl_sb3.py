@@ -1,247 +1,42 @@
-"""Train an RL noise tuner for the Kalman filter with stable-baselines3 (``kalpose tune-rl``).
+"""Train an RL noise tuner for the Kalman filter with stable-baselines3: PPO or RecurrentPPO.
 
+``kalpose tune-rl --algo ppo|recurrent-ppo`` (the knobs are :class:`~train.rl_common.Args`).
 Reads top to bottom:
 
-1. :class:`Args` — every knob, with its meaning.
-2. The base filter — ``kf-cv-tuned``'s spec for the scenario; the policy's action 0 is this filter.
-3. Vectorised ``KalPoseTuning-v0`` envs on the scenario's ``subtrain`` windows (random windows).
-4. PPO (``MlpPolicy``) or RecurrentPPO (``MlpLstmPolicy``) with a progress bar and a callback that
+1. The base filter and the vectorised ``KalPoseTuning-v0`` envs on the scenario's ``subtrain``
+   windows (:mod:`train.rl_common`).
+2. PPO (``MlpPolicy``) or RecurrentPPO (``MlpLstmPolicy``) with a progress bar and a callback that
    writes the learning curve (CSV, atomically): training episode return and, every
    ``eval_every`` steps, the deterministic policy's mean paper loss on fixed subtrain windows
-   (batched, the same code path as ``kalpose compare``) next to the base filter's.
-5. The model (SB3 zip) and its JSON sidecar (tuner config, base spec, training summary).
+   next to the base filter's.
+3. The model kept is the evaluated policy with the lowest loss (best-of-curve, training data
+   only): an SB3 zip, with its JSON sidecar (tuner config, base spec, training summary).
 
-``--algo torchrl-ppo`` is dispatched to :mod:`train.rl_torchrl` (same Args, same outputs).
-Shipped models (``agents/rl_models/``) are made by one command with the defaults below::
+``--algo torchrl-ppo`` is :mod:`train.rl_torchrl` (same Args, same outputs); :func:`train.rl_tune.run`
+dispatches. Shipped models (``agents/rl_models/``) are made by one command with the defaults::
 
     kalpose tune-rl --algo all --scenario all --out agents/rl_models
 """
 
 from __future__ import annotations
 
-import argparse
 import io
 import time
-import warnings
-from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Final
+from typing import Any
 
 import numpy as np
 
-if TYPE_CHECKING:  # the CLI parser imports this module: keep torch / SB3 / agents lazy
-    from agents.kalman.spec import KFSpec
-    from agents.rl_tuned.agent import RLTunedAgent
-    from agents.rl_tuned.policies import NoisePolicy
-    from kalpose_env.windows import WindowsDataset
-
-#: The ``--algo`` choices (= :data:`agents.rl_tuned.policies.ALGOS`' keys; a test checks it).
-ALGO_NAMES: Final[tuple[str, ...]] = ("ppo", "recurrent-ppo", "torchrl-ppo")
-#: Scenarios a tuner can be trained on (KITTI detection files need a directory: not here).
-TRAIN_SCENARIOS: Final[tuple[str, ...]] = ("synthetic-mono", "kitti-mono", "linear-gaussian")
-#: Scenarios with shipped models (``--scenario all``).
-SHIPPED_SCENARIOS: Final[tuple[str, ...]] = ("synthetic-mono", "kitti-mono")
-CURVE_FIELDS: Final[tuple[str, ...]] = (
-    "env_steps",
-    "wall_s",
-    "train_episode_return",
-    "eval_loss",
-    "base_eval_loss",
+from train.rl_common import (
+    Args,
+    Curve,
+    Evaluator,
+    base_spec,
+    check_args,
+    env_kwargs,
+    train_windows,
+    write_meta,
 )
-
-
-@dataclass
-class Args:
-    """Arguments of one training run (``kalpose tune-rl --help``)."""
-
-    algo: str = "ppo"
-    """``ppo`` (SB3 MlpPolicy), ``recurrent-ppo`` (sb3-contrib MlpLstmPolicy) or ``torchrl-ppo``."""
-    scenario: str = "synthetic-mono"
-    """Scenario (source + detector) whose ``subtrain`` windows the policy is trained on."""
-    steps: int = 60_000
-    """Environment steps (frames) to train for, summed over the vectorised envs."""
-    seed: int = 0
-    """Seed of the policy initialisation, the env window sampling and the action noise."""
-    out: str = "runs/rl"
-    """Directory for ``<algo>-<scenario>.{zip|safetensors,json}`` and ``…-curve.csv``."""
-    n_envs: int = 8
-    """Vectorised environments (in-process: two cores do not pay for subprocesses)."""
-    action_scale: float = 2.0
-    """Largest |log-scale| of a noise std at action ±1 (e² ≈ 7.4×)."""
-    flip_gate: bool = False
-    """Add a fifth action component: the heading-flip gate π/2 · (1 + a)."""
-    relative_reward: bool = True
-    """Train on the reward relative to the base filter (a policy-invariant baseline, see
-    :class:`~agents.rl_tuned.env.KalPoseTuningEnv`); False: the raw KalPose-v0 reward."""
-    eval_windows: int = 1024
-    """Fixed subtrain windows for the learning curve's deterministic evaluation; the saved model
-    is the evaluated policy with the lowest loss on them (best-of-curve, training data only)."""
-    eval_every: int = 5_000
-    """Evaluate every this many environment steps."""
-    lr: float = 1e-4
-    """Adam learning rate."""
-    gamma: float = 0.9
-    """Discount: a noise choice matters for the next few frames of a 20-frame window."""
-    gae_lambda: float = 0.9
-    """GAE λ."""
-    n_steps: int = 128
-    """Rollout length per env between updates (SB3 ``n_steps``; torchrl frames per env)."""
-    batch_size: int = 256
-    """Minibatch size in frames (torchrl: rounded to whole env rows of ``n_steps``)."""
-    n_epochs: int = 5
-    """PPO epochs per rollout."""
-    hidden: int = 64
-    """Width of the MLP layers (and of the LSTM / GRU: ``hidden // 2``)."""
-    rnn: str = "gru"
-    """torchrl-ppo only: recurrent cell of the actor, ``gru`` or ``lstm``."""
-    log_std_init: float = -2.5
-    """Initial log std of the Gaussian action noise (SB3; torchrl: the scale's initial log).
-    Small on purpose: noise ε in a log-scale inflates the *expected* noise (E e^{2sε} > 1), the
-    stochastic policy's mean learns to compensate, and the deterministic policy then drifts
-    worse than the base filter (seen with -1.0 / -1.5)."""
-    max_fit_windows: int = 2000
-    """Windows for fitting the base filter when no stored ``kf-cv-tuned`` fit exists."""
-    progress: bool = True
-    """Show a progress bar."""
-    extra: dict[str, Any] = field(default_factory=dict)
-    """Free-form notes stored in the JSON sidecar."""
-
-
-# --------------------------------------------------------------------------------------------
-# shared by the SB3 and torchrl trainers
-# --------------------------------------------------------------------------------------------
-
-
-def check_args(args: Args) -> None:
-    """Raise ValueError on an unknown algorithm / scenario or a non-positive size."""
-    if args.algo not in ALGO_NAMES:
-        raise ValueError(f"unknown algo {args.algo!r}; valid: {', '.join(ALGO_NAMES)}")
-    if args.scenario not in TRAIN_SCENARIOS:
-        raise ValueError(f"unknown scenario {args.scenario!r}; valid: {', '.join(TRAIN_SCENARIOS)}")
-    if args.rnn not in ("gru", "lstm"):
-        raise ValueError(f"unknown rnn {args.rnn!r}; valid: gru, lstm")
-    for name in ("steps", "n_envs", "n_steps", "batch_size", "n_epochs", "eval_windows", "eval_every"):
-        if getattr(args, name) <= 0:
-            raise ValueError(f"--{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
-
-
-def train_windows(scenario: str) -> WindowsDataset:
-    """The scenario's ``subtrain`` windows (the only split training touches)."""
-    from kalpose_env.windows import scenario_windows
-
-    return scenario_windows(scenario, "subtrain")
-
-
-def base_spec(args: Args, train: WindowsDataset) -> tuple[KFSpec, str]:
-    """``kf-cv-tuned``'s spec for the scenario and where it came from.
-
-    "stored": the fit in ``agents/params/kf_tuned.json`` (what ``kf-cv-tuned`` uses). Otherwise a fit
-    on ``max_fit_windows`` subtrain windows ("fitted", minutes), cached in
-    ``<out>/base-<scenario>.json`` ("cached") so that later runs reuse it.
-    """
-    import json
-
-    from agents.kalman.agent import make_tuned
-    from agents.kalman.params import load_tuned
-    from agents.rl_tuned.tuner import spec_from_dict, spec_to_dict
-    from kalpose_env.atomic import atomic_write_json
-
-    if load_tuned(args.scenario, "cv", "paper-kf") is not None:
-        return make_tuned("cv", scenario=args.scenario).spec, "stored"
-    cache = Path(args.out) / f"base-{args.scenario}.json"
-    if cache.exists():
-        with cache.open() as fh:
-            return spec_from_dict(json.load(fh)), "cached"
-    warnings.warn(
-        f"no stored kf-cv-tuned fit for {args.scenario}: fitting one on {args.max_fit_windows} "
-        "subtrain windows (store it with `python -m agents.kalman SCENARIO` to share it)",
-        stacklevel=2,
-    )
-    spec = make_tuned("cv", scenario=args.scenario, train=train.spread(args.max_fit_windows)).spec
-    atomic_write_json(cache, spec_to_dict(spec))
-    return spec, "fitted"
-
-
-def env_kwargs(args: Args, spec: KFSpec, train: WindowsDataset) -> dict[str, Any]:
-    """Keywords of ``gym.make("KalPoseTuning-v0", ...)`` for training envs."""
-    return {
-        "scenario": args.scenario,
-        "base_spec": spec,
-        "dataset": train,
-        "sampling": "random",
-        "action_scale": args.action_scale,
-        "flip_gate": args.flip_gate,
-        "relative_reward": args.relative_reward,
-    }
-
-
-def mean_eval_loss(agent: RLTunedAgent, ds: WindowsDataset) -> float:
-    """Mean paper loss over the detected frames of ``ds`` (batched, deterministic policy)."""
-    from kalpose_env.metrics import paper_loss
-
-    est = agent.estimate_arrays(np.asarray(ds.meas), np.asarray(ds.detected))
-    return float(paper_loss(est, ds.gt)[ds.detected].mean())
-
-
-class Curve:
-    """The learning curve: rows of :data:`CURVE_FIELDS`, rewritten atomically as CSV each time."""
-
-    def __init__(self, path: Path) -> None:
-        self.path = path
-        self.rows: list[dict[str, float]] = []
-
-    def add(self, **row: float) -> None:
-        self.rows.append({k: float(row.get(k, float("nan"))) for k in CURVE_FIELDS})
-        from kalpose_env.atomic import atomic_write_csv
-
-        atomic_write_csv(self.path, CURVE_FIELDS, self.rows)
-
-
-class Evaluator:
-    """Deterministic batched evaluation of a policy on fixed subtrain windows."""
-
-    def __init__(self, args: Args, spec: KFSpec, train: WindowsDataset) -> None:
-        from agents.rl_tuned.agent import zero_agent
-        from agents.rl_tuned.tuner import TunerConfig
-
-        self.spec = spec
-        self.config = TunerConfig(args.action_scale, args.flip_gate)
-        self.windows = train.spread(args.eval_windows)
-        self.base_loss = mean_eval_loss(zero_agent(spec, self.config), self.windows)
-
-    def __call__(self, policy: NoisePolicy) -> float:
-        from agents.rl_tuned.agent import RLTunedAgent
-
-        return mean_eval_loss(RLTunedAgent(self.spec, policy, self.config), self.windows)
-
-
-def write_meta(
-    args: Args, spec: KFSpec, source: str, stem: Path, summary: dict[str, Any], actor: dict[str, Any] | None
-) -> Path:
-    """The sidecar ``<stem>.json`` that :func:`agents.rl_tuned.load_rl_agent` reads (after the model
-    file: the store hashes both, :mod:`kalpose_env.store`)."""
-    from agents.rl_tuned.policies import payload_suffix, save_rl_model
-    from agents.rl_tuned.tuner import TunerConfig, spec_to_dict
-
-    meta: dict[str, Any] = {
-        "algo": args.algo,
-        "scenario": args.scenario,
-        "tuner": TunerConfig(args.action_scale, args.flip_gate).to_dict(),
-        "base_spec": spec_to_dict(spec),
-        "base_source": source,
-        "args": {k: v for k, v in asdict(args).items() if k != "extra"},
-        "train": summary,
-        "notes": args.extra,
-    }
-    if actor is not None:
-        meta["actor"] = actor
-    # the model file was written first; the store re-reads it so the sidecar carries its hash
-    return save_rl_model(stem, meta, stem.with_suffix(payload_suffix(args.algo)).read_bytes())
-
-
-# --------------------------------------------------------------------------------------------
-# SB3
-# --------------------------------------------------------------------------------------------
 
 
 def _make_model(args: Args, venv: Any) -> Any:
@@ -361,77 +156,3 @@ def train_sb3(args: Args) -> dict[str, Any]:
     write_meta(args, spec, source, stem, summary, None)
     venv.close()
     return summary
-
-
-def run(args: Args) -> dict[str, Any]:
-    """Train with the algorithm of ``args`` (SB3 here, torchrl in :mod:`train.rl_torchrl`)."""
-    check_args(args)
-    if args.algo == "torchrl-ppo":
-        from train.rl_torchrl import train_torchrl
-
-        return train_torchrl(args)
-    return train_sb3(args)
-
-
-# --------------------------------------------------------------------------------------------
-# command line
-# --------------------------------------------------------------------------------------------
-
-
-def _cmd(ns: argparse.Namespace) -> int:
-    from rich.console import Console
-
-    algos = ALGO_NAMES if ns.algo == "all" else (ns.algo,)
-    scenarios = SHIPPED_SCENARIOS if ns.scenario == "all" else (ns.scenario,)
-    for algo in algos:
-        for scenario in scenarios:
-            args = Args(
-                algo=algo,
-                scenario=scenario,
-                steps=ns.steps,
-                seed=ns.seed,
-                out=ns.out,
-                n_envs=ns.n_envs,
-                action_scale=ns.action_scale,
-                flip_gate=ns.flip_gate,
-                rnn=ns.rnn,
-                relative_reward=not ns.raw_reward,
-                progress=not ns.no_progress,
-            )
-            s = run(args)
-            Console().print(
-                f"[bold]{algo}[/] on {scenario}: {s['env_steps']} env steps in {s['wall_s']:.1f} s; "
-                f"subtrain eval loss {s['best_eval_loss']:.4f} (saved, step {s['best_env_steps']}; "
-                f"final {s['final_eval_loss']:.4f}; base kf-cv-tuned {s['base_eval_loss']:.4f}); "
-                f"wrote {args.out}/{s['model']}"
-            )
-    return 0
-
-
-def add_cli(subparsers: Any) -> None:
-    """Add the ``tune-rl`` subcommand to ``kalpose``'s subparsers."""
-    d = Args()
-    p = subparsers.add_parser("tune-rl", help="train an RL noise tuner for the Kalman filter")
-    algos = [*ALGO_NAMES, "all"]
-    p.add_argument("--algo", default=d.algo, choices=algos, help="ppo, recurrent-ppo, torchrl-ppo or all")
-    p.add_argument(
-        "--scenario", default=d.scenario, help="synthetic-mono (default), kitti-mono or all (both)"
-    )
-    p.add_argument("--steps", type=int, default=d.steps, help="environment steps")
-    p.add_argument("--seed", type=int, default=d.seed)
-    p.add_argument("--out", default=d.out, help="output directory (agents/rl_models for the shipped ones)")
-    p.add_argument("--n-envs", type=int, default=d.n_envs)
-    p.add_argument("--action-scale", type=float, default=d.action_scale)
-    p.add_argument("--flip-gate", action="store_true", help="let the policy move the heading-flip gate")
-    p.add_argument("--rnn", default=d.rnn, choices=["gru", "lstm"], help="torchrl-ppo actor cell")
-    p.add_argument("--raw-reward", action="store_true", help="train on the raw KalPose-v0 reward")
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
-    p.set_defaults(func=_cmd)
-
-
-if __name__ == "__main__":
-    import sys
-
-    from train.cli import main
-
-    sys.exit(main(["tune-rl", *sys.argv[1:]]))

@@ -1,6 +1,7 @@
 """Train the RL noise tuner with torchrl PPO and a recurrent (GRU / LSTM) actor.
 
-``kalpose tune-rl --algo torchrl-ppo`` (same :class:`~train.rl_sb3.Args` as the SB3 trainer).
+``kalpose tune-rl --algo torchrl-ppo`` (same :class:`~train.rl_common.Args` and outputs as the SB3
+trainer, :mod:`train.rl_sb3`).
 Reads top to bottom:
 
 1. Envs — ``GymEnv("KalPoseTuning-v0")`` × ``n_envs`` in a ``SerialEnv`` (in-process), with
@@ -28,7 +29,16 @@ import math
 import time
 from typing import TYPE_CHECKING, Any, Final
 
-from train.rl_sb3 import Args, Curve, Evaluator, base_spec, check_args, env_kwargs, train_windows, write_meta
+from train.rl_common import (
+    Args,
+    Curve,
+    Evaluator,
+    base_spec,
+    check_args,
+    env_kwargs,
+    train_windows,
+    write_meta,
+)
 
 if TYPE_CHECKING:
     from agents.rl_tuned.policies import RecurrentActor
@@ -225,11 +235,3 @@ def deterministic_rollout(net: RecurrentActor, args: Args, kwargs: dict[str, Any
         td = env.rollout(n_frames, actor, break_when_any_done=False)
     env.close()
     return td
-
-
-if __name__ == "__main__":
-    import sys
-
-    from train.cli import main
-
-    sys.exit(main(["tune-rl", "--algo", "torchrl-ppo", *sys.argv[1:]]))

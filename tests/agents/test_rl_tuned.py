@@ -28,7 +28,8 @@ from agents.rl_tuned.policies import ActorConfig, RecurrentActor, TorchPolicy
 from agents.rl_tuned.tuner import spec_from_dict, spec_to_dict
 from kalpose_env.env import KalPoseEnv
 from kalpose_env.windows import build_windows
-from train.rl_sb3 import ALGO_NAMES, Args, run
+from train.rl_common import ALGO_NAMES, Args
+from train.rl_tune import run
 
 torch.set_num_threads(1)
 SCENARIO = "synthetic-mono"
@@ -303,7 +304,7 @@ def test_sb3_learn_save_reload_same_actions(algo, tmp_path, spec, val):
 def test_torchrl_learn_save_reload_same_actions(tmp_path, spec, val):
     """torchrl PPO runs; the saved plain-torch actor reproduces the torchrl actor's actions."""
     from agents.rl_tuned.policies import load_torch_actor
-    from train.rl_sb3 import env_kwargs
+    from train.rl_common import env_kwargs
     from train.rl_torchrl import deterministic_rollout
 
     args = _short_args("torchrl-ppo", tmp_path, rnn="gru")

@@ -15,16 +15,8 @@ from tensordict import TensorDict
 
 from agents.edlkf import EDLKF, EDLKFConfig, load_edlkf
 from kalpose_env.windows import build_windows
-from train.rl_finetune import (
-    FinetuneArgs,
-    GaussianEDLKF,
-    _episodes,
-    build_actor,
-    check_args,
-    finetune,
-    make_env,
-    val_loss,
-)
+from train.rl_finetune import FinetuneArgs, _episodes, check_args, finetune, make_env, val_loss
+from train.rl_finetune_policy import GaussianEDLKF, build_actor
 from train.rl_torchrl import _collector_class
 
 torch.set_num_threads(1)

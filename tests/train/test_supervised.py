@@ -194,7 +194,8 @@ def test_cli_parses(tmp_path: Path) -> None:
     ns = build_parser().parse_args(
         ["train", "--scenario", "linear-gaussian", "--roles", "all", "--set", "init=first", "hidden=8"]
     )
-    from train.supervised import ALL_ROLES, args_from_namespace
+    from train.supervised import ALL_ROLES
+    from train.supervised_cli import args_from_namespace
 
     a = args_from_namespace(ns)
     assert a.roles == ALL_ROLES and dict(a.edlkf) == {"init": "first", "hidden": 8}

@@ -1,0 +1,110 @@
+"""What a supervised training run is asked to do: :class:`TrainArgs`, the roles, their configs and seeds.
+
+A *role* is one network of DeepKalPose: an EDLKF trained on windows in one direction with its own
+config switches (:data:`ROLE_SPECS`), or the learned COB (:data:`COB_ROLE`) trained on two frozen
+EDLKFs. Every role draws its weight init and batch order from its own seed, a pure function of
+``--seed`` and the role (:func:`role_seed`), so roles trained in parallel processes get the numbers
+they would get one after another.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Final
+
+from agents.edlkf import EDLKFConfig
+
+
+@dataclass(frozen=True)
+class RoleSpec:
+    """How a role is trained: the direction of its windows and its EDLKF config overrides."""
+
+    direction: str
+    overrides: tuple[tuple[str, Any], ...] = ()
+
+
+ROLE_SPECS: Final[dict[str, RoleSpec]] = {
+    "forward": RoleSpec("forward"),
+    "backward": RoleSpec("backward"),
+    "online": RoleSpec("forward", (("context", "causal"),)),
+    "forward-no-stfem": RoleSpec("forward", (("use_stfem", False),)),
+    "backward-no-stfem": RoleSpec("backward", (("use_stfem", False),)),
+}
+COB_ROLE: Final[str] = "cob"
+ALL_ROLES: Final[tuple[str, ...]] = (*ROLE_SPECS, COB_ROLE)
+DEFAULT_ROLES: Final[tuple[str, ...]] = ("forward", "backward", COB_ROLE)
+
+
+@dataclass(frozen=True)
+class TrainArgs:
+    """Arguments of ``kalpose train`` (defaults: the paper's recipe)."""
+
+    scenario: str = "kitti-mono"
+    """Scenario whose ``subtrain`` windows are used (synthetic-mono, kitti-mono, linear-gaussian…)."""
+    roles: tuple[str, ...] = DEFAULT_ROLES
+    """Networks to train, in order; ``cob`` needs ``forward`` and ``backward`` (trained or in out)."""
+    iterations: int = 4000
+    """Optimiser steps per EDLKF (paper: 4000)."""
+    batch_size: int = 128
+    """Windows per step over all ranks (paper: 128)."""
+    lr: float = 1e-3
+    """Adam learning rate (paper)."""
+    weight_decay: float = 1e-5
+    """Adam weight decay (paper)."""
+    clip: float = 1.0
+    """Gradient-norm clipping threshold."""
+    window: int = 20
+    """Frames per window T (paper: 20)."""
+    val_fraction: float = 0.15
+    """Fraction of subtrain tracks held out for validation."""
+    val_every: int = 200
+    """Validate (and maybe save the best checkpoint) every this many iterations."""
+    save_every: int = 500
+    """Write the resumable training state every this many iterations."""
+    seed: int = 0
+    """Seeds weight init, batch order and the validation split."""
+    data_seed: int = 0
+    """Seed of the windows dataset (scenes, detector noise)."""
+    out: str | None = None
+    """Run directory (default ``runs/train/SCENARIO``)."""
+    resume: bool = False
+    """Continue every role from its ``ROLE.state`` checkpoint if present."""
+    stop_after: int | None = None
+    """Stop after this iteration (after saving the state): simulates an interruption."""
+    jobs: int = 1
+    """Roles trained in parallel processes (ignored under torchrun)."""
+    threads: int = 1
+    """Torch threads per process (≤ 2 on these machines)."""
+    edlkf: tuple[tuple[str, Any], ...] = ()
+    """EDLKF config overrides for every role (``--set init=first`` …)."""
+    cob_iterations: int = 2000
+    """Optimiser steps of the learned COB."""
+    cob_per: str = "frame"
+    """Learned COB granularity: ``frame`` or ``window``."""
+    ship: bool = False
+    """Copy the best checkpoints to ``agents/weights/SCENARIO_ROLE.*`` at the end."""
+    progress: bool = True
+    """Show progress bars (rank 0)."""
+    max_windows: int | None = None
+    """Use only this many training windows (tests, quick looks)."""
+    n_tracks: int | None = None
+    """linear-gaussian: tracks per split (default of the source: 2000)."""
+    dump_rank_weights: bool = False
+    """Every rank writes its final weights to ``ROLE.rankR`` (the DDP test)."""
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    def run_dir(self) -> Path:
+        return Path(self.out) if self.out else Path("runs") / "train" / self.scenario
+
+
+def role_seed(seed: int, role: str) -> int:
+    """The seed of ``role``'s weight init and batch order: ``1009·seed + index of the role + 1``."""
+    return int(seed) * 1009 + ALL_ROLES.index(role) + 1
+
+
+def edlkf_config(args: TrainArgs, role: str) -> EDLKFConfig:
+    """The config of ``role``: defaults ← ``--set`` overrides ← the role's own switches."""
+    kw = dict(args.edlkf)
+    kw.update(dict(ROLE_SPECS[role].overrides))
+    return EDLKFConfig.from_dict({**EDLKFConfig().to_dict(), **kw})

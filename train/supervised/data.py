@@ -1,0 +1,104 @@
+"""What the supervised trainer reads: training windows, the by-track split, batch tensors, batch order.
+
+* :func:`training_windows` — the scenario's ``subtrain`` windows (the only split training touches).
+* :func:`split_by_track` — hold out whole (sequence, track) pairs for validation: stride-1 windows
+  of one track overlap in T − 1 frames, so a split by window would validate on training frames.
+* :class:`Batchable` — the tensors of one direction (``backward`` = the windows reversed in time).
+* :class:`BatchOrder` — which windows step ``it`` of a rank reads. The order is a pure function of
+  the seed and the epoch (``DistributedSampler`` with ``set_epoch``), which is what lets a resumed
+  run end with the same weights as an uninterrupted one, and what splits a batch over DDP ranks.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import torch
+from torch import Tensor
+from torch.utils.data import DistributedSampler
+
+from kalpose_env.windows import WindowsDataset, scenario_windows
+from train.supervised.config import TrainArgs
+
+
+def training_windows(args: TrainArgs) -> WindowsDataset:
+    """The scenario's ``subtrain`` windows (optionally the first ``max_windows``)."""
+    options: dict[str, Any] = {}
+    if args.n_tracks is not None:
+        options["n_tracks"] = args.n_tracks
+    ds = scenario_windows(args.scenario, "subtrain", window=args.window, seed=args.data_seed, **options)
+    if args.max_windows is not None and args.max_windows < ds.n_windows:
+        ds = ds.subset(np.arange(args.max_windows))
+    return ds
+
+
+def split_by_track(ds: WindowsDataset, fraction: float, seed: int) -> tuple[WindowsDataset, WindowsDataset]:
+    """Hold out ``fraction`` of the (sequence, track) pairs: ``(train, val)``, disjoint tracks."""
+    if not 0.0 < fraction < 1.0:
+        raise ValueError(f"val_fraction must be in (0, 1), got {fraction}")
+    keys = ds.sequence.astype(np.int64) * 1_000_003 + ds.track.astype(np.int64)
+    uniq = np.unique(keys)
+    if len(uniq) < 2:
+        raise ValueError("need at least two tracks to hold some out for validation")
+    rng = np.random.default_rng(np.random.SeedSequence([int(seed), 4242]))
+    n_val = min(max(1, round(fraction * len(uniq))), len(uniq) - 1)
+    val_keys = rng.permutation(uniq)[:n_val]
+    is_val = np.isin(keys, val_keys)
+    return ds.subset(np.flatnonzero(~is_val)), ds.subset(np.flatnonzero(is_val))
+
+
+@dataclass(frozen=True)
+class Batchable:
+    """Training tensors of one direction: meas (N, T, 4) f32, det (N, T) bool, gt (N, T, 4) f32."""
+
+    meas: Tensor
+    det: Tensor
+    gt: Tensor
+
+    @classmethod
+    def of(cls, ds: WindowsDataset, direction: str) -> Batchable:
+        d = ds.reversed() if direction == "backward" else ds
+        return cls(
+            torch.tensor(d.meas, dtype=torch.float32),
+            torch.tensor(d.detected),
+            torch.tensor(d.gt, dtype=torch.float32),
+        )
+
+    def __len__(self) -> int:
+        return int(self.meas.shape[0])
+
+
+class BatchOrder:
+    """The window indices of each optimiser step on one rank: ``batch_size / world`` per step.
+
+    Epoch ``e`` is a permutation of the ``n`` windows drawn by a ``DistributedSampler`` seeded with
+    ``seed`` after ``set_epoch(e)``; rank ``r`` reads its share of it, one slice of
+    ``batch_size / world`` windows per step, ``steps_per_epoch = ⌊(n / world) / (batch_size / world)⌋``
+    steps an epoch (at least one). Step ``it`` is therefore a pure function of ``(seed, it)``.
+    """
+
+    def __init__(self, n: int, batch_size: int, rank: int, world: int, seed: int) -> None:
+        self.n = n
+        self.batch_size = batch_size
+        self.per_rank = batch_size // world
+        self.sampler: DistributedSampler[int] = DistributedSampler(
+            range(n),  # type: ignore[arg-type]  # any sized index set will do
+            num_replicas=world,
+            rank=rank,
+            shuffle=True,
+            seed=seed,
+        )
+        self.steps_per_epoch = max(len(self.sampler) // self.per_rank, 1)
+        if len(self.sampler) < self.per_rank:
+            raise ValueError(f"{n} training windows are fewer than a batch of {batch_size}")
+        self._epoch, self._order = -1, torch.empty(0, dtype=torch.int64)
+
+    def __call__(self, it: int) -> Tensor:
+        """The indices of step ``it`` (0-based), shape ``(batch_size / world,)``, int64."""
+        epoch, pos = divmod(it, self.steps_per_epoch)
+        if epoch != self._epoch:
+            self.sampler.set_epoch(epoch)
+            self._order, self._epoch = torch.as_tensor(list(self.sampler), dtype=torch.int64), epoch
+        return self._order[pos * self.per_rank : (pos + 1) * self.per_rank]
