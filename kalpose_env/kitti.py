@@ -30,6 +30,7 @@ grows with depth); a GT frame left unmatched is a missed detection.
 from __future__ import annotations
 
 import logging
+import re
 from collections import defaultdict
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
@@ -53,6 +54,8 @@ N_LABEL_FIELDS: Final[int] = 17
 N_RESULT_FIELDS: Final[int] = 18
 #: Numbers per line of an ego-pose file (row-major 3×4 ``T_world_cam``).
 N_POSE_FIELDS: Final[int] = 12
+#: Name of a per-sequence result file: ``NNNN.txt``.
+_RESULT_FILE: Final[re.Pattern[str]] = re.compile(r"\d{4}\.txt")
 
 log = logging.getLogger(__name__)
 
@@ -336,6 +339,10 @@ class FileDetector:
     ) -> None:
         if not directory.is_dir():
             raise FileNotFoundError(f"detections directory not found: {directory}")
+        if not any(_RESULT_FILE.fullmatch(f.name) for f in directory.iterdir() if f.is_file()):
+            raise FileNotFoundError(
+                f"no KITTI tracking result files (NNNN.txt) in the detections directory {directory}"
+            )
         self.directory = directory
         self.score_threshold = float(score_threshold)
         self.gate_m = float(gate_m)
@@ -344,7 +351,15 @@ class FileDetector:
         self.stats = AssociationStats()
 
     def detect(self, tracks: Sequence[Track], seed: int) -> list[tuple[FloatArray, BoolArray]]:
-        """Associate detections to ``tracks`` frame by frame; ``seed`` is unused (real data)."""
+        """Associate detections to ``tracks`` frame by frame; ``seed`` is unused (real data).
+
+        Raises:
+            FileNotFoundError: the directory has no file for a sequence of ``tracks``, naming them
+                and the files it has (a silent all-missed sequence would score as NaN, train on
+                nothing, or fit noise to missed frames).
+            ValueError: no detection matched any ground-truth car frame (wrong directory, wrong
+                frame, wrong type); a sequence file without detections is only a warning.
+        """
         del seed
         self.stats = AssociationStats()
         out: list[tuple[FloatArray, BoolArray]] = [
@@ -353,13 +368,21 @@ class FileDetector:
         by_seq: dict[int, list[int]] = defaultdict(list)
         for i, t in enumerate(tracks):
             by_seq[t.sequence].append(i)
+        missing = sorted(seq for seq in by_seq if not (self.directory / f"{seq:04d}.txt").is_file())
+        if missing:
+            have = sorted(f.name for f in self.directory.iterdir() if _RESULT_FILE.fullmatch(f.name))
+            raise FileNotFoundError(
+                f"no result file in {self.directory} for sequence(s) "
+                f"{', '.join(f'{q:04d}' for q in missing)} (it has {', '.join(have)}); give the "
+                "sequences of the files it has (--sequences / --split) or a directory holding them"
+            )
         for seq, members in by_seq.items():
             path = self.directory / f"{seq:04d}.txt"
-            if not path.is_file():
-                self.stats.missing_files.append(path.name)
-                self.stats.gt_frames += sum(len(tracks[i]) for i in members)
-                continue
             det = parse_kitti_file(path, with_score=True, types=self.types)
+            if len(det) == 0:
+                log.warning(
+                    "%s holds no %s detections: every frame of its tracks is missed", path, self.types
+                )
             keep = det.score >= self.score_threshold
             det_frame, det_pose = det.frame[keep], det.pose[keep]
             self.stats.detections += int(keep.sum())
@@ -391,4 +414,11 @@ class FileDetector:
                     self.stats.matched += 1
                     self.stats.sum_dist += float(dist[r, c])
             self.stats.unmatched_detections = self.stats.detections - self.stats.matched
+        if self.stats.gt_frames and not self.stats.matched:
+            raise ValueError(
+                f"no detection in {self.directory} matched a ground-truth car of sequence(s) "
+                f"{', '.join(f'{q:04d}' for q in sorted(by_seq))} ({self.stats.detections} detections, "
+                f"{self.stats.gt_frames} car frames): nothing to train, fit or score. Are the files of "
+                "these sequences, in the rectified camera-2 frame, with Car rows?"
+            )
         return out

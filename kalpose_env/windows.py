@@ -64,19 +64,90 @@ BUILD_OPTIONS: Final[tuple[str, ...]] = (
 
 @dataclass(frozen=True)
 class Scenario:
-    """A named (source, detector, default split) triple used by ``kalpose compare``."""
+    """A named (source, detector, default split) triple used by ``kalpose compare``.
+
+    ``detections``: the default detections directory of a ``file``-detector scenario, relative to
+    the repository root (``detections=`` / ``--detections`` overrides it; None: it must be given).
+    ``splits``: the scenario's own named splits, ``(name, sequences)``; they take precedence over
+    the source's (:func:`split_sequences`) and may add names (``heldout``).
+    """
 
     source: str
     detector: str
     split: str
+    detections: str | None = None
+    splits: tuple[tuple[str, tuple[int, ...]], ...] = ()
 
+    def split_names(self) -> tuple[str, ...]:
+        """Every split this scenario understands: its own, then the source's."""
+        own = tuple(name for name, _ in self.splits)
+        return (*own, *(s for s in SPLITS if s not in own))
+
+    def default_detections(self) -> Path | None:
+        """The default detections directory, resolved against the repository root (None: none)."""
+        if self.detections is None:
+            return None
+        return (Path(__file__).resolve().parent.parent / self.detections).resolve()
+
+
+#: Default directory of the ``kitti-pointrcnn`` scenario: real PointRCNN (LiDAR) Car detections of
+#: the 13 qd-3dt subtrain sequences (``../shared/data/detections/README.md``).
+POINTRCNN_DETECTIONS: Final[str] = "../shared/data/detections/pointrcnn"
+#: The kitti-pointrcnn sequences held out for evaluation (its default split ``heldout``): never
+#: trained, fitted or validated on. The other 9 of the 13 files are its ``subtrain`` split.
+POINTRCNN_HELDOUT: Final[tuple[int, ...]] = (5, 7, 10, 19)
+#: The 13 sequences of the PointRCNN directory (the qd-3dt subtrain sequences).
+POINTRCNN_ALL: Final[tuple[int, ...]] = (0, 2, 3, 5, 6, 7, 8, 9, 10, 16, 17, 19, 20)
+POINTRCNN_TRAIN: Final[tuple[int, ...]] = tuple(s for s in POINTRCNN_ALL if s not in POINTRCNN_HELDOUT)
 
 SCENARIOS: Final[dict[str, Scenario]] = {
     "synthetic-mono": Scenario("synthetic", "mono", "subval"),
     "linear-gaussian": Scenario("linear-gaussian", "gaussian", "subval"),
     "kitti-mono": Scenario("kitti", "mono", "subval"),
     "kitti-file": Scenario("kitti", "file", "subval"),
+    # Real LiDAR detections: train / fit on 9 of the 13 subtrain files, score on the 4 held out;
+    # ``subval`` (the qd-3dt one) scores a --detections directory that holds those files.
+    "kitti-pointrcnn": Scenario(
+        "kitti",
+        "file",
+        "heldout",
+        detections=POINTRCNN_DETECTIONS,
+        splits=(("subtrain", POINTRCNN_TRAIN), ("heldout", POINTRCNN_HELDOUT), ("all", POINTRCNN_ALL)),
+    ),
 }
+
+
+def scenario_sequences(scenario: str, split: str | None = None) -> list[int] | None:
+    """Sequence indices of ``split`` (default: the scenario's evaluation split) of ``scenario``:
+    its own split table first, then the source's (:func:`split_sequences`); None for the
+    linear-gaussian source (no sequences)."""
+    if scenario not in SCENARIOS:
+        raise ValueError(f"unknown scenario {scenario!r}; valid: {', '.join(SCENARIOS)}")
+    sc = SCENARIOS[scenario]
+    name = split or sc.split
+    own = dict(sc.splits)
+    if name in own:
+        return list(own[name])
+    if name not in SPLITS:
+        raise ValueError(
+            f"unknown split {name!r} of scenario {scenario!r}; valid splits: {', '.join(sc.split_names())}"
+        )
+    if sc.source == "linear-gaussian":
+        return None
+    return split_sequences(name)
+
+
+def scenario_detections(
+    scenario: str, detections: str | os.PathLike[str] | None = None
+) -> str | os.PathLike[str] | None:
+    """The detections directory a ``file``-detector scenario reads: ``detections`` if given, else
+    the scenario's default (:attr:`Scenario.detections`); None for other detectors."""
+    sc = SCENARIOS[scenario]
+    if sc.detector != "file":
+        return None
+    if detections is not None:
+        return detections
+    return sc.default_detections()
 
 
 def _check_choice(kind: str, value: str, valid: Sequence[str]) -> None:
@@ -385,17 +456,33 @@ def scenario_windows(
     **options: Any,
 ) -> WindowsDataset:
     """The windows of a named scenario (:data:`SCENARIOS`): its source and detector, ``split``
-    (default: the scenario's evaluation split), stride 1 — what the trainers, the tuners and the
+    (default: the scenario's evaluation split; a split of the scenario's own table selects its
+    sequences unless ``sequences`` is given), stride 1 — what the trainers, the tuners and the
     evaluation read. ``detections`` (a directory of KITTI result files) is used by the ``file``
-    detector only and required by it; ``options`` go to :func:`build_windows`."""
+    detector only and required by it unless the scenario has a default directory
+    (``kitti-pointrcnn``); ``options`` go to :func:`build_windows`."""
     if scenario not in SCENARIOS:
         raise ValueError(f"unknown scenario {scenario!r}; valid: {', '.join(SCENARIOS)}")
     sc = SCENARIOS[scenario]
+    name = split or sc.split
     if sc.detector == "file":
-        if detections is None:
+        det_dir = scenario_detections(scenario, detections)
+        if det_dir is None:
             raise ValueError(f"scenario {scenario!r} needs --detections DIR (KITTI result files)")
-        options["detections"] = detections
-    return build_windows(sc.source, sc.detector, window, 1, split or sc.split, seed, **options)
+        options["detections"] = det_dir
+    own = dict(sc.splits)
+    if name in own:
+        if options.get("sequences") is None:
+            options["sequences"] = list(own[name])
+        base = name if name in SPLITS else "all"  # the sequences option says which; this only labels
+    else:
+        if name not in SPLITS:
+            raise ValueError(
+                f"unknown split {name!r} of scenario {scenario!r}; "
+                f"valid splits: {', '.join(sc.split_names())}"
+            )
+        base = name
+    return build_windows(sc.source, sc.detector, window, 1, base, seed, **options)
 
 
 _CACHE: dict[WindowsConfig, WindowsDataset] = {}

@@ -41,7 +41,7 @@ from kalpose_env.geometry import Z
 from kalpose_env.kitti_ap import DIFFICULTIES, PROTOCOLS, evaluate_kitti_ap
 from kalpose_env.linking import LINK_PRESETS
 from kalpose_env.simulated_detections import write_mono_detections
-from kalpose_env.windows import SCENARIOS, kitti_root, split_sequences
+from kalpose_env.windows import SCENARIOS, kitti_root, scenario_detections, scenario_sequences
 from train.smooth import SmoothSettings, smooth_directory
 
 logger = logging.getLogger(__name__)
@@ -78,9 +78,10 @@ def _raw_detections(args: Any, out_dir: Path, sequences: list[int]) -> tuple[Pat
         d = out_dir / "detections" / "raw"
         write_mono_detections(d, kitti_root(args.kitti_root), sequences, seed=args.seed)
         return d, f"simulated mono detector (seed {args.seed}, `kalpose detect`)", sequences
-    if sc.detector != "file" or args.detections is None:
+    det_dir = scenario_detections(args.scenario, args.detections)
+    if sc.detector != "file" or det_dir is None:
         raise ValueError(f"Table 1 needs KITTI result files for scenario {args.scenario!r}")
-    d = Path(args.detections)
+    d = Path(det_dir)
     have = sequence_files(d)
     missing = [s for s in sequences if s not in have]
     if len(missing) == len(sequences):
@@ -118,7 +119,9 @@ def ap_results(
     with ``make_kwargs`` as :func:`train.report.run_agents` makes them."""
     out = Path(out_dir)
     sc = SCENARIOS[args.scenario]
-    sequences = list(args.sequences) if args.sequences else split_sequences(args.split or sc.split)
+    sequences = (
+        list(args.sequences) if args.sequences else (scenario_sequences(args.scenario, args.split) or [])
+    )
     raw_dir, what, sequences = _raw_detections(args, out, sequences)
     root = kitti_root(args.kitti_root)
     preset = link_preset(sc.detector, make_kwargs.get("train"))

@@ -39,6 +39,7 @@ def _compare(ns: argparse.Namespace) -> int:
         window=ns.window,
         frame=ns.frame,
         train_sequences=parse_sequences(ns.train_sequences),
+        weights=ns.weights,
     )
     result = run_compare(args)
     print(format_table(result))
@@ -163,15 +164,24 @@ def _demo(ns: argparse.Namespace) -> int:
 
 def _debug(ns: argparse.Namespace) -> int:
     from train.debug import debug_window
-    from train.evaluate import CompareArgs, scenario_windows
+    from train.evaluate import CompareArgs, scenario_windows, weights_kwargs
 
     args = CompareArgs(
         scenario=ns.scenario, split=ns.split, detections=ns.detections, seed=ns.seed, kitti_root=ns.kitti_root
     )
+    run_kw = weights_kwargs(ns.weights, ns.scenario) if ns.agent != "raw" else {}
     ds = scenario_windows(args)
     train = scenario_windows(args, split="subtrain") if ns.agent != "raw" else None
     debug_window(
-        ds, ns.window, ns.agent, ns.plot, scenario=ns.scenario, train=train, model=ds.model, seed=ns.seed
+        ds,
+        ns.window,
+        ns.agent,
+        ns.plot,
+        scenario=ns.scenario,
+        train=train,
+        model=ds.model,
+        seed=ns.seed,
+        **run_kw,
     )
     return 0
 
@@ -190,12 +200,26 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument(
         "--scenario",
         default="synthetic-mono",
-        help="synthetic-mono (default), linear-gaussian, kitti-mono, kitti-file",
+        help="synthetic-mono (default), linear-gaussian, kitti-mono, kitti-file, kitti-pointrcnn",
     )
     c.add_argument("--agents", default="raw", help="comma-separated agent names")
-    c.add_argument("--split", default=None, help="subtrain, subval (default) or all")
+    c.add_argument(
+        "--split",
+        default=None,
+        help="subtrain, subval or all (default: the scenario's: subval; kitti-pointrcnn: heldout)",
+    )
     c.add_argument("--protocol", default="detected", help="detected (paper) or all")
-    c.add_argument("--detections", default=None, help="directory of KITTI result files (kitti-file)")
+    c.add_argument(
+        "--detections",
+        default=None,
+        help="directory of KITTI result files (kitti-file; kitti-pointrcnn: replaces its own for scoring)",
+    )
+    c.add_argument(
+        "--weights",
+        default=None,
+        help="training-run directory: learned agents' checkpoints (kalpose train --out RUN) and "
+        "RUN/kf_tuned.json fits (kalpose fit-kf --out RUN) instead of the shipped ones",
+    )
     c.add_argument("--sequences", nargs="*", default=None, help="sequence indices, e.g. 1 4 11")
     c.add_argument("--windows", type=int, default=None, help="score N evenly spread windows")
     c.add_argument("--window", type=int, default=20, help="frames per window T (paper: 20)")
@@ -246,6 +270,7 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--agent", default="kf-cv-tuned")
     g.add_argument("--split", default=None)
     g.add_argument("--detections", default=None)
+    g.add_argument("--weights", default=None, help="training-run directory (as for compare)")
     g.add_argument("--seed", type=int, default=0)
     g.add_argument("--kitti-root", default=None)
     g.add_argument("--plot", default=None, help="write a PNG of the window here")
@@ -254,9 +279,13 @@ def build_parser() -> argparse.ArgumentParser:
     f = sub.add_parser(
         "fit-kf",
         help="fit the model-based KF/RTS noise on subtrain and store it (agents/params/kf_tuned.json)",
-        description="Extra options go to agents.kalman.fit (see python -m agents.kalman --help).",
+        description="Extra options go to agents.kalman.fit (see python -m agents.kalman --help): "
+        "--detections DIR, --sequences, --out RUN (fits in RUN/kf_tuned.json), --method fast|scipy, "
+        "--max-windows, --maxiter, --frame.",
     )
-    f.add_argument("scenario", help="synthetic-mono, kitti-mono or linear-gaussian")
+    f.add_argument(
+        "scenario", help="synthetic-mono, kitti-mono, linear-gaussian, kitti-file, kitti-pointrcnn"
+    )
     f.set_defaults(func=_fit_kf, passthrough=True)
 
     d = sub.add_parser("demo", help="the main job on the embedded synthetic default")

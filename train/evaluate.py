@@ -38,26 +38,68 @@ class CompareArgs:
     train_sequences: tuple[int, ...] | None = None
     """Sequences of the training windows (``split="subtrain"``) when they must differ from
     ``sequences``, e.g. a held-out subset of a detections folder that holds subtrain files only."""
+    weights: str | None = None
+    """A training-run directory (``kalpose train --out RUN`` / ``kalpose fit-kf --out RUN``): learned
+    agents load their checkpoints from it, tuned KF/RTS agents its ``kf_tuned.json``."""
 
 
 def scenario_windows(args: CompareArgs, split: str | None = None) -> WindowsDataset:
     """The windows dataset of a scenario and split (default: the scenario's evaluation split).
-    The training windows (``split="subtrain"``) use ``args.train_sequences`` when given."""
+
+    The training windows (``split="subtrain"``) use ``args.train_sequences`` when given (else
+    ``args.sequences``). A scenario with its own detections directory (``kitti-pointrcnn``) reads
+    its training windows from that directory even when ``--detections`` points the scored
+    windows elsewhere: its shipped models and fits were made on those files, and the other
+    directory need not hold the training sequences."""
     options: dict[str, Any] = {}
     if args.kitti_root is not None:
         options["kitti_root"] = args.kitti_root
-    if split == "subtrain" and args.train_sequences:
+    training = split == "subtrain"
+    if training and args.train_sequences:
         options["sequences"] = list(args.train_sequences)
     elif args.sequences:
         options["sequences"] = list(args.sequences)
+    detections = args.detections
+    if training and SCENARIOS[args.scenario].detections is not None:
+        detections = None  # the scenario's own directory
     return windows.scenario_windows(
         args.scenario,
         split or args.split,
         window=args.window,
         seed=args.seed,
-        detections=args.detections,
+        detections=detections,
         **options,
     )
+
+
+def weights_kwargs(run: str | Path | None, scenario: str) -> dict[str, Any]:
+    """The agent keyword arguments that load learned weights and noise fits from a run directory
+    ``run`` (``--weights RUN``): ``checkpoint=RUN`` and, when ``RUN/kf_tuned.json`` exists,
+    ``params_path`` to it. Empty when ``run`` is None.
+
+    Raises:
+        FileNotFoundError: ``run`` is not a directory.
+        ValueError: its ``kf_tuned.json`` holds no fit of ``scenario`` (a tuned agent would
+            otherwise fit on the fly, or use another scenario's noise, without saying so).
+    """
+    if run is None:
+        return {}
+    from agents.kalman.params import read_params
+
+    d = Path(run)
+    if not d.is_dir():
+        raise FileNotFoundError(f"--weights run directory not found: {d}")
+    kw: dict[str, Any] = {"checkpoint": str(d)}
+    fits = d / "kf_tuned.json"
+    if fits.is_file():
+        have = sorted(read_params(fits)["entries"])
+        if scenario not in have:
+            raise ValueError(
+                f"{fits} holds KF fits of {', '.join(have) or 'no scenario'}, not of {scenario!r}: "
+                f"run `kalpose fit-kf {scenario} ... --out {d}`, or score the scenario it was fitted on"
+            )
+        kw["params_path"] = str(fits)
+    return kw
 
 
 def subsample(ds: WindowsDataset, n: int | None) -> WindowsDataset:
@@ -80,12 +122,19 @@ def run_compare(args: CompareArgs) -> dict[str, Any]:
     train_split = "subtrain"
     train_ds: WindowsDataset | None = None
     results: dict[str, Any] = {}
+    run_kw = weights_kwargs(args.weights, args.scenario)
     for name in args.agents:
         if train_ds is None and name != "raw":
             train_ds = scenario_windows(args, split=train_split)
         t0 = time.perf_counter()
         agent = make_agent(
-            name, scenario=args.scenario, train=train_ds, model=ds.model, seed=args.seed, frame=args.frame
+            name,
+            scenario=args.scenario,
+            train=train_ds,
+            model=ds.model,
+            seed=args.seed,
+            frame=args.frame,
+            **({} if name == "raw" else run_kw),
         )
         est = agent.estimate(ds)
         elapsed = time.perf_counter() - t0
@@ -123,6 +172,7 @@ def run_full_report(
     kwargs = {"scenario": args.scenario, "train": train_ds, "model": ds.model, "seed": args.seed}
     if args.frame is not None:
         kwargs["frame"] = args.frame
+    kwargs.update(weights_kwargs(args.weights, args.scenario))
     kwargs.update(agent_kwargs or {})
     runs = report.run_agents(
         args.agents, ds, kwargs, train_seeds, progress=lambda n: console.print(f"  running {n} …")

@@ -53,18 +53,23 @@ def role_path(role: str, scenario: str | None, checkpoint: str | Path | None, tr
             for cand in (c / role, c / f"{scenario}_{role}"):
                 if exists(cand):
                     return cand
-            raise CheckpointError(f"no checkpoint for {role!r} in {c} (expected {role}.json/.safetensors)")
+            raise CheckpointError(
+                f"no checkpoint for {role!r} in {c} (expected {role}.json/.safetensors); train it with "
+                f"`kalpose train --scenario {scenario or 'SCENARIO'} --roles {role} --out {c}`"
+            )
         return c
     if scenario is None:
         raise CheckpointError(
-            "EDLKF agents need scenario=... (shipped weights) or checkpoint=PATH (a training run)"
+            "EDLKF agents need scenario=... (shipped weights) or a training run: checkpoint=RUN "
+            "(make_agent), --weights RUN (kalpose compare / debug / smooth)"
         )
     p = seed_dir(train_seed) / f"{scenario}_{role}"
     if not exists(p):
         raise CheckpointError(
             f"no shipped {role!r} weights for scenario {scenario!r}, training seed {train_seed} "
             f"({p}.json); make them with "
-            f"`kalpose train --scenario {scenario} --roles {role} --ship` or pass checkpoint=RUN_DIR"
+            f"`kalpose train --scenario {scenario} --roles {role} --ship`, or load a training run: "
+            "`--weights RUN` (kalpose compare / debug / smooth), checkpoint=RUN (make_agent)"
         )
     return p
 
