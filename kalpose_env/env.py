@@ -13,7 +13,7 @@ from gymnasium import spaces
 
 from kalpose_env.cob import CobFn, empirical_cob
 from kalpose_env.geometry import POSE_DIM, POSE_FIELDS, YAW, X, Y, Z
-from kalpose_env.metrics import summarize
+from kalpose_env.metrics import check_reward, frame_reward, summarize
 from kalpose_env.render import EpisodeView, ansi_row, birdseye
 from kalpose_env.windows import WindowsDataset, build_windows, check_options
 
@@ -84,8 +84,19 @@ class KalPoseEnv(gym.Env[ObsType, npt.NDArray[np.float32]]):
 
     ## Rewards
 
-    ``-(|Δx| + |Δy| + |Δz| + 1 - cos Δyaw)`` of the action against the ground truth of the frame:
-    the paper's training loss, so the return is minus the summed supervised loss of the episode.
+    Chosen by ``reward=`` (:func:`kalpose_env.metrics.frame_reward`), always of the action against
+    the ground truth of the frame it estimates, on every frame (detected or not):
+
+    * ``"paper"`` (default): ``-(|Δx| + |Δy| + |Δz| + 1 - cos Δyaw)``, the paper's training loss, so
+      the return is minus the summed supervised loss of the episode.
+    * ``"iou3d"``: 1 if the estimated box — the action's pose with the frame's ground-truth size
+      ``dims`` — has 3D IoU > 0.7 with the ground-truth box (the KITTI AP_3D@0.7 criterion), else 0.
+    * ``"acc"``: 1 if the yaw error is < π/18 *and* the relative translation error
+      ``||t̂ − t|| / ||t||`` is < 5 % (:data:`~kalpose_env.metrics.ACC_TRANSLATION_THRESHOLD`), else 0.
+
+    The two hit-or-miss rewards have no gradient in the action: they are what supervised training
+    cannot optimise directly, and what RL can. Their episode return is the number of hit frames;
+    the final ``info["episode_metrics"]`` carries their rates (``iou3d_hit_pct``, ``acc_hit_pct``).
 
     ## Starting State
 
@@ -141,6 +152,7 @@ class KalPoseEnv(gym.Env[ObsType, npt.NDArray[np.float32]]):
     * ``dataset``: a ready :class:`~kalpose_env.windows.WindowsDataset` (overrides the above).
     * ``direction``, ``context``, ``sampling``, ``shards``: see above. ``render_mode``: ``ansi``
       or ``rgb_array``. ``ego_pose``: add the ego-pose keys to the observation (default off).
+    * ``reward``: ``paper`` (default), ``iou3d`` or ``acc`` (see Rewards).
     * Any other keyword raises ``TypeError`` naming it (a typo such as ``spilt=`` must not
       silently give the default split).
 
@@ -166,9 +178,11 @@ class KalPoseEnv(gym.Env[ObsType, npt.NDArray[np.float32]]):
         dataset: WindowsDataset | None = None,
         shards: int = 1,
         ego_pose: bool = False,
+        reward: str = "paper",
         **options: Any,
     ) -> None:
         check_options(options, "KalPoseEnv()")
+        self.reward = check_reward(reward)
         for kind, value, valid in (
             ("direction", direction, DIRECTIONS),
             ("context", context, CONTEXTS),
@@ -225,6 +239,7 @@ class KalPoseEnv(gym.Env[ObsType, npt.NDArray[np.float32]]):
         self._mask = np.zeros(t, np.float32)
         self._est = np.zeros((t, POSE_DIM), np.float64)
         self._order = np.arange(t)
+        self._dims = np.zeros((t, 3), np.float64)
         self._ego = np.tile(np.eye(4, dtype=np.float32), (t, 1, 1))
         self._win_ego = self._ego.copy()
 
@@ -269,6 +284,7 @@ class KalPoseEnv(gym.Env[ObsType, npt.NDArray[np.float32]]):
         self._det = ds.detected[index][self._order].astype(np.float32)
         self._meas[self._det == 0] = 0.0
         self._gt = np.asarray(ds.gt[index][self._order], dtype=np.float64)
+        self._dims = np.asarray(ds.dims[index][self._order], dtype=np.float64)
         self._est = np.zeros((t, POSE_DIM), np.float64)
         self._ego = ds.T_world_cam[index][self._order].astype(np.float32)
         if self.context == "window":
@@ -321,7 +337,12 @@ class KalPoseEnv(gym.Env[ObsType, npt.NDArray[np.float32]]):
         a = np.clip(a, -POSE_BOUND, POSE_BOUND)
         k = self._k
         g = self._gt[k]
-        reward = -(abs(a[X] - g[X]) + abs(a[Y] - g[Y]) + abs(a[Z] - g[Z]) + 1.0 - math.cos(a[YAW] - g[YAW]))
+        if self.reward == "paper":
+            reward = -(
+                abs(a[X] - g[X]) + abs(a[Y] - g[Y]) + abs(a[Z] - g[Z]) + 1.0 - math.cos(a[YAW] - g[YAW])
+            )
+        else:
+            reward = float(frame_reward(self.reward, a[None], g[None], self._dims[k : k + 1])[0])
         self._est[k] = a
         frame = int(self._order[k])
         ds = self.dataset
@@ -345,8 +366,8 @@ class KalPoseEnv(gym.Env[ObsType, npt.NDArray[np.float32]]):
             est_fwd = self.estimates()
             info["estimates"] = est_fwd
             info["episode_metrics"] = {
-                "detected": summarize(est_fwd, ds.gt[i], ds.detected[i]),
-                "all": summarize(est_fwd, ds.gt[i]),
+                "detected": summarize(est_fwd, ds.gt[i], ds.detected[i], dims=ds.dims[i]),
+                "all": summarize(est_fwd, ds.gt[i], dims=ds.dims[i]),
             }
         elif self.context == "causal":
             self._reveal(self._k)

@@ -15,7 +15,7 @@ from agents.kalman.spec import KFSpec, KFState
 from agents.rl_tuned.tuner import OBS_CLIP, OBS_DIM, NoiseTuner, Probe, TunerConfig, tuned_base_spec
 from kalpose_env.env import KalPoseEnv, ObsType
 from kalpose_env.geometry import POSE_DIM
-from kalpose_env.metrics import paper_loss
+from kalpose_env.metrics import check_reward, frame_reward
 from kalpose_env.windows import SCENARIOS
 
 TuningObs = npt.NDArray[np.float32]
@@ -59,7 +59,10 @@ class KalPoseTuningEnv(gym.Env[TuningObs, npt.NDArray[np.float32]]):
 
     ## Rewards
 
-    The inner env's reward: ``-(|Δx| + |Δy| + |Δz| + 1 - cos Δyaw)`` of the filter's estimate.
+    The inner env's reward of the filter's estimate, chosen by ``reward=`` (KalPose-v0's Rewards):
+    ``"paper"`` (default) ``-(|Δx| + |Δy| + |Δz| + 1 - cos Δyaw)``; ``"iou3d"`` 1 if the estimated
+    box (the estimate with the frame's ground-truth size) has 3D IoU > 0.7 with the true box, else
+    0; ``"acc"`` 1 if the yaw error is < π/18 and the relative translation error < 5 %, else 0.
 
     With ``relative_reward=True`` the wrapper also runs the base filter (action 0) on the same
     window and the reward is the difference: inner reward − the base filter's reward of the
@@ -92,6 +95,8 @@ class KalPoseTuningEnv(gym.Env[TuningObs, npt.NDArray[np.float32]]):
     * ``base_spec``: a :class:`~agents.kalman.KFSpec` to use instead of ``kf-cv-tuned``'s.
     * ``action_scale``, ``flip_gate``: the :class:`~agents.rl_tuned.tuner.TunerConfig`.
     * ``relative_reward``: reward relative to the base filter (see Rewards).
+    * ``reward``: ``paper`` (default), ``iou3d`` or ``acc`` (see Rewards); the inner env is built
+      with it, and a given ``env`` must have been built with the same one.
     * ``env``: a ready KalPose-v0 to wrap; else the remaining keywords (``split``, ``sampling``,
       ``dataset``, ``render_mode``, ...) build one.
 
@@ -109,8 +114,10 @@ class KalPoseTuningEnv(gym.Env[TuningObs, npt.NDArray[np.float32]]):
         action_scale: float | None = None,
         flip_gate: bool = False,
         relative_reward: bool = False,
+        reward: str = "paper",
         **kwargs: Any,
     ) -> None:
+        check_reward(reward)
         if env is None:
             if scenario not in SCENARIOS:
                 raise ValueError(f"unknown scenario {scenario!r}; valid: {', '.join(SCENARIOS)}")
@@ -118,11 +125,14 @@ class KalPoseTuningEnv(gym.Env[TuningObs, npt.NDArray[np.float32]]):
             kwargs.setdefault("source", sc.source)
             kwargs.setdefault("detector", sc.detector)
             kwargs.setdefault("split", "subtrain")
-            env = KalPoseEnv(**kwargs)
+            env = KalPoseEnv(reward=reward, **kwargs)
         self.env = env
         base = env.unwrapped
         if not isinstance(base, KalPoseEnv):
             raise TypeError("KalPoseTuningEnv wraps a KalPose-v0 environment")
+        if base.reward != reward:
+            raise ValueError(f"reward={reward!r} but the given KalPose-v0 env has reward={base.reward!r}")
+        self.reward = reward
         self.base_env = base
         self.metadata = base.metadata
         self.render_mode = base.render_mode
@@ -173,7 +183,9 @@ class KalPoseTuningEnv(gym.Env[TuningObs, npt.NDArray[np.float32]]):
         obs, reward, terminated, truncated, info = self.env.step(pose.astype(np.float32))
         info["kf_action"] = np.clip(a[0], -1.0, 1.0)
         if base_pose is not None:
-            base_reward = -float(paper_loss(base_pose.astype(np.float32), info["gt"]))
+            dims = self.base_env.dataset.dims[info["index"], info["frame"]]
+            est = base_pose.astype(np.float32).astype(np.float64)[None]
+            base_reward = float(frame_reward(self.reward, est, info["gt"][None], dims[None])[0])
             info["base_reward"] = base_reward
             reward = float(reward) - base_reward
         out = self._observe(obs)
