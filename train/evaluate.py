@@ -138,7 +138,7 @@ def run_compare(args: CompareArgs) -> dict[str, Any]:
         )
         est = agent.estimate(ds)
         elapsed = time.perf_counter() - t0
-        res = evaluate(est, ds.gt, ds.detected, ds.depth, ds.occlusion, args.protocol)
+        res = evaluate(est, ds.gt, ds.detected, ds.depth, ds.occlusion, args.protocol, dims=ds.dims)
         res["seconds"] = elapsed
         res["frame"] = agent.frame
         results[name] = res

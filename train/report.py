@@ -13,6 +13,10 @@ Writes ``DIR/results.json`` and ``DIR/results.md`` (and PNG figures) with:
   section per protocol (ARED, Mederr, Acc(π/6) minus the oracle's, ARED × the oracle's, and the
   share of raw's ARED gap to the oracle an agent leaves) and an ``ARED ×rts-oracle`` column in
   Tables 2–5. Without ``rts-oracle`` every table is exactly as before.
+* Hit rates — every agent's 3D-IoU>0.7 rate and ``acc`` rate (:mod:`kalpose_env.metrics`: the
+  estimated pose with the true box size; yaw < π/18 and translation < 5 %), beside ARED, and the
+  change of the hit rate against each RL agent's starting point (:func:`start_of`). A table of its
+  own per protocol, after Table 2: the other tables are unchanged.
 """
 
 from __future__ import annotations
@@ -28,7 +32,7 @@ import numpy.typing as npt
 
 from agents import agent_names, make_agent
 from kalpose_env.atomic import atomic_write_json, atomic_write_text
-from kalpose_env.metrics import PROTOCOLS, evaluate
+from kalpose_env.metrics import HIT_KEYS, PROTOCOLS, evaluate
 from kalpose_env.windows import WindowsDataset
 
 FloatArray = npt.NDArray[np.float64]
@@ -39,6 +43,8 @@ LOWER_IS_BETTER = {
     "acc_pi18_pct": False,
     "mederr_deg": True,
     "mse_db": True,
+    "iou3d_hit_pct": False,
+    "acc_hit_pct": False,
 }
 COLUMN_TITLES = {
     "ared_pct": "ARED %",
@@ -46,6 +52,8 @@ COLUMN_TITLES = {
     "acc_pi18_pct": "Acc(π/18) %",
     "mederr_deg": "Mederr °",
     "mse_db": "MSE dB",
+    "iou3d_hit_pct": "3D-IoU>0.7 %",
+    "acc_hit_pct": "acc %",
 }
 OCCLUSION_NAMES = {"0": "0 visible", "1": "1 partly", "2": "2 largely", "3": "3 fully/unknown"}
 TUNED_KF = "kf-cv-tuned"
@@ -126,7 +134,7 @@ def _mean_std(values: list[dict[str, Any]]) -> dict[str, Any]:
         elif isinstance(v0, int | float):
             arr = np.array([float(v[key]) for v in values])
             out[key] = float(arr.mean()) if key != "n_frames" else int(v0)
-            if key in HEADLINE_KEYS:
+            if key in HEADLINE_KEYS or key in HIT_KEYS:
                 out[key + "_std"] = float(arr.std(ddof=1)) if len(arr) > 1 else 0.0
         else:
             out[key] = v0
@@ -141,8 +149,14 @@ def score_runs(
     for p in protocols:
         agents: dict[str, Any] = {}
         for run in runs:
-            per_seed = [evaluate(e, ds.gt, ds.detected, ds.depth, ds.occlusion, p) for e in run.estimates]
+            per_seed = [
+                evaluate(e, ds.gt, ds.detected, ds.depth, ds.occlusion, p, dims=ds.dims)
+                for e in run.estimates
+            ]
             m = _mean_std(per_seed)
+            if len(per_seed) > 1:
+                keys = (*HEADLINE_KEYS[:4], *HIT_KEYS)
+                m["per_seed"] = {k: [float(r[k]) for r in per_seed] for k in keys}  # type: ignore[arg-type]
             m["n_seeds"] = len(run.estimates)
             m["train_seeds"] = run.seeds
             m["seconds"] = run.seconds
@@ -321,6 +335,41 @@ def oracle_section(rows: Mapping[str, Mapping[str, Any]]) -> str | None:
     return "\n".join(lines) + "\n"
 
 
+def start_of(name: str) -> str | None:
+    """The agent an RL-trained agent started from: ``edlkf-forward`` for ``edlkf-forward-rl[-REWARD]``
+    (and so for the backward branch and ``deepkalpose``), ``kf-cv-tuned`` (the base filter, action 0)
+    for the tuners ``rl-*``; None for any other agent."""
+    for suffix in ("-rl-iou3d", "-rl-acc", "-rl"):
+        if name.endswith(suffix) and not name.startswith("rl-"):
+            return name[: -len(suffix)]
+    return TUNED_KF if name.startswith("rl-") else None
+
+
+def table_hits(rows: Mapping[str, Mapping[str, Any]]) -> str:
+    """Hit rates: 3D-IoU>0.7 %, acc %, ARED %, and each RL agent's Δ of both rates against its start."""
+    keys = ("iou3d_hit_pct", "acc_hit_pct", "ared_pct")
+    marks = {k: _ranked(rows, k) for k in keys}
+    head = [
+        "agent",
+        *[COLUMN_TITLES[k] for k in keys],
+        "started from",
+        "Δ3D-IoU>0.7 vs start",
+        "Δacc vs start",
+    ]
+    lines = ["| " + " | ".join(head) + " |", "|---|" + "---:|" * (len(head) - 1)]
+    for name, r in rows.items():
+        cells = [_cell(rows, name, k, marks[k]) for k in keys]
+        start = start_of(name)
+        ref = rows.get(start) if start else None
+        cells.append(start or "–")
+        for k in HIT_KEYS:
+            a, b = r.get(k), None if ref is None else ref.get(k)
+            ok = a is not None and b is not None and math.isfinite(float(a)) and math.isfinite(float(b))
+            cells.append(f"{float(a) - float(b):+.2f}" if ok else "–")  # type: ignore[arg-type]
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
 def table_training(rows: Mapping[str, Mapping[str, Any]]) -> str | None:
     """Training cost of the trained agents: seeds, wall time, training frames, RL env steps.
 
@@ -361,6 +410,14 @@ def format_report(result: Mapping[str, Any]) -> str:
     for p, rows in result["protocols"].items():
         label = "detected frames (paper protocol)" if p == "detected" else "all frames"
         parts.append(f"\n## Table 2 — all agents, {label}\n\n" + table_main(rows))
+        if any(math.isfinite(float(r.get("iou3d_hit_pct", math.nan))) for r in rows.values()):
+            parts.append(
+                f"\n## Hit rates — 3D IoU > 0.7 and acc, {label}\n\n"
+                "3D-IoU>0.7: the estimated pose with the frame's true box size has 3D IoU > 0.7 with "
+                "the true box (the AP_3D@0.7 criterion); acc: yaw error < π/18 and relative translation "
+                "error < 5 %. Δ: against the agent an RL agent started from (the supervised branch; "
+                f"{TUNED_KF} for the RL noise tuners).\n\n" + table_hits(rows)
+            )
         opt = optimality_section(rows)
         if opt and p == "detected":
             parts.append("\n## Physical limit — MSE against the true-model KF / RTS\n\n" + opt)
