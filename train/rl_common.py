@@ -18,6 +18,7 @@ with a GRU / LSTM actor); :func:`train.rl_tune.run` picks one by ``Args.algo``.
 
 from __future__ import annotations
 
+import logging
 import warnings
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -114,6 +115,35 @@ def check_args(args: Args) -> None:
     for name in ("steps", "n_envs", "n_steps", "batch_size", "n_epochs", "eval_windows", "eval_every"):
         if getattr(args, name) <= 0:
             raise ValueError(f"--{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
+
+
+log = logging.getLogger(__name__)
+
+
+def whole_batches(steps: int, per_batch: int, what: str = "environment steps", unit: str = "") -> int:
+    """``steps`` rounded up to whole collected batches of ``per_batch`` (what PPO collects: SB3
+    runs whole rollouts, torchrl's collector whole batches), logged as a warning before training
+    when that is more than asked; the trainers store both numbers."""
+    total = -(-int(steps) // int(per_batch)) * int(per_batch)
+    if total != steps:
+        log.warning(
+            "--steps %d is not a whole number of batches of %d %s%s: training runs %d %s",
+            steps,
+            per_batch,
+            what,
+            f" ({unit})" if unit else "",
+            total,
+            what,
+        )
+    return total
+
+
+def planned_steps(args: Args) -> int:
+    """The environment steps a tuner runs for ``args``: ``--steps`` rounded up to whole rollouts of
+    ``n_envs × n_steps`` (``--steps 512`` with the defaults 8 × 128 runs 1,024)."""
+    return whole_batches(
+        args.steps, args.n_envs * args.n_steps, unit=f"--n-envs {args.n_envs} × --n-steps {args.n_steps}"
+    )
 
 
 def train_windows(scenario: str) -> WindowsDataset:

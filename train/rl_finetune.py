@@ -49,6 +49,7 @@ from agents.edlkf import EDLKF
 from kalpose_env.atomic import atomic_write_csv, atomic_write_json
 from kalpose_env.geometry import POSE_DIM
 from kalpose_env.windows import WindowsDataset
+from train.rl_common import whole_batches
 from train.rl_finetune_policy import CriticNet, GaussianEDLKF, build_actor, build_critic
 from train.supervised import LOG_FIELDS, Batchable, TrainArgs, mean_loss, split_by_track, training_windows
 
@@ -220,9 +221,13 @@ def finetune(args: FinetuneArgs) -> dict[str, Any]:
     critic_net = CriticNet(edlkf, t)
     critic = build_critic(critic_net)
     frames = args.n_envs * args.episodes_per_env * t
-    collector = _collector_class()(
-        env, actor, frames_per_batch=frames, total_frames=args.steps, split_trajs=False
+    total = whole_batches(
+        args.steps,
+        frames,
+        "frames",
+        f"--n-envs {args.n_envs} × --episodes-per-env {args.episodes_per_env} × T {t}",
     )
+    collector = _collector_class()(env, actor, frames_per_batch=frames, total_frames=total, split_trajs=False)
     gae = GAE(gamma=0.0, lmbda=1.0, value_network=critic, average_gae=False)
     loss_fn = ClipPPOLoss(
         actor,
@@ -256,7 +261,7 @@ def finetune(args: FinetuneArgs) -> dict[str, Any]:
     curve = out / f"{args.out_role}.log.csv"
     _write_curve(curve, rows)
     steps, next_eval = 0, args.eval_every
-    bar = tqdm(total=args.steps, disable=not args.progress, desc=f"finetune-rl {args.role}", unit="frame")
+    bar = tqdm(total=total, disable=not args.progress, desc=f"finetune-rl {args.role}", unit="frame")
     for n_batch, data in enumerate(collector):
         steps += data.numel()
         bar.update(data.numel())
@@ -293,7 +298,7 @@ def finetune(args: FinetuneArgs) -> dict[str, Any]:
             "train_episode_return": float(rets.mean()) if rets.numel() else math.nan,
             **sigma_row(),
         }
-        if steps >= next_eval or steps >= args.steps:
+        if steps >= next_eval or steps >= total:
             v = val_loss(edlkf, val, args.role)
             if v < best[0]:
                 best = (v, steps, snapshot())
@@ -323,6 +328,7 @@ def finetune(args: FinetuneArgs) -> dict[str, Any]:
         "from": f"{src.name} (training seed {args.train_seed})",
         "from_val_loss": src_meta.get("val_loss"),
         "env_steps": int(steps),
+        "steps_requested": int(args.steps),
         "wall_s": wall,
         "val_loss_supervised": v0,
         "val_loss_final": final_val,

@@ -34,6 +34,7 @@ from train.rl_common import (
     base_spec,
     check_args,
     env_kwargs,
+    planned_steps,
     train_windows,
     write_meta,
 )
@@ -88,6 +89,7 @@ def train_sb3(args: Args) -> dict[str, Any]:
     from agents.rl_tuned.policies import SB3Policy, model_stem
 
     check_args(args)
+    total = planned_steps(args)  # said before anything is built
     torch.set_num_threads(1)
     train = train_windows(args.scenario)
     spec, source = base_spec(args, train)
@@ -131,7 +133,7 @@ def train_sb3(args: Args) -> dict[str, Any]:
             curve.add(**row)
 
     cb = CurveCallback()
-    model.learn(total_timesteps=args.steps, callback=cb, progress_bar=args.progress)
+    model.learn(total_timesteps=total, callback=cb, progress_bar=args.progress)
     wall = time.perf_counter() - t0
     final = evaluator(SB3Policy(model))
     cb.consider(final)
@@ -144,6 +146,7 @@ def train_sb3(args: Args) -> dict[str, Any]:
     path = save_sb3_bytes(cb.best[2], stem)
     summary = {
         "env_steps": int(model.num_timesteps),
+        "steps_requested": int(args.steps),
         "wall_s": wall,
         "final_eval_loss": final,
         "best_eval_loss": cb.best[0],

@@ -36,6 +36,7 @@ from train.rl_common import (
     base_spec,
     check_args,
     env_kwargs,
+    planned_steps,
     train_windows,
     write_meta,
 )
@@ -126,6 +127,7 @@ def train_torchrl(args: Args) -> dict[str, Any]:
     from agents.rl_tuned.tuner import OBS_DIM, TunerConfig
 
     check_args(args)
+    total = planned_steps(args)  # said before anything is built
     torch.set_num_threads(1)
     torch.manual_seed(args.seed)
     train = train_windows(args.scenario)
@@ -150,9 +152,7 @@ def train_torchrl(args: Args) -> dict[str, Any]:
 
     # 4. collector, advantage, loss
     frames = args.n_envs * args.n_steps
-    collector = _collector_class()(
-        env, actor, frames_per_batch=frames, total_frames=args.steps, split_trajs=False
-    )
+    collector = _collector_class()(env, actor, frames_per_batch=frames, total_frames=total, split_trajs=False)
     gae = GAE(gamma=args.gamma, lmbda=args.gae_lambda, value_network=critic, average_gae=True)
     loss_fn = ClipPPOLoss(actor, critic, clip_epsilon=0.2, entropy_bonus=False, critic_coeff=0.5)
     optim = torch.optim.Adam(loss_fn.parameters(), lr=args.lr)
@@ -165,7 +165,7 @@ def train_torchrl(args: Args) -> dict[str, Any]:
     best = (loss0, 0, {k: v.clone() for k, v in net.state_dict().items()})
     net.train()
     curve.add(env_steps=0, wall_s=0.0, eval_loss=loss0, base_eval_loss=evaluator.base_loss)
-    bar = tqdm(total=args.steps, disable=not args.progress, desc="torchrl-ppo", unit="step")
+    bar = tqdm(total=total, disable=not args.progress, desc="torchrl-ppo", unit="step")
     for data in collector:
         # data: [n_envs, n_steps] (time last)
         steps += data.numel()
@@ -210,6 +210,7 @@ def train_torchrl(args: Args) -> dict[str, Any]:
     path = save_torch_actor(net, stem)
     summary = {
         "env_steps": int(steps),
+        "steps_requested": int(args.steps),
         "wall_s": wall,
         "final_eval_loss": final,
         "best_eval_loss": best[0],
