@@ -14,6 +14,7 @@ from typing import Any
 
 from rich.console import Console
 
+from kalpose_env.metrics import REWARDS
 from train.rl_common import ALGO_NAMES, SHIPPED_SCENARIOS, Args
 from train.rl_finetune import ROLES, FinetuneArgs, finetune
 from train.rl_tune import run
@@ -35,6 +36,7 @@ def _tune_cmd(ns: argparse.Namespace) -> int:
                 flip_gate=ns.flip_gate,
                 rnn=ns.rnn,
                 relative_reward=not ns.raw_reward,
+                reward=ns.reward,
                 progress=not ns.no_progress,
             )
             s = run(args)
@@ -64,6 +66,12 @@ def add_tune_cli(subparsers: Any) -> None:
     p.add_argument("--flip-gate", action="store_true", help="let the policy move the heading-flip gate")
     p.add_argument("--rnn", default=d.rnn, choices=["gru", "lstm"], help="torchrl-ppo actor cell")
     p.add_argument("--raw-reward", action="store_true", help="train on the raw KalPose-v0 reward")
+    p.add_argument(
+        "--reward",
+        default=d.reward,
+        choices=list(REWARDS),
+        help="KalPose-v0 reward: paper (default), iou3d (3D IoU > 0.7 hit), acc (yaw + 5%% translation hit)",
+    )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=_tune_cmd)
 
@@ -86,8 +94,11 @@ def _finetune_cmd(ns: argparse.Namespace) -> int:
             eval_every=ns.eval_every,
             out=ns.out,
             ship=ns.ship,
+            reward=ns.reward,
             progress=not ns.no_progress,
         )
+        if ns.init_std is not None:
+            args.init_std = tuple(float(v) for v in ns.init_std)  # type: ignore[assignment]
         s = finetune(args)
         verdict = (
             f"improved at {s['best_env_steps']} env steps"
@@ -119,6 +130,20 @@ def add_finetune_cli(subparsers: Any) -> None:
     p.add_argument("--critic-warmup", type=int, default=d.critic_warmup, help="critic-only batches first")
     p.add_argument("--eval-every", type=int, default=d.eval_every)
     p.add_argument("--out", default=d.out)
-    p.add_argument("--ship", action="store_true", help="copy to agents/weights/SCENARIO_ROLE-rl.*")
+    p.add_argument("--ship", action="store_true", help="copy to agents/weights/SCENARIO_ROLE-rl[-REWARD].*")
+    p.add_argument(
+        "--reward",
+        default=d.reward,
+        choices=list(REWARDS),
+        help="KalPose-v0 reward: paper (default; ROLE-rl), iou3d or acc (ROLE-rl-iou3d, ROLE-rl-acc)",
+    )
+    p.add_argument(
+        "--init-std",
+        type=float,
+        nargs=4,
+        default=None,
+        metavar=("X", "Y", "Z", "YAW"),
+        help=f"initial σ of the Gaussian actor (m, m, m, rad; default {' '.join(map(str, d.init_std))})",
+    )
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=_finetune_cmd)

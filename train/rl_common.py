@@ -6,8 +6,10 @@ the training envs' keywords, the evaluation, the learning curve and the model's 
    action 0 is this filter.
 3. ``KalPoseTuning-v0`` env keywords on the scenario's ``subtrain`` windows (:func:`env_kwargs`,
    random windows).
-4. :class:`Evaluator` — the deterministic policy's mean paper loss on fixed subtrain windows
-   (batched, the same code path as ``kalpose compare``) next to the base filter's; :class:`Curve`
+4. :class:`Evaluator` — the deterministic policy's evaluation loss on fixed subtrain windows
+   (batched, the same code path as ``kalpose compare``) next to the base filter's: the mean paper
+   loss for ``reward="paper"``, the miss rate ``1 − hit rate`` for ``iou3d`` / ``acc`` (detected
+   frames; :func:`eval_loss`); :class:`Curve`
    — the learning curve (CSV of :data:`CURVE_FIELDS`, rewritten atomically).
 5. :func:`write_meta` — the JSON sidecar (tuner config, base spec, training summary) that
    :func:`agents.rl_tuned.load_rl_agent` reads beside the model.
@@ -67,6 +69,11 @@ class Args:
     """Largest |log-scale| of a noise std at action ±1 (e² ≈ 7.4×)."""
     flip_gate: bool = False
     """Add a fifth action component: the heading-flip gate π/2 · (1 + a)."""
+    reward: str = "paper"
+    """KalPose-v0 reward the policy is trained on: ``paper`` (minus the paper loss), ``iou3d`` (1 if
+    the box's 3D IoU > 0.7) or ``acc`` (1 if yaw error < π/18 and relative translation error < 5 %).
+    The model is ``<algo>-<scenario>-<reward>`` (agent ``rl-<algo>-<reward>``) unless ``paper``; model
+    selection then reads the miss rate on the eval windows."""
     relative_reward: bool = True
     """Train on the reward relative to the base filter (a policy-invariant baseline, see
     :class:`~agents.rl_tuned.env.KalPoseTuningEnv`); False: the raw KalPose-v0 reward."""
@@ -110,6 +117,9 @@ def check_args(args: Args) -> None:
         raise ValueError(f"unknown algo {args.algo!r}; valid: {', '.join(ALGO_NAMES)}")
     if args.scenario not in TRAIN_SCENARIOS:
         raise ValueError(f"unknown scenario {args.scenario!r}; valid: {', '.join(TRAIN_SCENARIOS)}")
+    from kalpose_env.metrics import check_reward
+
+    check_reward(args.reward)
     if args.rnn not in ("gru", "lstm"):
         raise ValueError(f"unknown rnn {args.rnn!r}; valid: gru, lstm")
     for name in ("steps", "n_envs", "n_steps", "batch_size", "n_epochs", "eval_windows", "eval_every"):
@@ -193,15 +203,27 @@ def env_kwargs(args: Args, spec: KFSpec, train: WindowsDataset) -> dict[str, Any
         "action_scale": args.action_scale,
         "flip_gate": args.flip_gate,
         "relative_reward": args.relative_reward,
+        "reward": args.reward,
     }
 
 
-def mean_eval_loss(agent: RLTunedAgent, ds: WindowsDataset) -> float:
-    """Mean paper loss over the detected frames of ``ds`` (batched, deterministic policy)."""
-    from kalpose_env.metrics import paper_loss
+def eval_loss(est: np.ndarray, ds: WindowsDataset, reward: str = "paper") -> float:
+    """The evaluation loss of estimates ``est`` (N, T, 4) over the detected frames of ``ds``: the mean
+    paper loss for ``reward="paper"``, else ``1 −`` the mean 0/1 reward (the miss rate)."""
+    from kalpose_env.metrics import frame_reward, paper_loss
 
+    det = np.asarray(ds.detected)
+    if reward == "paper":
+        return float(paper_loss(est, ds.gt)[det].mean())
+    return float(
+        1.0 - frame_reward(reward, est[det], np.asarray(ds.gt)[det], np.asarray(ds.dims)[det]).mean()
+    )
+
+
+def mean_eval_loss(agent: RLTunedAgent, ds: WindowsDataset, reward: str = "paper") -> float:
+    """:func:`eval_loss` of the agent's batched deterministic estimates on ``ds``."""
     est = agent.estimate_arrays(np.asarray(ds.meas), np.asarray(ds.detected))
-    return float(paper_loss(est, ds.gt)[ds.detected].mean())
+    return eval_loss(est, ds, reward)
 
 
 class Curve:
@@ -226,14 +248,15 @@ class Evaluator:
         from agents.rl_tuned.tuner import TunerConfig
 
         self.spec = spec
+        self.reward = args.reward
         self.config = TunerConfig(args.action_scale, args.flip_gate)
         self.windows = train.spread(args.eval_windows)
-        self.base_loss = mean_eval_loss(zero_agent(spec, self.config), self.windows)
+        self.base_loss = mean_eval_loss(zero_agent(spec, self.config), self.windows, self.reward)
 
     def __call__(self, policy: NoisePolicy) -> float:
         from agents.rl_tuned.agent import RLTunedAgent
 
-        return mean_eval_loss(RLTunedAgent(self.spec, policy, self.config), self.windows)
+        return mean_eval_loss(RLTunedAgent(self.spec, policy, self.config), self.windows, self.reward)
 
 
 def write_meta(
@@ -247,6 +270,7 @@ def write_meta(
     meta: dict[str, Any] = {
         "algo": args.algo,
         "scenario": args.scenario,
+        "reward": args.reward,
         "tuner": TunerConfig(args.action_scale, args.flip_gate).to_dict(),
         "base_spec": spec_to_dict(spec),
         "base_source": source,

@@ -25,6 +25,16 @@ the KalPose-v0 reward improve the learned filter? Reads top to bottom:
    of that curve *including step 0 = the supervised weights*, so the result file says honestly
    whether RL improved anything (``best_env_steps`` 0 means it did not).
 
+Hit-or-miss rewards (``--reward iou3d|acc``, KalPose-v0's ``reward=``): the env pays 1 per frame whose
+action is a hit (3D IoU > 0.7 with the frame's true box size; or yaw error < π/18 and relative
+translation error < 5 %), else 0. With γ = 0 each action's advantage is its own frame's hit minus the
+critic's E[hit]: PPO pushes μ toward the perturbations μ + σε that hit, which no supervised gradient
+can do (the indicator is flat almost everywhere). This needs σ large enough that a perturbation can
+flip a hit: the default ``init_std`` (0.3 m, 0.05 m, 0.6 m, 0.05 rad) is the order of the mono
+errors, where a lateral offset of ~0.15 m or a depth offset of ~0.4 m already drops a car's 3D IoU
+below 0.7. Model selection then reads the held-out miss rate ``1 − hit rate`` (all frames, as the
+reward), and the outputs are ``ROLE-rl-REWARD.*`` (agents ``edlkf-forward-rl-iou3d``, ...).
+
 Outputs (``--out DIR``): ``ROLE-rl.safetensors/.json`` (an EDLKF checkpoint any EDLKF agent loads),
 ``ROLE-rl.log.csv`` (the curve), ``ROLE-rl.summary.json``. ``--ship`` copies the checkpoint to
 ``agents/weights/SCENARIO_ROLE-rl.*`` (agents ``edlkf-forward-rl``, ``edlkf-backward-rl``,
@@ -116,16 +126,22 @@ class FinetuneArgs:
     """Show a progress bar."""
     max_windows: int | None = None
     """Use only this many subtrain windows (tests)."""
+    reward: str = "paper"
+    """KalPose-v0 reward: ``paper`` (outputs ``ROLE-rl``), ``iou3d`` or ``acc`` (``ROLE-rl-REWARD``);
+    model selection reads the held-out paper loss or miss rate (:func:`val_loss`)."""
 
     @property
     def out_role(self) -> str:
-        return f"{self.role}-rl"
+        return f"{self.role}-rl" if self.reward == "paper" else f"{self.role}-rl-{self.reward}"
 
 
 def check_args(args: FinetuneArgs) -> None:
     """Raise ValueError naming the bad argument."""
     if args.role not in ROLES:
         raise ValueError(f"unknown role {args.role!r}; valid: {', '.join(ROLES)}")
+    from kalpose_env.metrics import check_reward
+
+    check_reward(args.reward)
     if args.critic_warmup < 0:
         raise ValueError(f"--critic-warmup must be >= 0, got {args.critic_warmup}")
     for name in ("steps", "n_envs", "episodes_per_env", "minibatch_episodes", "n_epochs", "eval_every"):
@@ -146,9 +162,24 @@ def split_windows(args: FinetuneArgs) -> tuple[WindowsDataset, WindowsDataset]:
     return split_by_track(ds, args.val_fraction, args.train_seed)
 
 
-def val_loss(model: EDLKF, ds: WindowsDataset, direction: str) -> float:
-    """Paper loss of the deterministic EDLKF over ``ds`` streamed in ``direction``."""
-    return mean_loss(model, Batchable.of(ds, direction))
+def val_loss(model: EDLKF, ds: WindowsDataset, direction: str, reward: str = "paper") -> float:
+    """Model-selection loss of the deterministic EDLKF over ``ds`` streamed in ``direction``: the paper
+    loss for ``reward="paper"``, else the miss rate ``1 − mean frame_reward`` over all frames."""
+    if reward == "paper":
+        return mean_loss(model, Batchable.of(ds, direction))
+    from kalpose_env.metrics import frame_reward
+
+    d = ds.reversed() if direction == "backward" else ds
+    data = Batchable.of(ds, direction)
+    was = model.training
+    model.eval()
+    with torch.no_grad():
+        est = torch.cat(
+            [model(data.meas[i : i + 2048], data.det[i : i + 2048]) for i in range(0, len(data), 2048)]
+        )
+    model.train(was)
+    hits = frame_reward(reward, est.double().numpy(), d.gt, d.dims)
+    return float(1.0 - hits.mean())
 
 
 # --------------------------------------------------------------------------------------------
@@ -166,7 +197,14 @@ def make_env(args: FinetuneArgs, train: WindowsDataset, edlkf: EDLKF) -> Any:
     context = edlkf.config.context
 
     def one() -> Any:
-        return GymEnv("KalPose-v0", dataset=train, direction=args.role, context=context, sampling="random")
+        return GymEnv(
+            "KalPose-v0",
+            dataset=train,
+            direction=args.role,
+            context=context,
+            sampling="random",
+            reward=args.reward,
+        )
 
     env = TransformedEnv(SerialEnv(args.n_envs, one), Compose(InitTracker(), RewardSum()))
     env.append_transform(EDLKFModule(edlkf).make_tensordict_primer())
@@ -253,7 +291,7 @@ def finetune(args: FinetuneArgs) -> dict[str, Any]:
         return {"sigma_x": s[0], "sigma_y": s[1], "sigma_z": s[2], "sigma_yaw": s[3]}
 
     t0 = time.perf_counter()
-    v0 = val_loss(edlkf, val, args.role)
+    v0 = val_loss(edlkf, val, args.role, args.reward)
     best: tuple[float, int, dict[str, Tensor]] = (v0, 0, snapshot())
     rows: list[dict[str, float]] = [
         {"env_steps": 0, "wall_s": 0.0, "val_loss": v0, "best_val": v0, **sigma_row()}
@@ -299,7 +337,7 @@ def finetune(args: FinetuneArgs) -> dict[str, Any]:
             **sigma_row(),
         }
         if steps >= next_eval or steps >= total:
-            v = val_loss(edlkf, val, args.role)
+            v = val_loss(edlkf, val, args.role, args.reward)
             if v < best[0]:
                 best = (v, steps, snapshot())
             row.update(val_loss=v, best_val=best[0])
@@ -317,7 +355,12 @@ def finetune(args: FinetuneArgs) -> dict[str, Any]:
         "direction": args.role,
         "iteration": best[1],
         "val_loss": best[0],
-        "training": {"kind": "rl-finetune", "from": str(src.name), "from_seed": args.train_seed},
+        "training": {
+            "kind": "rl-finetune",
+            "from": str(src.name),
+            "from_seed": args.train_seed,
+            "reward": args.reward,
+        },
     }
     ckpt = save_edlkf(
         out / args.out_role, edlkf, **meta, finetune={**asdict(args), "init_std": list(args.init_std)}
@@ -325,6 +368,7 @@ def finetune(args: FinetuneArgs) -> dict[str, Any]:
     summary = {
         "role": args.out_role,
         "scenario": args.scenario,
+        "reward": args.reward,
         "from": f"{src.name} (training seed {args.train_seed})",
         "from_val_loss": src_meta.get("val_loss"),
         "env_steps": int(steps),

@@ -93,7 +93,7 @@ def train_sb3(args: Args) -> dict[str, Any]:
     torch.set_num_threads(1)
     train = train_windows(args.scenario)
     spec, source = base_spec(args, train)
-    stem = model_stem(args.algo, args.scenario, args.out)
+    stem = model_stem(args.algo, args.scenario, args.out, args.reward)
     curve = Curve(stem.parent / f"{stem.name}-curve.csv")
     evaluator = Evaluator(args, spec, train)
     venv = make_vec_env(

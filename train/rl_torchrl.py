@@ -132,7 +132,7 @@ def train_torchrl(args: Args) -> dict[str, Any]:
     torch.manual_seed(args.seed)
     train = train_windows(args.scenario)
     spec, source = base_spec(args, train)
-    stem = model_stem(args.algo, args.scenario, args.out)
+    stem = model_stem(args.algo, args.scenario, args.out, args.reward)
     curve = Curve(stem.parent / f"{stem.name}-curve.csv")
     evaluator = Evaluator(args, spec, train)
 

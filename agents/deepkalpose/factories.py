@@ -95,6 +95,16 @@ AGENTS: Final[dict[str, Any]] = {
     "edlkf-forward-rl": _single("forward-rl", "forward"),
     "edlkf-backward-rl": _single("backward-rl", "backward"),
     "deepkalpose-rl": _pair("-rl", learned=False),
+    # the same fine-tuning on a hit-or-miss reward (kalpose finetune-rl --reward iou3d|acc)
+    **{
+        name: factory
+        for reward in ("iou3d", "acc")
+        for name, factory in (
+            (f"edlkf-forward-rl-{reward}", _single(f"forward-rl-{reward}", "forward")),
+            (f"edlkf-backward-rl-{reward}", _single(f"backward-rl-{reward}", "backward")),
+            (f"deepkalpose-rl-{reward}", _pair(f"-rl-{reward}", learned=False)),
+        )
+    },
 }
 for _name, _factory in AGENTS.items():
     register_agent(_name, _factory)

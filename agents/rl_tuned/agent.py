@@ -1,4 +1,6 @@
-"""RL-tuned Kalman filter agents: ``rl-ppo``, ``rl-recurrent-ppo``, ``rl-torchrl-ppo``.
+"""RL-tuned Kalman filter agents: ``rl-ppo``, ``rl-recurrent-ppo``, ``rl-torchrl-ppo``, and the same
+tuners trained on a hit-or-miss reward, ``rl-ppo-iou3d``, ``rl-ppo-acc``, ... (KalPose-v0's ``reward=``;
+their models are ``<algo>-<scenario>-<reward>.*`` beside the paper-reward ones).
 
 Each agent wraps its own :class:`~agents.rl_tuned.tuner.NoiseTuner` (the base KF the policy was
 trained on, read from the model's JSON) and a :class:`~agents.rl_tuned.policies.NoisePolicy`.
@@ -51,6 +53,7 @@ from agents.rl_tuned.policies import (
     MODELS_DIR,
     NoisePolicy,
     ZeroPolicy,
+    agent_name,
     load_policy,
     model_stem,
     read_model,
@@ -209,27 +212,31 @@ def seed_model_dir(train_seed: int) -> Path:
     return MODELS_DIR if train_seed == 0 else MODELS_DIR / f"seed{train_seed}"
 
 
-def shipped_rl_seeds(algo: str, scenario: str) -> list[int]:
-    """Training seeds with a shipped model of ``algo`` for ``scenario`` (sorted)."""
+def shipped_rl_seeds(algo: str, scenario: str, reward: str = "paper") -> list[int]:
+    """Training seeds with a shipped model of ``algo`` for ``scenario`` and ``reward`` (sorted)."""
     found = (int(d.name[4:]) for d in MODELS_DIR.glob("seed*") if d.is_dir() and d.name[4:].isdigit())
     seeds = [0, *sorted(found)]
-    return [s for s in seeds if model_stem(algo, scenario, seed_model_dir(s)).with_suffix(".json").exists()]
+    return [
+        s
+        for s in seeds
+        if model_stem(algo, scenario, seed_model_dir(s), reward).with_suffix(".json").exists()
+    ]
 
 
 def load_rl_agent(
-    algo: str, scenario: str, model_dir: str | Path | None = None, train_seed: int = 0
+    algo: str, scenario: str, model_dir: str | Path | None = None, train_seed: int = 0, reward: str = "paper"
 ) -> RLTunedAgent:
-    """The trained agent of ``algo`` for ``scenario`` from ``model_dir`` (default: the shipped
-    model of training seed ``train_seed``)."""
-    stem = model_stem(algo, scenario, model_dir or seed_model_dir(train_seed))
+    """The trained agent of ``algo`` for ``scenario`` and ``reward`` from ``model_dir`` (default:
+    the shipped model of training seed ``train_seed``)."""
+    stem = model_stem(algo, scenario, model_dir or seed_model_dir(train_seed), reward)
     art = read_model(stem)
     meta = art.meta
     spec = spec_from_dict(meta["base_spec"])
     config = TunerConfig.from_dict(meta["tuner"], f"{art.path}: tuner")
     agent = RLTunedAgent(spec, load_policy(algo, art), config)
-    agent.name = ALGOS[algo]
+    agent.name = agent_name(algo, reward)
     agent.train_seed = train_seed if model_dir is None else int(meta["args"].get("seed", 0))
-    agent.train_seeds = [] if model_dir is not None else shipped_rl_seeds(algo, scenario)
+    agent.train_seeds = [] if model_dir is not None else shipped_rl_seeds(algo, scenario, reward)
     agent.train_summary = dict(meta.get("train", {}))
     return agent
 
@@ -240,18 +247,24 @@ def zero_agent(spec: KFSpec, config: TunerConfig | None = None) -> RLTunedAgent:
     return RLTunedAgent(spec, ZeroPolicy(cfg.action_dim), cfg)
 
 
-def _factory(algo: str) -> Any:
+def _factory(algo: str, reward: str = "paper") -> Any:
     def make(
         *, scenario: str | None = None, model_dir: str | None = None, train_seed: int = 0, **_: Any
     ) -> Agent:
         if scenario is None:
-            raise ValueError(f"{ALGOS[algo]} needs scenario= (its trained model is per scenario)")
-        return load_rl_agent(algo, scenario, model_dir, train_seed)
+            raise ValueError(
+                f"{agent_name(algo, reward)} needs scenario= (its trained model is per scenario)"
+            )
+        return load_rl_agent(algo, scenario, model_dir, train_seed, reward)
 
     return make
 
 
 def register() -> None:
-    """Register ``rl-ppo``, ``rl-recurrent-ppo`` and ``rl-torchrl-ppo`` (repeat-safe)."""
-    for algo, name in ALGOS.items():
-        register_agent(name, _factory(algo))
+    """Register ``rl-ppo``, ``rl-recurrent-ppo``, ``rl-torchrl-ppo`` and their ``-iou3d`` / ``-acc``
+    reward variants (repeat-safe)."""
+    from kalpose_env.metrics import REWARDS
+
+    for algo in ALGOS:
+        for reward in REWARDS:
+            register_agent(agent_name(algo, reward), _factory(algo, reward))

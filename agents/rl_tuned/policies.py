@@ -167,11 +167,20 @@ class TorchPolicy:
 # --------------------------------------------------------------------------------------------
 
 
-def model_stem(algo: str, scenario: str, directory: str | Path = MODELS_DIR) -> Path:
-    """``DIR/<algo>-<scenario>`` (add ``.zip`` / ``.safetensors`` / ``.json``)."""
+def model_stem(algo: str, scenario: str, directory: str | Path = MODELS_DIR, reward: str = "paper") -> Path:
+    """``DIR/<algo>-<scenario>`` for the paper reward, ``DIR/<algo>-<scenario>-<reward>`` for a
+    policy trained on another reward (``iou3d``, ``acc``); add ``.zip`` / ``.safetensors`` / ``.json``."""
     if algo not in ALGOS:
         raise ValueError(f"unknown algo {algo!r}; valid: {', '.join(ALGOS)}")
-    return Path(directory) / f"{algo}-{scenario}"
+    from kalpose_env.metrics import check_reward
+
+    check_reward(reward)
+    return Path(directory) / (f"{algo}-{scenario}" if reward == "paper" else f"{algo}-{scenario}-{reward}")
+
+
+def agent_name(algo: str, reward: str = "paper") -> str:
+    """The agent name of a tuner: ``rl-ppo`` (paper reward), ``rl-ppo-iou3d``, ``rl-ppo-acc``, ..."""
+    return ALGOS[algo] if reward == "paper" else f"{ALGOS[algo]}-{reward}"
 
 
 #: Artefact kind of a trained RL tuner in :mod:`kalpose_env.store`.

@@ -332,3 +332,33 @@ def test_baseline_kf_cv_differs_from_tuned(val):
         a = make_model_based("cv", scenario=SCENARIO).estimate(val)
         b = make_agent("kf-cv-tuned", scenario=SCENARIO).estimate(val)
     assert not np.allclose(a, b)
+
+
+@pytest.mark.parametrize("algo", ["ppo", "torchrl-ppo"])
+def test_tuner_on_a_hit_reward_is_named_by_its_reward(algo, tmp_path, val):
+    """``--reward iou3d``: the model is ``<algo>-<scenario>-iou3d`` (the paper-reward one untouched),
+    the agent ``rl-<algo>-iou3d``; the curve's eval loss is the miss rate of the eval windows
+    (1 − 3D-IoU>0.7 rate over detected frames: the base filter's is recomputed here)."""
+    import csv
+
+    from agents.base import agent_names
+    from agents.rl_tuned.agent import load_rl_agent, zero_agent
+    from kalpose_env.metrics import iou3d_hit
+    from train.rl_common import train_windows
+
+    summary = run(_short_args(algo, tmp_path, reward="iou3d"))
+    assert not model_stem(algo, SCENARIO, tmp_path).with_suffix(".json").exists()
+    stem = model_stem(algo, SCENARIO, tmp_path, "iou3d")
+    assert stem.name == f"{algo}-{SCENARIO}-iou3d" and stem.with_suffix(".json").exists()
+    meta = json.loads(stem.with_suffix(".json").read_text())
+    assert meta["reward"] == "iou3d" and meta["args"]["reward"] == "iou3d"
+    agent = load_rl_agent(algo, SCENARIO, tmp_path, reward="iou3d")
+    assert agent.name == f"{ALGOS[algo]}-iou3d" and agent.name in agent_names()
+    ev = train_windows(SCENARIO).spread(16)
+    base = zero_agent(agent.spec, agent.tuner.config).estimate_arrays(ev.meas, ev.detected)
+    miss = 1.0 - iou3d_hit(base, ev.gt, ev.dims)[ev.detected].mean()
+    assert summary["base_eval_loss"] == pytest.approx(miss, abs=1e-12)
+    rows = list(csv.DictReader((tmp_path / f"{stem.name}-curve.csv").open()))
+    assert all(0.0 <= float(r["eval_loss"]) <= 1.0 for r in rows if r["eval_loss"] != "nan")
+    with pytest.raises(ValueError, match="unknown reward"):
+        run(_short_args(algo, tmp_path, reward="iou"))

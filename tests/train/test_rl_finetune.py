@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import csv
 import json
 from pathlib import Path
 
@@ -116,3 +117,46 @@ def test_short_finetune_from_shipped_weights(tmp_path: Path):
         shipped, _ = load_edlkf(Path("agents/weights/kitti-mono_forward"))
         for a, b in zip(model.state_dict().values(), shipped.state_dict().values(), strict=True):
             assert torch.equal(a, b)
+
+
+def test_short_finetune_on_the_iou3d_reward(tmp_path: Path):
+    """``reward="iou3d"``: outputs ``forward-rl-iou3d``, the env pays 0/1 hits (episode returns are
+    hit counts in [0, T]) and model selection reads the held-out miss rate, 1 − the 3D-IoU>0.7 rate of
+    the deterministic EDLKF over all frames; bad rewards are refused by name."""
+    from kalpose_env.metrics import iou3d_hit
+    from train.rl_finetune import split_windows
+
+    args = FinetuneArgs(
+        scenario="kitti-mono",
+        reward="iou3d",
+        steps=640,
+        n_envs=2,
+        episodes_per_env=4,
+        minibatch_episodes=4,
+        n_epochs=1,
+        eval_every=320,
+        max_windows=300,
+        out=str(tmp_path),
+        progress=False,
+    )
+    s = finetune(args)
+    assert s["role"] == "forward-rl-iou3d" and s["reward"] == "iou3d"
+    model, meta = load_edlkf(tmp_path / "forward-rl-iou3d")
+    assert meta["role"] == "forward-rl-iou3d" and meta["training"]["reward"] == "iou3d"
+    _, val = split_windows(args)
+    supervised, _ = load_edlkf(Path("agents/weights/kitti-mono_forward"))
+    with torch.no_grad():
+        est = (
+            supervised(torch.tensor(val.meas, dtype=torch.float32), torch.tensor(val.detected))
+            .double()
+            .numpy()
+        )
+    miss = 1.0 - iou3d_hit(est, val.gt, val.dims).mean()
+    assert s["val_loss_supervised"] == pytest.approx(miss, abs=1e-9)
+    assert val_loss(model, val, "forward", "iou3d") == pytest.approx(s["val_loss_best"], rel=1e-6)
+    assert s["val_loss_best"] <= s["val_loss_supervised"]
+    rows = list(csv.DictReader((tmp_path / "forward-rl-iou3d.log.csv").open()))
+    returns = [float(r["train_episode_return"]) for r in rows if r["train_episode_return"]]
+    assert returns and all(0.0 <= v <= 20.0 for v in returns)
+    with pytest.raises(ValueError, match="unknown reward 'ap'"):
+        check_args(FinetuneArgs(reward="ap"))
