@@ -41,17 +41,21 @@ def _compare(ns: argparse.Namespace) -> int:
         train_sequences=parse_sequences(ns.train_sequences),
         weights=ns.weights,
     )
+    if ns.out:  # one run, one set of numbers: the console shows results.md's table
+        from train.evaluate import report_result, report_table, run_full_report
+
+        seeds = tuple(int(s) for s in ns.train_seeds.split(",") if s.strip())
+        full = run_full_report(args, ns.out, seeds, figures=not ns.no_figures, ap=not ns.no_ap)
+        print(report_table(full, args.protocol))
+        if ns.json:
+            print(f"wrote {write_result(report_result(full, args.protocol), ns.json)}")
+        print(f"wrote {ns.out}/results.json, {ns.out}/results.md and figures")
+        return 0
     result = run_compare(args)
     print(format_table(result))
     if ns.json:
         path = write_result(result, ns.json)
         print(f"wrote {path}")
-    if ns.out:
-        from train.evaluate import run_full_report
-
-        seeds = tuple(int(s) for s in ns.train_seeds.split(",") if s.strip())
-        run_full_report(args, ns.out, seeds, figures=not ns.no_figures, ap=not ns.no_ap)
-        print(f"wrote {ns.out}/results.json, {ns.out}/results.md and figures")
     return 0
 
 

@@ -204,6 +204,33 @@ def run_full_report(
     return result
 
 
+def report_table(full: dict[str, Any], protocol: str) -> str:
+    """The table ``kalpose compare --out`` prints: results.md's Table 2 of ``protocol`` (the same
+    numbers: learned agents as mean ± std over their training seeds), under a title line."""
+    from train import report
+
+    if protocol not in full["protocols"]:
+        raise ValueError(f"unknown protocol {protocol!r}; valid: {', '.join(full['protocols'])}")
+    title = (
+        f"{full['scenario']} · split {full['split']} · protocol {protocol} · {full['n_windows']} windows"
+        " · learned agents: mean ± std over training seeds (as results.md)"
+    )
+    return title + "\n\n" + report.table_main(full["protocols"][protocol])
+
+
+def report_result(full: dict[str, Any], protocol: str) -> dict[str, Any]:
+    """``kalpose compare --out ... --json PATH``: the run_compare JSON shape (per agent the metric
+    keys, ``by_depth``, ``by_occlusion``) holding the report's numbers for ``protocol`` (means over
+    training seeds, with ``<key>_std``, ``n_seeds`` and ``train_seeds`` beside them)."""
+    return {
+        "scenario": full["scenario"],
+        "protocol": protocol,
+        "split": full["split"],
+        "n_windows": full["n_windows"],
+        "agents": full["protocols"][protocol],
+    }
+
+
 def rl_curves(scenario: str, agents: Sequence[str], path: Path) -> Path | None:
     """The RL learning-curve figure for the RL agents among ``agents`` (every shipped seed)."""
     from agents.deepkalpose import seed_dir, shipped_seeds
