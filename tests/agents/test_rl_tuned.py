@@ -88,7 +88,7 @@ def test_entry_point_importable_and_registration_repeat_safe():
 def test_all_zero_policy_is_kf_cv_tuned_exactly(spec, val):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        tuned = make_agent("kf-cv-tuned", scenario=SCENARIO)
+        tuned = make_agent("kf-cv-tuned", scenario=SCENARIO, frame="camera")  # the tuner's base
     ref = tuned.estimate(val)
     for cfg in (TunerConfig(), TunerConfig(flip_gate=True)):
         assert np.array_equal(zero_agent(tuned.spec, cfg).estimate(val), ref)
@@ -232,7 +232,9 @@ def test_shipped_models_are_small():
     from agents.rl_tuned.policies import MODELS_DIR
 
     total = sum(p.stat().st_size for p in MODELS_DIR.rglob("*") if p.is_file())
-    assert total < 3_000_000
+    # 3 algorithms × 2 scenarios × 3 seeds on the paper reward (~2.4 MB) plus the hit-reward tuners
+    # (issue #18: rl-ppo-iou3d, ~0.17 MB a seed with its curve)
+    assert total < 4_000_000
 
 
 def test_agent_factory_errors():
@@ -330,7 +332,7 @@ def test_baseline_kf_cv_differs_from_tuned(val):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         a = make_model_based("cv", scenario=SCENARIO).estimate(val)
-        b = make_agent("kf-cv-tuned", scenario=SCENARIO).estimate(val)
+        b = make_agent("kf-cv-tuned", scenario=SCENARIO, frame="camera").estimate(val)
     assert not np.allclose(a, b)
 
 
