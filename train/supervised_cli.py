@@ -64,6 +64,11 @@ def args_from_namespace(ns: argparse.Namespace) -> TrainArgs:
         progress=not ns.no_progress,
         max_windows=ns.max_windows,
         n_tracks=ns.n_tracks,
+        detections=ns.detections,
+        sequences=tuple(ns.sequences) if ns.sequences else None,
+        val_sequences=tuple(ns.val_sequences) if ns.val_sequences else None,
+        kitti_root=ns.kitti_root,
+        loss_frames=ns.loss_frames,
     )
 
 
@@ -120,6 +125,29 @@ def add_cli(subparsers: Any) -> None:
     t.add_argument("--no-progress", action="store_true")
     t.add_argument("--max-windows", type=int, default=None)
     t.add_argument("--n-tracks", type=int, default=None, help="linear-gaussian tracks per split")
+    t.add_argument(
+        "--detections",
+        default=None,
+        help="directory of KITTI tracking result files (NNNN.txt) to train on: kitti-file needs it, "
+        "kitti-pointrcnn reads its own by default",
+    )
+    t.add_argument(
+        "--sequences", type=int, nargs="+", default=None, help="training sequences; default: subtrain"
+    )
+    t.add_argument(
+        "--val-sequences",
+        type=int,
+        nargs="+",
+        default=None,
+        help="validate on these sequences, held out of training; default: --val-fraction of the tracks",
+    )
+    t.add_argument("--kitti-root", default=None, help="KITTI tracking root (or KALPOSE_KITTI_ROOT)")
+    t.add_argument(
+        "--loss-frames",
+        default=d.loss_frames,
+        choices=("all", "detected"),
+        help="frames the loss averages over: all (paper) or detected (what the protocol scores)",
+    )
     t.set_defaults(func=_train_cmd)
     s = subparsers.add_parser("ship-weights", help="copy a training run's best weights into agents/weights/")
     s.add_argument("--run", required=True, help="training run directory")

@@ -144,3 +144,19 @@ def test_fit_kf_out_run_and_compare_debug_weights(
     assert main([*cmp, "--agents", "edlkf-forward", "--weights", str(run)]) == 2
     err = capsys.readouterr().err.replace("\n", "")
     assert "no checkpoint for 'forward'" in err and "kalpose train" in err
+
+
+def test_shipped_pointrcnn_learned_agents_load() -> None:
+    """make_agent(name, scenario="kitti-pointrcnn") loads the shipped seed-0 networks trained on
+    the scenario's own subtrain (recorded in their metadata) and their training logs."""
+    from agents.deepkalpose import WEIGHTS_DIR
+    from agents.edlkf import load_edlkf
+
+    ds = scenario_windows("kitti-pointrcnn").spread(20)
+    for name in ("edlkf-forward", "edlkf-backward", "deepkalpose", "deepkalpose-learned-cob"):
+        agent = make_agent(name, scenario="kitti-pointrcnn")
+        assert agent.train_seeds == [0]
+        assert np.isfinite(agent.estimate(ds)).all()
+    for role in ("forward", "backward"):
+        _, meta = load_edlkf(WEIGHTS_DIR / f"kitti-pointrcnn_{role}")
+        assert meta["scenario"] == "kitti-pointrcnn" and meta["training"]["seed"] == 0

@@ -24,9 +24,10 @@ import torch
 from torch import Tensor
 
 from agents.deepkalpose import CobConfig, DeepKalPoseAgent, LearnedCOB, save_cob
-from agents.edlkf import load_edlkf, paper_loss
+from agents.edlkf import load_edlkf
 from kalpose_env.windows import WindowsDataset
 from train.supervised.config import COB_ROLE, TrainArgs, role_seed
+from train.supervised.data import training_loss
 from train.supervised.ddp import distributed
 from train.supervised.run_dir import RunDir
 
@@ -57,7 +58,7 @@ def train_cob(args: TrainArgs, train_ds: WindowsDataset, val_ds: WindowsDataset)
     for it in range(args.cob_iterations):
         idx = torch.randint(0, n, (bs,), generator=gen)
         comb, _ = cob(tf[idx], tb[idx], tm[idx], td[idx])
-        loss = paper_loss(comb, tg[idx])
+        loss = training_loss(comb, tg[idx], td[idx], args.loss_frames)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(cob.parameters(), args.clip)
@@ -65,7 +66,7 @@ def train_cob(args: TrainArgs, train_ds: WindowsDataset, val_ds: WindowsDataset)
         done = it + 1
         if done % args.val_every == 0 or done == args.cob_iterations:
             with torch.no_grad():
-                val = float(paper_loss(cob(vf, vb, vm, vd)[0], vg))
+                val = float(training_loss(cob(vf, vb, vm, vd)[0], vg, vd, args.loss_frames))
             if val < best:
                 best, best_it = val, done
                 if rank == 0:
@@ -76,7 +77,12 @@ def train_cob(args: TrainArgs, train_ds: WindowsDataset, val_ds: WindowsDataset)
                         scenario=args.scenario,
                         iteration=done,
                         val_loss=val,
-                        training={"batch_size": bs, "window": args.window, "seed": args.seed},
+                        training={
+                            "batch_size": bs,
+                            "window": args.window,
+                            "seed": args.seed,
+                            **({} if args.loss_frames == "all" else {"loss_frames": args.loss_frames}),
+                        },
                     )
             rows.append(
                 {
@@ -91,9 +97,10 @@ def train_cob(args: TrainArgs, train_ds: WindowsDataset, val_ds: WindowsDataset)
         run.write_log(COB_ROLE, rows)
     with torch.no_grad():
         emp = DeepKalPoseAgent(fwd, bwd).estimate_arrays(val_ds.meas, val_ds.detected)
-        val_emp = float(paper_loss(torch.as_tensor(emp), torch.as_tensor(val_ds.gt)))
-        val_f = float(paper_loss(vf, vg))
-        val_b = float(paper_loss(vb, vg))
+        vt = torch.tensor(val_ds.gt)
+        val_emp = float(training_loss(torch.as_tensor(emp), vt, vd, args.loss_frames))
+        val_f = float(training_loss(vf, vg, vd, args.loss_frames))
+        val_b = float(training_loss(vb, vg, vd, args.loss_frames))
     return {
         "role": COB_ROLE,
         "best_val": best,

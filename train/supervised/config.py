@@ -34,6 +34,8 @@ ROLE_SPECS: Final[dict[str, RoleSpec]] = {
 COB_ROLE: Final[str] = "cob"
 ALL_ROLES: Final[tuple[str, ...]] = (*ROLE_SPECS, COB_ROLE)
 DEFAULT_ROLES: Final[tuple[str, ...]] = ("forward", "backward", COB_ROLE)
+#: What the training loss averages over (:attr:`TrainArgs.loss_frames`).
+LOSS_FRAMES: Final[tuple[str, ...]] = ("all", "detected")
 
 
 @dataclass(frozen=True)
@@ -92,7 +94,30 @@ class TrainArgs:
     """linear-gaussian: tracks per split (default of the source: 2000)."""
     dump_rank_weights: bool = False
     """Every rank writes its final weights to ``ROLE.rankR`` (the DDP test)."""
+    detections: str | None = None
+    """Directory of KITTI tracking result files (``NNNN.txt``) the ``file`` detector reads:
+    required by ``kitti-file``, replaces ``kitti-pointrcnn``'s own directory."""
+    sequences: tuple[int, ...] | None = None
+    """Training sequences (default: the scenario's ``subtrain`` split)."""
+    val_sequences: tuple[int, ...] | None = None
+    """Validate on the windows of these sequences, held out of training (default: on
+    ``val_fraction`` of the training tracks)."""
+    kitti_root: str | None = None
+    """KITTI tracking root (labels; default ``../shared/data/kitti_tracking``)."""
+    loss_frames: str = "all"
+    """Frames the loss averages over: ``all`` (paper: every frame of the window, missed ones
+    included) or ``detected`` (the frames the detector saw: what the paper's protocol scores)."""
     extra: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if self.loss_frames not in LOSS_FRAMES:
+            raise ValueError(f"unknown loss_frames {self.loss_frames!r}; valid: {', '.join(LOSS_FRAMES)}")
+        if self.val_sequences is not None and self.sequences is not None:
+            both = sorted(set(self.val_sequences) & set(self.sequences))
+            if both:
+                raise ValueError(
+                    f"sequence(s) {', '.join(map(str, both))} are both training and validation sequences"
+                )
 
     def run_dir(self) -> Path:
         return Path(self.out) if self.out else Path("runs") / "train" / self.scenario

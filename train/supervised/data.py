@@ -1,6 +1,8 @@
 """What the supervised trainer reads: training windows, the by-track split, batch tensors, batch order.
 
-* :func:`training_windows` — the scenario's ``subtrain`` windows (the only split training touches).
+* :func:`training_windows` — the scenario's ``subtrain`` windows (the only split training touches),
+  or those of the given sequences / detections directory; :func:`train_val_windows` adds the
+  validation windows (held-out sequences, or held-out tracks).
 * :func:`split_by_track` — hold out whole (sequence, track) pairs for validation: stride-1 windows
   of one track overlap in T − 1 frames, so a split by window would validate on training frames.
 * :class:`Batchable` — the tensors of one direction (``backward`` = the windows reversed in time).
@@ -11,6 +13,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -19,19 +22,65 @@ import torch
 from torch import Tensor
 from torch.utils.data import DistributedSampler
 
-from kalpose_env.windows import WindowsDataset, scenario_windows
+from agents.edlkf import paper_loss
+from kalpose_env.windows import WindowsDataset, scenario_sequences, scenario_windows
 from train.supervised.config import TrainArgs
 
 
-def training_windows(args: TrainArgs) -> WindowsDataset:
-    """The scenario's ``subtrain`` windows (optionally the first ``max_windows``)."""
+def _options(args: TrainArgs, sequences: Sequence[int] | None) -> dict[str, Any]:
     options: dict[str, Any] = {}
     if args.n_tracks is not None:
         options["n_tracks"] = args.n_tracks
-    ds = scenario_windows(args.scenario, "subtrain", window=args.window, seed=args.data_seed, **options)
+    if args.detections is not None:
+        options["detections"] = args.detections
+    if args.kitti_root is not None:
+        options["kitti_root"] = args.kitti_root
+    if sequences is not None:
+        options["sequences"] = list(sequences)
+    return options
+
+
+def training_windows(args: TrainArgs) -> WindowsDataset:
+    """The scenario's ``subtrain`` windows (``args.sequences`` when given, without the
+    ``args.val_sequences``; optionally the first ``max_windows``), from ``args.detections`` for a
+    file-detector scenario.
+
+    Raises:
+        FileNotFoundError: a detections directory without the file of a training sequence.
+        ValueError: training sequences whose detections match no labelled car, or none left once
+            the validation sequences are taken out.
+    """
+    seqs: list[int] | None = list(args.sequences) if args.sequences is not None else None
+    if args.val_sequences is not None:
+        every = seqs if seqs is not None else scenario_sequences(args.scenario, "subtrain")
+        if every is None:
+            raise ValueError(f"scenario {args.scenario!r} has no sequences: drop val_sequences")
+        seqs = [s for s in every if s not in set(args.val_sequences)]
+        if not seqs:
+            raise ValueError(f"no training sequence left: every one of {every} is a validation sequence")
+    ds = scenario_windows(
+        args.scenario, "subtrain", window=args.window, seed=args.data_seed, **_options(args, seqs)
+    )
     if args.max_windows is not None and args.max_windows < ds.n_windows:
         ds = ds.subset(np.arange(args.max_windows))
     return ds
+
+
+def train_val_windows(args: TrainArgs) -> tuple[WindowsDataset, WindowsDataset, WindowsDataset]:
+    """``(all training windows, train, validation)``: validation on the windows of
+    ``args.val_sequences`` (held out of training) when given, else on ``val_fraction`` of the
+    training tracks (:func:`split_by_track`)."""
+    ds = training_windows(args)
+    if args.val_sequences is None:
+        return ds, *split_by_track(ds, args.val_fraction, args.seed)
+    val = scenario_windows(
+        args.scenario,
+        "subtrain",
+        window=args.window,
+        seed=args.data_seed,
+        **_options(args, list(args.val_sequences)),
+    )
+    return ds, ds, val
 
 
 def split_by_track(ds: WindowsDataset, fraction: float, seed: int) -> tuple[WindowsDataset, WindowsDataset]:
@@ -102,3 +151,17 @@ class BatchOrder:
             self.sampler.set_epoch(epoch)
             self._order, self._epoch = torch.as_tensor(list(self.sampler), dtype=torch.int64), epoch
         return self._order[pos * self.per_rank : (pos + 1) * self.per_rank]
+
+
+def training_loss(est: Tensor, gt: Tensor, det: Tensor, frames: str = "all") -> Tensor:
+    """The paper loss ``|Δx| + |Δy| + |Δz| + 1 − cos Δθ`` of estimates ``est`` (B, T, 4) against
+    ``gt``, averaged over every frame (``frames="all"``, the paper; :func:`agents.edlkf.paper_loss`)
+    or over the frames the detector saw (``"detected"``: ``Σ ℓ·d / Σ d`` with ``d`` = ``det``
+    (B, T), the frames the paper's protocol scores; a batch without one gives 0)."""
+    if frames == "all":
+        return paper_loss(est, gt)
+    if frames != "detected":
+        raise ValueError(f"unknown loss frames {frames!r}; valid: all, detected")
+    per = (est[..., :3] - gt[..., :3]).abs().sum(dim=-1) + 1.0 - torch.cos(est[..., 3] - gt[..., 3])
+    w = det.to(per.dtype)
+    return (per * w).sum() / w.sum().clamp(min=1.0)

@@ -28,25 +28,29 @@ import torch.distributed as dist
 from tqdm import tqdm
 
 from agents.checkpoint import exists, save_tensors
-from agents.edlkf import EDLKF, Normalisation, paper_loss, save_edlkf
+from agents.edlkf import EDLKF, Normalisation, save_edlkf
 from kalpose_env.windows import WindowsDataset
 from train.supervised.config import ROLE_SPECS, TrainArgs, edlkf_config, role_seed
-from train.supervised.data import Batchable, BatchOrder
+from train.supervised.data import Batchable, BatchOrder, training_loss
 from train.supervised.ddp import distributed, mean_over_ranks
 from train.supervised.run_dir import RunDir, load_state, save_state
 
 
 @torch.no_grad()
-def mean_loss(model: EDLKF, data: Batchable, chunk: int = 2048) -> float:
-    """The paper loss of ``model`` over all of ``data``."""
+def mean_loss(model: EDLKF, data: Batchable, chunk: int = 2048, frames: str = "all") -> float:
+    """The paper loss of ``model`` over all of ``data`` (``frames``: every frame, or the detected
+    ones: :func:`~train.supervised.data.training_loss`)."""
     was = model.training
     model.eval()
-    total = 0.0
+    total, weight = 0.0, 0.0
     for i in range(0, len(data), chunk):
-        est = model(data.meas[i : i + chunk], data.det[i : i + chunk])
-        total += float(paper_loss(est, data.gt[i : i + chunk])) * len(est)
+        sl = slice(i, i + chunk)
+        est = model(data.meas[sl], data.det[sl])
+        w = float(len(est)) if frames == "all" else float(data.det[sl].sum())
+        total += float(training_loss(est, data.gt[sl], data.det[sl], frames)) * w
+        weight += w
     model.train(was)
-    return total / max(len(data), 1)
+    return total / max(weight, 1.0)
 
 
 def train_edlkf(
@@ -91,12 +95,17 @@ def train_edlkf(
         "role": role,
         "scenario": args.scenario,
         "direction": spec.direction,
-        "training": {"batch_size": args.batch_size, "window": args.window, "seed": args.seed},
+        "training": {
+            "batch_size": args.batch_size,
+            "window": args.window,
+            "seed": args.seed,
+            **({} if args.loss_frames == "all" else {"loss_frames": args.loss_frames}),
+        },
     }
     t0 = time.perf_counter() - elapsed
     for it in range(start, args.iterations):
         idx = batches(it)
-        loss = paper_loss(net(tr.meas[idx], tr.det[idx]), tr.gt[idx])
+        loss = training_loss(net(tr.meas[idx], tr.det[idx]), tr.gt[idx], tr.det[idx], args.loss_frames)
         if not torch.isfinite(loss):
             raise FloatingPointError(f"{role}: non-finite training loss at iteration {it}")
         opt.zero_grad(set_to_none=True)
@@ -111,7 +120,7 @@ def train_edlkf(
             if world > 1:
                 train_loss = mean_over_ranks(train_loss, world)
             running = []
-            val = mean_loss(model, va)
+            val = mean_loss(model, va, frames=args.loss_frames)
             if val < best_val:
                 best_val, best_it = val, done
                 if rank == 0:

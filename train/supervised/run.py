@@ -22,7 +22,7 @@ import torch.distributed as dist
 from kalpose_env.atomic import atomic_write_json
 from train.supervised.cob import train_cob
 from train.supervised.config import ALL_ROLES, COB_ROLE, TrainArgs
-from train.supervised.data import split_by_track, training_windows
+from train.supervised.data import train_val_windows
 from train.supervised.ddp import distributed, join_torchrun_group, leave_group
 from train.supervised.loop import train_edlkf
 from train.supervised.run_dir import RunDir, ship_weights
@@ -30,8 +30,7 @@ from train.supervised.run_dir import RunDir, ship_weights
 
 def _role_worker(role: str, args: TrainArgs, position: int) -> dict[str, Any]:
     torch.set_num_threads(max(1, min(2, args.threads)))
-    ds = training_windows(args)
-    train_ds, val_ds = split_by_track(ds, args.val_fraction, args.seed)
+    _, train_ds, val_ds = train_val_windows(args)
     return train_edlkf(role, args, train_ds, val_ds, position=position)
 
 
@@ -44,8 +43,7 @@ def run_training(args: TrainArgs) -> dict[str, Any]:
     torch.set_num_threads(max(1, min(2, args.threads)))
     out = args.run_dir()
     out.mkdir(parents=True, exist_ok=True)
-    ds = training_windows(args)
-    train_ds, val_ds = split_by_track(ds, args.val_fraction, args.seed)
+    ds, train_ds, val_ds = train_val_windows(args)
     t0 = time.perf_counter()
     nets = [r for r in args.roles if r != COB_ROLE]
     results: dict[str, Any] = {}
@@ -67,7 +65,11 @@ def run_training(args: TrainArgs) -> dict[str, Any]:
         "n_windows_subtrain": ds.n_windows,
         "n_train": train_ds.n_windows,
         "n_val": val_ds.n_windows,
-        "validation": f"{args.val_fraction:.0%} of subtrain tracks (seeded), never subval",
+        "validation": (
+            f"{args.val_fraction:.0%} of subtrain tracks (seeded), never subval"
+            if args.val_sequences is None
+            else f"held-out sequences {', '.join(map(str, args.val_sequences))}"
+        ),
         "roles": results,
         "seconds": time.perf_counter() - t0,
         "world_size": world,
