@@ -501,8 +501,10 @@ def _noisy_label_detections(out: Path, rng) -> None:
             v = np.array([float(x) for x in p[6:17]])
             v[:4] += rng.normal(0, 3, 4)
             v[7:10] += rng.normal(0, 0.3, 3) * [1, 0.2, 1]
+            # the label's truncation level is kept: an object beside the camera (z <= 0) is only
+            # legal in a result file that marks it truncated (kalpose_env.kitti's depth rule)
             lines.append(
-                f"{p[0]} -1 {p[2]} -1 -1 0 " + " ".join(f"{x:.4f}" for x in v) + f" {rng.normal():.4f}"
+                f"{p[0]} -1 {p[2]} {p[3]} -1 0 " + " ".join(f"{x:.4f}" for x in v) + f" {rng.normal():.4f}"
             )
         (out / f.name).write_text("\n".join(lines) + "\n")
 
