@@ -1,6 +1,7 @@
 """Agents that turn KalPose measurements into pose estimates; make them with :func:`make_agent`."""
 
 from agents import deepkalpose as _deepkalpose  # noqa: F401
+from agents import frame as _frame  # noqa: F401  (make_agent's frame= : the world-frame wrapper)
 from agents import kalman as _kalman  # noqa: F401
 from agents import raw as _raw  # noqa: F401  (registers "raw")
 from agents import rl_tuned as _rl_tuned  # noqa: F401

@@ -29,6 +29,7 @@ from typing import Any, Final, Literal, Protocol, runtime_checkable
 import numpy as np
 import numpy.typing as npt
 
+from kalpose_env.ego import check_frame
 from kalpose_env.windows import WindowsDataset
 
 FloatArray = npt.NDArray[np.float64]
@@ -250,7 +251,8 @@ def make_agent(name: str, frame: str | None = None, **kwargs: Any) -> Agent:
     """Make an agent by name. Unknown names raise ValueError listing the valid ones.
 
     ``frame``: ``"camera"`` or ``"world"`` (filter with the ego motion removed, score in the
-    camera frame: :mod:`agents.frame`); None: the agent's default
+    camera frame: :mod:`agents.frame`, which installs itself here with :func:`set_frame_hook`
+    when :mod:`agents` is imported); None: the agent's default
     (:data:`agents.frame.DEFAULT_FRAMES`).
 
     Common keyword arguments (each agent takes what it needs and ignores the rest):
@@ -269,9 +271,22 @@ def make_agent(name: str, frame: str | None = None, **kwargs: Any) -> Agent:
                 f"make_agent({name!r}) got an unexpected keyword argument {key!r}; "
                 f"{name} takes: {', '.join(allowed)}"
             )
-    from agents.frame import check_frame, default_frame, in_frame  # the frame wrapper imports the agents
-
-    chosen = check_frame(frame) if frame is not None else default_frame(name)
+    if frame is not None:
+        check_frame(frame)
     agent = _REGISTRY[name](**kwargs)
     agent.name = name
-    return in_frame(agent, chosen)
+    if _FRAME_HOOK:
+        return _FRAME_HOOK[0](agent, frame)
+    if frame == "world":
+        raise ValueError("a world-frame agent needs agents.frame: import agents (not agents.base alone)")
+    return agent
+
+
+#: ``hook(agent, frame) -> agent`` (``frame`` None: the agent's default) installed by
+#: :mod:`agents.frame`, which imports the agent classes and so cannot be imported from here.
+_FRAME_HOOK: list[Callable[[Agent, str | None], Agent]] = []
+
+
+def set_frame_hook(hook: Callable[[Agent, str | None], Agent]) -> None:
+    """Install the frame wrapper :func:`make_agent` applies (replacing any earlier one)."""
+    _FRAME_HOOK[:] = [hook]

@@ -12,14 +12,16 @@ motion. :class:`WorldFrameAgent` runs an agent in a world frame instead, window 
 (``⊙`` moves a pose ``[x, y, z, yaw]``: the position by the affine pose, the yaw by the world yaw of
 the heading). Anchoring on the first frame of the stream keeps the numbers in the range the agents
 were tuned on; with no ego motion (``T_world_cam`` all identity) every agent gives exactly its
-camera-frame output. The scores stay in the camera frame (the paper's metrics).
+camera-frame output (a tuned filter: that of its world-fitted noise). The scores stay in the camera
+frame (the paper's metrics).
 
 What each kind of agent does inside (one dispatch, :meth:`WorldFrameAgent.estimate_world`):
 
 * Kalman filters and RTS smoothers (:class:`~agents.kalman.agent.KalmanAgent`) also move their
   measurement noise: R is a property of the camera (its depth error grows along the camera's z),
   so it is evaluated at the prediction's camera depth and turned into the world
-  (:func:`~agents.kalman.estimate.estimate_poses_world`).
+  (:func:`~agents.kalman.estimate.estimate_poses_world`). A tuned filter whose noise was also
+  fitted in the world frame (a stored ``SCENARIO@world`` fit) runs with that noise there.
 * DeepKalPose (:class:`~agents.deepkalpose.agent.DeepKalPoseAgent`): each branch runs in the world
   frame of its own stream (forward: the first frame, backward: the last), as it would stepping the
   env, and the COB chooses between the camera-frame results on the camera-frame measurements
@@ -31,7 +33,9 @@ What each kind of agent does inside (one dispatch, :meth:`WorldFrameAgent.estima
 A window without any detection gets the inner agent's camera-frame output (nothing to move).
 
 Step by step (``predict``) the agent needs the ego poses in the observation: make the env with
-``ego_pose=True`` (keys ``T_world_cam`` and ``window_T_world_cam``). It runs the batched world-frame
+``ego_pose=True`` (keys ``T_world_cam`` and ``window_T_world_cam``); without them it steps the
+inner agent in the camera frame (with a warning), as :meth:`WorldFrameAgent.estimate_arrays` treats
+a call without poses. It runs the batched world-frame
 estimate over the part of the window the observation shows and returns the current step's
 estimate (exact, O(T) per step); a DeepKalPose agent runs the branch of the episode's stream
 direction (as :class:`~kalpose_env.env.BidirectionalEpisodes` alternates them).
@@ -42,6 +46,7 @@ Which frame each agent uses by default is :data:`DEFAULT_FRAMES` (measured, see 
 
 from __future__ import annotations
 
+import warnings
 from typing import Any, Final
 
 import numpy as np
@@ -57,6 +62,7 @@ from agents.base import (
     ObsDict,
     batch_observation,
     observation_backward,
+    set_frame_hook,
 )
 from agents.deepkalpose.agent import DeepKalPoseAgent, EDLKFAgent
 from agents.inputs import check_windows
@@ -65,15 +71,24 @@ from agents.kalman.estimate import estimate_poses_world
 from kalpose_env.ego import (
     FRAMES,
     check_frame,
-    identity_poses,
     poses_to_camera,
     poses_to_world,
     relative_to_first,
 )
 from kalpose_env.windows import WindowsDataset
 
-#: The default frame of each agent that does not use the camera frame (the others: ``"camera"``).
-DEFAULT_FRAMES: Final[dict[str, str]] = {}
+#: The default frame of each agent that does not use the camera frame (the others: ``"camera"``),
+#: chosen by measurement (``kalpose compare --scenario S --agents … [--frame world]`` on the subval
+#: windows of kitti-mono and synthetic-mono; the table is in the README): the constant-velocity
+#: filters and smoothers gain in the world frame on both scenarios (the tuned ones with their noise
+#: fitted there, ``SCENARIO@world`` in ``agents/params/kf_tuned.json``), while the constant-
+#: acceleration KF, the learned agents (trained in the camera frame) and the RL tuners do not.
+DEFAULT_FRAMES: Final[dict[str, str]] = {
+    "kf-cv": "world",
+    "rts-cv": "world",
+    "kf-cv-tuned": "world",
+    "rts-cv-tuned": "world",
+}
 
 
 def default_frame(name: str) -> str:
@@ -106,7 +121,8 @@ def world_estimate(
     z, valid = check_windows(meas, detected)
     T = _check_poses_shape(T_world_cam, z.shape[:2])
     if isinstance(agent, KalmanAgent):
-        return estimate_poses_world(agent.spec, z, valid, T, smoother=agent.smoother)
+        spec = agent.world_spec if agent.world_spec is not None else agent.spec
+        return estimate_poses_world(spec, z, valid, T, smoother=agent.smoother)
     if isinstance(agent, DeepKalPoseAgent):
         fwd_agent, bwd_agent, cob = agent.debug_branches()
         fwd = world_estimate(fwd_agent, z, valid, T)
@@ -123,9 +139,10 @@ def world_estimate(
 class WorldFrameAgent(Agent):
     """``inner`` run in the world frame (module docstring); the same interface as every agent.
 
-    ``estimate(ds)`` reads the windows' ``T_world_cam``; ``estimate_arrays(meas, detected)`` has no
-    ego poses and treats the camera as still (the identity: exactly the inner agent's output);
-    :meth:`estimate_world` takes them explicitly.
+    ``estimate(ds)`` reads the windows' ``T_world_cam``; :meth:`estimate_world` takes them
+    explicitly; ``estimate_arrays(meas, detected)`` has no ego poses and is the inner agent's
+    camera-frame output (as is ``predict`` on an observation without them). With identity poses
+    the world-frame run equals the camera-frame run of the same noise exactly.
     """
 
     frame = "world"
@@ -140,20 +157,36 @@ class WorldFrameAgent(Agent):
         self.train_seeds = inner.train_seeds
 
     def training_cost(self) -> dict[str, Any] | None:
-        return self.inner.training_cost()
+        """The inner agent's, or the world-frame noise fit's for a tuned filter fitted there."""
+        inner = self.inner
+        if isinstance(inner, KalmanAgent) and inner.world_spec is not None:
+            return inner.world_fit_cost
+        return inner.training_cost()
 
     @property
     def default_direction(self) -> Direction:
         """The stream direction :meth:`estimate` uses by default (a backward EDLKF: backward)."""
         return self.inner.branch if isinstance(self.inner, EDLKFAgent) else "forward"
 
+    def __getattr__(self, name: str) -> Any:
+        """Attributes the wrapper does not define are the inner agent's (its camera-frame parts:
+        ``spec``, ``filter``, ``cob``, …)."""
+        if name == "inner":  # not set yet (e.g. while unpickling)
+            raise AttributeError(name)
+        return getattr(self.inner, name)
+
     def estimate_world(self, meas: FloatArray, detected: BoolArray, T_world_cam: FloatArray) -> FloatArray:
         """Camera-frame estimates (N, T, 4), filtered in the world frame given the ego poses."""
         return world_estimate(self.inner, meas, detected, T_world_cam)
 
     def estimate_arrays(self, meas: FloatArray, detected: BoolArray) -> FloatArray:
-        n, t = np.shape(detected)[:2]
-        return self.estimate_world(meas, detected, identity_poses(n, t))
+        """No ego poses: the inner (camera-frame) agent's estimates, as :meth:`predict` steps
+        without them."""
+        return self.inner.estimate_arrays(meas, detected)
+
+    def trace_arrays(self, meas: FloatArray, detected: BoolArray) -> dict[str, npt.NDArray[Any]]:
+        """No ego poses: the inner agent's camera-frame trace (its filter internals included)."""
+        return self.inner.trace_arrays(meas, detected)
 
     def estimate(self, ds: WindowsDataset, direction: Direction | None = None) -> FloatArray:
         """Batched world-frame estimates over a windows dataset (its ``T_world_cam``), in forward
@@ -172,9 +205,15 @@ class WorldFrameAgent(Agent):
 
     def trace(self, ds: WindowsDataset, direction: Direction = "forward") -> dict[str, npt.NDArray[Any]]:
         """:meth:`Agent.trace` with the world-frame estimate as ``posterior`` (no filter internals:
-        those of the inner agent live in the world frame)."""
+        those of the inner agent live in the world frame). A dataset without ego motion (every
+        pose the identity) is the camera frame: the full trace of the agent run there."""
         from kalpose_env.metrics import pose_errors
 
+        if np.array_equal(ds.T_world_cam, np.broadcast_to(np.eye(4), ds.T_world_cam.shape)):
+            inner = self.inner
+            if isinstance(inner, KalmanAgent) and inner.world_spec is not None:
+                inner = KalmanAgent(inner.world_spec, smoother=inner.smoother)
+            return inner.trace(ds, direction)
         est = self.estimate(ds, direction)
         order = np.arange(ds.window) if direction == "forward" else np.arange(ds.window)[::-1]
         gt = np.asarray(ds.gt[:, order])
@@ -197,12 +236,17 @@ class WorldFrameAgent(Agent):
     ) -> tuple[npt.NDArray[np.float32], Any]:
         """One step on a KalPose-v0 observation with ego poses (``ego_pose=True``): the batched
         world-frame estimate over the visible window, at the current step (``state`` is passed
-        through). A DeepKalPose agent runs the branch of the observation's ``direction``."""
+        through). A DeepKalPose agent runs the branch of the observation's ``direction``.
+
+        Without the ego poses in the observation the camera counts as still (as in
+        :meth:`estimate_arrays`): the inner agent steps in the camera frame (a warning says so)."""
         if OBS_WINDOW_EGO not in observation:
-            raise ValueError(
-                f"a world-frame agent needs the ego poses in the observation ({OBS_WINDOW_EGO!r}): "
-                "make the env with ego_pose=True"
+            warnings.warn(
+                f"{self.name}: the observation has no ego poses ({OBS_WINDOW_EGO!r}; make the env with "
+                "ego_pose=True): stepping in the camera frame",
+                stacklevel=2,
             )
+            return self.inner.predict(observation, state, episode_start, deterministic)
         window, mask, step, single = batch_observation(observation)
         b, t = mask.shape
         poses = np.asarray(observation[OBS_WINDOW_EGO], dtype=np.float64).reshape(b, t, 4, 4)
@@ -235,5 +279,11 @@ def in_frame(agent: Agent, frame: str) -> Agent:
         return agent if isinstance(agent, WorldFrameAgent) else WorldFrameAgent(agent)
     return agent.inner if isinstance(agent, WorldFrameAgent) else agent
 
+
+def _make_agent_hook(agent: Agent, frame: str | None) -> Agent:
+    return in_frame(agent, frame if frame is not None else default_frame(agent.name))
+
+
+set_frame_hook(_make_agent_hook)
 
 __all__ = ["DEFAULT_FRAMES", "FRAMES", "WorldFrameAgent", "default_frame", "in_frame", "world_estimate"]

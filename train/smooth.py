@@ -369,7 +369,8 @@ def add_smooth_parser(subparsers: Any) -> argparse.ArgumentParser:
         "--frame",
         choices=("camera", "world"),
         default=None,
-        help="filter in the camera or the world frame (world needs --ego-poses); default: the agent's",
+        help="filter in the camera or the world frame (world needs --ego-poses); default: the agent's "
+        "(the camera frame without --ego-poses)",
     )
     p.add_argument("--ego-poses", type=Path, default=None, help="folder of NNNN.txt ego poses (T_world_cam)")
     p.set_defaults(func=run_smooth)
@@ -381,7 +382,10 @@ def run_smooth(ns: argparse.Namespace) -> int:
     kwargs: dict[str, Any] = {"scenario": ns.scenario, **weights_kwargs(ns.weights)}
     if ns.train_seed:
         kwargs["train_seed"] = ns.train_seed
-    agent = make_agent(ns.agent, frame=ns.frame, **kwargs)
+    frame = ns.frame
+    if frame is None and ns.ego_poses is None:  # no ego poses: a world-default agent smooths in the camera
+        frame = "camera"
+    agent = make_agent(ns.agent, frame=frame, **kwargs)
     link = replace(LINK_PRESETS[ns.link], max_gap=ns.max_gap)
     settings = SmoothSettings(window=ns.window, link=link)
     stats = smooth_directory(agent, ns.detections, ns.out, ns.sequences, settings, ns.ego_poses)

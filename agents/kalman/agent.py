@@ -52,7 +52,15 @@ from agents.kalman.estimate import estimate_poses, pose_fallback
 from agents.kalman.fastfit import fit_or_reuse
 from agents.kalman.filter import FilterResult, kf_filter, spec_step
 from agents.kalman.models import FIXED_NOISE, MONO_NOISE, KFNoise, spec_from_linear_gaussian
-from agents.kalman.params import PARAMS_PATH, FitSettings, default_settings, fit_cost, load_tuned, spec_for
+from agents.kalman.params import (
+    PARAMS_PATH,
+    FitSettings,
+    default_settings,
+    fit_cost,
+    frame_key,
+    load_tuned,
+    spec_for,
+)
 from agents.kalman.smoother import SmoothResult, rts_smooth
 from agents.kalman.spec import KFSpec, KFState
 from kalpose_env.geometry import POSE_DIM
@@ -78,6 +86,10 @@ class KalmanAgent(Agent):
         self.smoother = smoother
         #: What fitting the noise cost (:func:`agents.kalman.params.fit_cost`), None if not fitted.
         self.fit_cost: dict[str, Any] | None = None
+        #: The spec to run in the world frame when its noise was fitted there (a tuned agent with
+        #: a stored ``SCENARIO@world`` fit; :mod:`agents.frame`), and that fit's cost; None: ``spec``.
+        self.world_spec: KFSpec | None = None
+        self.world_fit_cost: dict[str, Any] | None = None
 
     def training_cost(self) -> dict[str, Any] | None:
         """Wall time and frames of the noise fit behind this filter (None: nothing was fitted)."""
@@ -243,7 +255,8 @@ def make_tuned(
     """A KF / RTS agent with fitted noise: stored values for a known scenario, else a fit on
     ``train`` (ML, then the paper loss of the filter/smoother; exact gradients, reused from the
     fit cache ``fit_cache`` when the same data was fitted before: :func:`agents.kalman.fastfit.fit_or_reuse`),
-    else generic noise (warning)."""
+    else generic noise (warning). A stored fit of the world-frame filter (``SCENARIO@world``)
+    becomes the agent's ``world_spec``, what it runs with in the world frame (:mod:`agents.frame`)."""
     obj = objective or ("paper-rts" if smoother else "paper-kf")
     sc = resolve_scenario(scenario, train, model)
     stored = load_tuned(sc, model_name, obj, params_path or PARAMS_PATH)
@@ -255,6 +268,12 @@ def make_tuned(
         agent = KalmanAgent(spec_for(nz, replace(s, **over)), smoother=smoother)  # explicit options win
         assert sc is not None
         agent.fit_cost = fit_cost(sc, model_name, obj, params_path or PARAMS_PATH)
+        world = load_tuned(frame_key(sc, "world"), model_name, obj, params_path or PARAMS_PATH)
+        if world is not None:
+            agent.world_spec = spec_for(world[0], replace(world[1], **over))
+            agent.world_fit_cost = fit_cost(
+                frame_key(sc, "world"), model_name, obj, params_path or PARAMS_PATH
+            )
         return agent
     full = {k: kw.get(k) for k in ("wrap_yaw", "heading_flip", "flip_mode", "depth_dependent")}
     full["yaw_order"] = kw.get("yaw_order", 0)

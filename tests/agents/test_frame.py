@@ -56,10 +56,17 @@ def test_linear_gaussian_world_is_bit_identical(name: str) -> None:
 
 @pytest.mark.parametrize("name", [*KF_AGENTS, "raw", "edlkf-backward", "deepkalpose", "rl-ppo"])
 def test_identity_poses_give_the_camera_frame_output(kitti: Any, name: str) -> None:
+    """With a still camera the world-frame run is the camera-frame run of the same noise (a tuned
+    filter's world-fitted noise), bit for bit; without poses the agent is its camera-frame self."""
+    from agents.kalman.agent import KalmanAgent
+
     still = replace(kitti, T_world_cam=identity_poses(kitti.n_windows, kitti.window))
     cam = make_agent(name, scenario="kitti-mono", frame="camera")
     world = make_agent(name, scenario="kitti-mono", frame="world")
-    assert np.array_equal(world.estimate(still), cam.estimate(still))
+    same_noise = cam
+    if isinstance(cam, KalmanAgent) and world.inner.world_spec is not None:
+        same_noise = KalmanAgent(world.inner.world_spec, smoother=cam.smoother)
+    assert np.array_equal(world.estimate(still), same_noise.estimate(still))
     assert np.array_equal(
         world.estimate_arrays(kitti.meas, kitti.detected), cam.estimate_arrays(kitti.meas, kitti.detected)
     )
@@ -102,7 +109,7 @@ def test_parked_car_from_a_turning_ego_is_exact_in_the_world() -> None:
     det = np.ones((1, t), bool)
     for name in ("kf-cv", "rts-cv"):
         world = make_agent(name, scenario="synthetic-mono", frame="world")
-        cam = make_agent(name, scenario="synthetic-mono")
+        cam = make_agent(name, scenario="synthetic-mono", frame="camera")
         _agree(world.estimate_world(gt, det, T), gt, 1e-9)
         assert np.abs(cam.estimate_arrays(gt, det)[..., :3] - gt[..., :3]).max() > 0.05
 
@@ -123,7 +130,7 @@ def test_world_frame_helps_on_parked_heavy_kitti_windows(kitti: Any) -> None:
     """On turning windows the world frame lowers the constant-velocity smoother's error."""
     from kalpose_env.metrics import relative_translation_error
 
-    cam = make_agent("rts-cv", scenario="kitti-mono").estimate(kitti)
+    cam = make_agent("rts-cv", scenario="kitti-mono", frame="camera").estimate(kitti)
     world = make_agent("rts-cv", scenario="kitti-mono", frame="world").estimate(kitti)
     d = kitti.detected
     assert (
@@ -148,8 +155,12 @@ def test_env_exposes_the_ego_pose_and_passes_the_checkers(kitti: Any) -> None:
     assert np.array_equal(obs[OBS_WINDOW_EGO][1:], identity_poses(kitti.window - 1).astype(np.float32))
     obs, *_ = env.step(np.zeros(4, np.float32))
     np.testing.assert_allclose(obs[OBS_WINDOW_EGO][:2], kitti.T_world_cam[3, :2], atol=1e-4)
-    with pytest.raises(ValueError, match="ego_pose=True"):
-        make_agent("kf-cv", scenario="kitti-mono", frame="world").predict(plain.reset()[0])
+    # without ego poses a world-frame agent steps in the camera frame (and says so)
+    obs = plain.reset(options={"index": 2})[0]
+    cam_action, _ = make_agent("kf-cv", scenario="kitti-mono", frame="camera").predict(obs)
+    with pytest.warns(UserWarning, match="ego_pose=True"):
+        action, _ = make_agent("kf-cv", scenario="kitti-mono", frame="world").predict(obs)
+    assert np.array_equal(action, cam_action)
 
 
 def _rollout(env: Any, agent: Any, state: Any) -> tuple[Any, dict[str, Any]]:
@@ -186,17 +197,39 @@ def test_deepkalpose_stepping_equals_batched_in_the_world(kitti: Any) -> None:
         _agree(info["combined"], batched[i], 2e-3)
 
 
-def test_frame_arguments() -> None:
+def test_frame_arguments_and_defaults() -> None:
     with pytest.raises(ValueError, match="unknown frame 'moon'"):
         make_agent("kf-cv", frame="moon")
-    assert default_frame("raw") == "camera"
-    assert make_agent("raw").frame == default_frame("raw")
+    for name in ("raw", "kf-ca", "deepkalpose", "edlkf-forward", "rl-ppo"):
+        assert default_frame(name) == "camera" and make_agent(name, scenario="kitti-mono").frame == "camera"
+    for name in ("kf-cv", "rts-cv", "kf-cv-tuned", "rts-cv-tuned"):
+        assert default_frame(name) == "world" and make_agent(name, scenario="kitti-mono").frame == "world"
+
+
+@pytest.mark.parametrize("name,objective", [("kf-cv-tuned", "paper-kf"), ("rts-cv-tuned", "paper-rts")])
+def test_tuned_world_agents_run_with_their_world_fit(kitti: Any, name: str, objective: str) -> None:
+    from agents.kalman.estimate import estimate_poses_world
+    from agents.kalman.params import fit_cost, load_tuned
+
+    world = make_agent(name, scenario="kitti-mono")
+    cam = make_agent(name, scenario="kitti-mono", frame="camera")
+    stored = load_tuned("kitti-mono@world", "cv", objective)
+    assert stored is not None and world.inner.world_spec is not None
+    assert np.array_equal(world.inner.world_spec.Q, spec_for(*stored).Q)
+    assert not np.array_equal(world.inner.world_spec.Q, cam.spec.Q)  # fitted apart
+    ref = estimate_poses_world(
+        spec_for(*stored), kitti.meas, kitti.detected, kitti.T_world_cam, smoother=cam.smoother
+    )
+    assert np.array_equal(world.estimate(kitti), ref)
+    assert world.training_cost() == fit_cost("kitti-mono@world", "cv", objective)
+    assert cam.training_cost() == fit_cost("kitti-mono", "cv", objective)
 
 
 def test_world_fit_objectives_reduce_to_the_camera_ones_without_ego_motion(kitti: Any) -> None:
     """The world-frame fit (agents.kalman.fit with T_world_cam) scores the filter moved back into
     the camera frame: with identity poses its objectives are the camera-frame ones exactly, and
     with the real poses its paper loss is the one of the world-frame agent's estimates."""
+    from agents.kalman.agent import KalmanAgent
     from agents.kalman.fit import mean_paper_loss, negative_loglik, world_inputs
     from agents.kalman.params import load_tuned
     from kalpose_env.metrics import paper_loss
@@ -212,7 +245,7 @@ def test_world_fit_objectives_reduce_to_the_camera_ones_without_ego_motion(kitti
         assert mean_paper_loss(noise, settings, z, d, kitti.gt, smoother=smoother, T_filter_cam=T) == cam
     assert negative_loglik(noise, settings, z, d, T) == negative_loglik(noise, settings, kitti.meas, d)
     z, T = world_inputs(kitti.meas, d, kitti.T_world_cam)
-    world = make_agent("rts-cv-tuned", scenario="kitti-mono", frame="world").estimate(kitti)
+    world = WorldFrameAgent(KalmanAgent(spec_for(noise, settings), smoother=True)).estimate(kitti)
     expect = paper_loss(world, kitti.gt)[d].mean()
     assert mean_paper_loss(noise, settings, z, d, kitti.gt, smoother=True, T_filter_cam=T) == pytest.approx(
         expect, rel=1e-12

@@ -526,7 +526,9 @@ def test_store_and_load_atomic(tmp_path):
     assert load_tuned("kitti-mono", "cv", "ml", path) is None
     json.loads(path.read_text())
     # a tuned agent loads stored values
-    a = make_agent("kf-cv-tuned", scenario="linear-gaussian", objective="ml", params_path=path)
+    a = make_agent(
+        "kf-cv-tuned", scenario="linear-gaussian", objective="ml", params_path=path, frame="camera"
+    )
     assert isinstance(a, KalmanAgent)
     np.testing.assert_allclose(np.diag(a.spec.R), np.asarray(fit.noise.r_std) ** 2)
 
@@ -551,7 +553,14 @@ def test_fit_records_its_cost_and_the_tuned_agent_reports_it(tmp_path):
 
 def test_tuned_fits_on_the_fly_without_stored_values(tmp_path):
     ds = build_windows("linear-gaussian", split="subtrain").subset(np.arange(100))
-    a = make_agent("kf-cv-tuned", train=ds, objective="ml", params_path=tmp_path / "none.json", maxiter=15)
+    a = make_agent(
+        "kf-cv-tuned",
+        train=ds,
+        objective="ml",
+        params_path=tmp_path / "none.json",
+        maxiter=15,
+        frame="camera",
+    )
     assert isinstance(a, KalmanAgent)
     assert not a.spec.wrap_yaw  # linear-gaussian settings from the train windows
     with pytest.warns(UserWarning, match="no stored"):
@@ -575,8 +584,8 @@ def test_tuned_agent_honours_explicit_flip_option() -> None:
     from agents import make_agent
     from agents.kalman.agent import KalmanAgent
 
-    on = make_agent("kf-cv-tuned", scenario="kitti-mono")
-    off = make_agent("kf-cv-tuned", scenario="kitti-mono", heading_flip=False)
+    on = make_agent("kf-cv-tuned", scenario="kitti-mono", frame="camera")
+    off = make_agent("kf-cv-tuned", scenario="kitti-mono", heading_flip=False, frame="camera")
     assert isinstance(on, KalmanAgent) and isinstance(off, KalmanAgent)
     assert on.spec.heading_flip and not off.spec.heading_flip
 

@@ -26,7 +26,9 @@ def test_every_switch_off_is_the_plain_tuned_filter(mono, smoother):  # type: ig
     plain, _ = load_tuned("kitti-mono", "cv", "paper-rts" if smoother else "paper-kf")  # type: ignore[misc]
     model = fit_robust(mono.meas, mono.detected, mono.gt, OFF, plain=plain)
     got = estimate_robust(model, mono.meas, mono.detected, smoother=smoother)
-    ref = make_agent("rts-cv-tuned" if smoother else "kf-cv-tuned", scenario="kitti-mono").estimate(mono)
+    ref = make_agent(
+        "rts-cv-tuned" if smoother else "kf-cv-tuned", scenario="kitti-mono", frame="camera"
+    ).estimate(mono)
     np.testing.assert_allclose(got, ref, rtol=0, atol=1e-10)
 
 

@@ -45,9 +45,15 @@ def test_table1_is_the_ap_of_the_written_files(kitti_root: Path, tmp_path: Path)
     for p in (tmp_path / "det").iterdir():
         assert (tmp_path / "a" / "detections" / "raw" / p.name).read_bytes() == p.read_bytes()
     # smoothed: the AP of `kalpose smooth`'s files with the same agent
-    agent = make_agent("rts-cv-tuned", scenario="kitti-mono")
+    agent = make_agent("rts-cv-tuned", scenario="kitti-mono")  # its default frame, as compare runs it
+    ego = kitti_root / "ego_poses" if agent.frame == "world" else None
     smooth_directory(
-        agent, tmp_path / "det", tmp_path / "sm", seqs, SmoothSettings(link=LINK_PRESETS["mono"])
+        agent,
+        tmp_path / "det",
+        tmp_path / "sm",
+        seqs,
+        SmoothSettings(link=LINK_PRESETS["mono"]),
+        ego_poses=ego,
     )
     sm = evaluate_kitti_ap(kitti_root, tmp_path / "sm", seqs).to_dict()
     assert ap["agents"]["rts-cv-tuned"]["R40"] == sm["R40"]

@@ -43,7 +43,7 @@ def _pieces(line: str) -> list[str]:
 
 @pytest.mark.parametrize("agent_name", ["rts-cv-tuned", "deepkalpose"])
 def test_round_trip_keeps_untouched_fields_byte_for_byte(tmp_path: Path, agent_name: str) -> None:
-    agent = make_agent(agent_name, scenario="kitti-mono")
+    agent = make_agent(agent_name, scenario="kitti-mono", frame="camera")
     stats = smooth_directory(agent, POINTRCNN, tmp_path, sequences=[6])
     src = (POINTRCNN / "0006.txt").read_bytes().decode().splitlines(keepends=True)
     out = (tmp_path / "0006.txt").read_bytes().decode().splitlines(keepends=True)
@@ -172,7 +172,9 @@ def test_smoothed_files_scored_give_compares_estimates(
             oracle[i + w] = comb[w : w + T]
     assert spanned.sum() > 300
     if frame == "world":  # the ego motion matters: the camera-frame smoother gives other poses
-        smooth_directory(make_agent(agent_name, scenario="kitti-mono"), tmp_path / "det", tmp_path / "cam")
+        smooth_directory(
+            make_agent(agent_name, scenario="kitti-mono", frame="camera"), tmp_path / "det", tmp_path / "cam"
+        )
         cam = build_windows(
             "kitti", "file", T, 1, "all", seed, sequences=seqs, detections=str(tmp_path / "cam")
         )
@@ -193,7 +195,7 @@ def test_smoothed_files_scored_give_compares_estimates(
 
 
 def test_directory_errors_and_empty_file_warning(tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
-    agent = make_agent("rts-cv")
+    agent = make_agent("rts-cv", frame="camera")
     empty = tmp_path / "empty"
     empty.mkdir()
     with pytest.raises(FileNotFoundError, match="no KITTI tracking result files"):
