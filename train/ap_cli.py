@@ -19,6 +19,7 @@ from typing import Any
 
 from kalpose_env.kitti_ap import DIFFICULTIES, PROTOCOLS, APResult, evaluate_kitti_ap
 from kalpose_env.windows import SPLITS, kitti_root, split_sequences
+from train.cli_args import non_negative_int, output_file
 
 _METRIC_NAMES = {"2d": "AP_2D", "bev": "AP_BEV", "3d": "AP_3D"}
 #: Table row order: by IoU threshold, then 2D, BEV, 3D.
@@ -45,7 +46,11 @@ def add_ap_parser(subparsers: Any) -> argparse.ArgumentParser:
     )
     which = p.add_mutually_exclusive_group()
     which.add_argument(
-        "--sequences", type=int, nargs="+", default=None, help="tracking sequences to evaluate (e.g. 6 8)"
+        "--sequences",
+        type=non_negative_int,
+        nargs="+",
+        default=None,
+        help="tracking sequences to evaluate (e.g. 6 8)",
     )
     which.add_argument(
         "--split",
@@ -53,7 +58,9 @@ def add_ap_parser(subparsers: Any) -> argparse.ArgumentParser:
         default=None,
         help="tracking sequences of a split (default: every sequence with a detection file)",
     )
-    p.add_argument("--json", type=Path, default=None, help="write the AP values (percent) to this JSON file")
+    p.add_argument(
+        "--json", type=output_file, default=None, help="write the AP values (percent) to this JSON file"
+    )
     p.set_defaults(func=run_ap)
     return p
 

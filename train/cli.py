@@ -1,15 +1,49 @@
-"""The ``kalpose`` command line: ``compare``, ``calibrate``, ``windows``.
+"""KalPose: filter, smooth and score noisy 3D vehicle detections (DeepKalPose, Kalman filters, RL).
 
-Run ``kalpose <command> --help`` for the options of each command.
+Commands ('kalpose COMMAND --help' lists each one's options with their choices and defaults):
+
+  evaluate   compare      score agents on the same windows; --json, or --out for tables 1-5 and figures
+             windows      build a windows dataset and print its summary
+             calibrate    the simulated mono detector's errors beside the real detector's table
+             debug        one window step by step (measurement, prior, gain, posterior) [+ --plot]
+             demo         every agent on the embedded synthetic scenes with the shipped weights
+  train      train        the EDLKF branches and the learned COB (DeepKalPose), supervised
+             ship-weights copy a training run's best weights into agents/weights/
+             fit-kf       fit the model-based KF / RTS noise on subtrain
+             tune-rl      train an RL noise tuner for the Kalman filter (SB3 PPO, RecurrentPPO, torchrl)
+             finetune-rl  fine-tune a supervised EDLKF branch with torchrl PPO on the env's reward
+  files      detect       write the simulated mono detector's KITTI tracking result files
+             smooth       smooth KITTI tracking result files with any agent (no ground truth)
+             ap           KITTI AP (Car, 2D / BEV / 3D) of a folder of detection files
+
+Errors (a bad option value, a missing file, a corrupt checkpoint, a malformed KITTI line) are one
+line on stderr and exit status 2; option values are checked before any work starts. Progress goes
+to stderr through logging (-v for more, -q for warnings only); results to stdout.
 """
 
 from __future__ import annotations
 
 import argparse
+import logging
 import sys
 from collections.abc import Sequence
+from pathlib import Path
 
-from rich.console import Console
+from train.cli_args import (
+    KalposeParser,
+    flatten,
+    int_at_least,
+    int_list,
+    name_list,
+    non_negative_int,
+    output_dir,
+    output_file,
+    positive_int,
+    run_main,
+    sequence_items,
+)
+
+log = logging.getLogger("kalpose")
 
 # The top of train/'s import flow: the parser is built from the small commands below and from the
 # *_cli.py modules that wire each trainer's subcommands (supervised_cli, rl_cli). No module of
@@ -17,35 +51,27 @@ from rich.console import Console
 
 
 def _compare(ns: argparse.Namespace) -> int:
-    from train.evaluate import (
-        CompareArgs,
-        format_table,
-        parse_agents,
-        parse_sequences,
-        run_compare,
-        write_result,
-    )
+    from train.evaluate import CompareArgs, format_table, run_compare, write_result
 
     args = CompareArgs(
         scenario=ns.scenario,
-        agents=parse_agents(ns.agents),
+        agents=ns.agents,
         split=ns.split,
         protocol=ns.protocol,
         detections=ns.detections,
-        sequences=parse_sequences(ns.sequences),
+        sequences=flatten(ns.sequences),
         windows=ns.windows,
         seed=ns.seed,
         kitti_root=ns.kitti_root,
         window=ns.window,
         frame=ns.frame,
-        train_sequences=parse_sequences(ns.train_sequences),
+        train_sequences=flatten(ns.train_sequences),
         weights=ns.weights,
     )
     if ns.out:  # one run, one set of numbers: the console shows results.md's table
         from train.evaluate import report_result, report_table, run_full_report
 
-        seeds = tuple(int(s) for s in ns.train_seeds.split(",") if s.strip())
-        full = run_full_report(args, ns.out, seeds, figures=not ns.no_figures, ap=not ns.no_ap)
+        full = run_full_report(args, ns.out, ns.train_seeds, figures=not ns.no_figures, ap=not ns.no_ap)
         print(report_table(full, args.protocol))
         if ns.json:
             print(f"wrote {write_result(report_result(full, args.protocol), ns.json)}")
@@ -115,18 +141,16 @@ DEMO_RL_AGENTS = ("rl-ppo", "rl-recurrent-ppo", "rl-torchrl-ppo")
 def _demo(ns: argparse.Namespace) -> int:
     """The main job: every available agent on synthetic-mono, tables 2-5 and figures in ``--out``."""
     import subprocess
-    from pathlib import Path
 
     from agents import agent_names, make_agent
     from train.evaluate import CompareArgs, run_full_report, scenario_windows
 
-    console = Console()
     out = Path(ns.out)
     scenario = "synthetic-mono"
     extra: dict[str, str] = {}
     if ns.retrain:
         run_dir = out / "train"
-        console.print(f"[bold]retraining[/] the EDLKF branches quickly ({ns.retrain_iterations} iterations)")
+        log.info("retraining the EDLKF branches quickly (%d iterations)", ns.retrain_iterations)
         cmd = [
             sys.executable,
             "-m",
@@ -153,16 +177,16 @@ def _demo(ns: argparse.Namespace) -> int:
         try:
             make_agent(name, scenario=scenario, train=train, seed=ns.seed, **extra)
         except (FileNotFoundError, ValueError) as exc:
-            console.print(f"[yellow]skipping {name}[/]: {exc}")
+            log.warning("skipping %s: %s", name, exc)
             continue
         names.append(name)
-    console.print(f"[bold]KalPose demo[/]: {scenario}, agents {', '.join(names)}")
+    log.info("KalPose demo: %s, agents %s", scenario, ", ".join(names))
     args = CompareArgs(scenario=scenario, agents=tuple(names), seed=ns.seed, windows=ns.windows)
     run_full_report(args, out, train_seeds=(0, 1, 2), figures=True, agent_kwargs=extra)
     text = (out / "results.md").read_text()
     table2 = text.split("## Table 2")[1].split("\n## ")[0]
     print("## Table 2" + table2)
-    console.print(f"wrote {out / 'results.json'}, {out / 'results.md'} and figures in {out}/")
+    print(f"wrote {out / 'results.json'}, {out / 'results.md'} and figures in {out}/")
     return 0
 
 
@@ -196,23 +220,42 @@ def _fit_kf(ns: argparse.Namespace, rest: Sequence[str]) -> int:
     return int(fit_main([ns.scenario, *rest]))
 
 
+def _scenarios() -> list[str]:
+    from kalpose_env.windows import SCENARIOS
+
+    return list(SCENARIOS)
+
+
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="kalpose", description=__doc__)
-    sub = p.add_subparsers(dest="command", required=True)
+    """The ``kalpose`` parser: the commands above and those of the *_cli.py modules."""
+    from kalpose_env.metrics import PROTOCOLS
+    from kalpose_env.windows import DETECTORS, SOURCES, SPLITS
+    from train.cli_args import agent_names, one_name
+
+    scenarios = _scenarios()
+    p = KalposeParser(prog="kalpose", description=__doc__)
+    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     c = sub.add_parser("compare", help="score agents on the same windows and print the table")
+    c.add_argument("--scenario", default="synthetic-mono", choices=scenarios, help="windows to score on")
     c.add_argument(
-        "--scenario",
-        default="synthetic-mono",
-        help="synthetic-mono (default), linear-gaussian, kitti-mono, kitti-file, kitti-pointrcnn",
+        "--agents",
+        type=name_list(agent_names, "agent"),
+        default="raw",
+        help="comma-separated agent names (see the README's agent table)",
     )
-    c.add_argument("--agents", default="raw", help="comma-separated agent names")
     c.add_argument(
         "--split",
         default=None,
-        help="subtrain, subval or all (default: the scenario's: subval; kitti-pointrcnn: heldout)",
+        help="subtrain, subval or all (kitti-pointrcnn: also heldout); default: the scenario's "
+        "(subval; kitti-pointrcnn: heldout)",
     )
-    c.add_argument("--protocol", default="detected", help="detected (paper) or all")
+    c.add_argument(
+        "--protocol",
+        default="detected",
+        choices=PROTOCOLS,
+        help="frames scored: the detected ones (paper) or all",
+    )
     c.add_argument(
         "--detections",
         default=None,
@@ -222,11 +265,19 @@ def build_parser() -> argparse.ArgumentParser:
         "--weights",
         default=None,
         help="training-run directory: learned agents' checkpoints (kalpose train --out RUN) and "
-        "RUN/kf_tuned.json fits (kalpose fit-kf --out RUN) instead of the shipped ones",
+        "RUN/kf_tuned.json fits (kalpose fit-kf --out RUN) instead of the shipped ones; default: shipped",
     )
-    c.add_argument("--sequences", nargs="*", default=None, help="sequence indices, e.g. 1 4 11")
-    c.add_argument("--windows", type=int, default=None, help="score N evenly spread windows")
-    c.add_argument("--window", type=int, default=20, help="frames per window T (paper: 20)")
+    c.add_argument(
+        "--sequences",
+        type=sequence_items,
+        nargs="*",
+        default=None,
+        help="sequence indices, e.g. 1 4 11; default: every sequence of the split",
+    )
+    c.add_argument(
+        "--windows", type=positive_int, default=None, help="score N evenly spread windows; default: all"
+    )
+    c.add_argument("--window", type=int_at_least(2), default=20, help="frames per window T (paper: 20)")
     c.add_argument(
         "--frame",
         choices=("camera", "world"),
@@ -234,11 +285,23 @@ def build_parser() -> argparse.ArgumentParser:
         help="filter every agent in the camera or the world frame (ego motion removed; scores stay "
         "in the camera frame); default: each agent's own default frame",
     )
-    c.add_argument("--seed", type=int, default=0, help="data (scene and detector) seed")
-    c.add_argument("--kitti-root", default=None, help="KITTI tracking root (or KALPOSE_KITTI_ROOT)")
-    c.add_argument("--json", default=None, help="write results JSON here")
-    c.add_argument("--out", default=None, help="write results.json, results.md (tables 2-5) and figures here")
-    c.add_argument("--train-seeds", default="0,1,2", help="training seeds of learned agents (with --out)")
+    c.add_argument("--seed", type=non_negative_int, default=0, help="data (scene and detector) seed")
+    c.add_argument(
+        "--kitti-root", default=None, help="KITTI tracking root; default: $KALPOSE_KITTI_ROOT or ../shared"
+    )
+    c.add_argument("--json", type=output_file, default=None, help="write the results JSON to this file")
+    c.add_argument(
+        "--out",
+        type=output_dir,
+        default=None,
+        help="write results.json, results.md (tables 1-5) and figures into this folder",
+    )
+    c.add_argument(
+        "--train-seeds",
+        type=int_list,
+        default="0,1,2",
+        help="training seeds of learned agents (with --out)",
+    )
     c.add_argument("--no-figures", action="store_true", help="skip the PNG figures (with --out)")
     c.add_argument(
         "--no-ap",
@@ -247,37 +310,47 @@ def build_parser() -> argparse.ArgumentParser:
     )
     c.add_argument(
         "--train-sequences",
+        type=sequence_items,
         nargs="*",
         default=None,
-        help="sequences of the training windows (default: as --sequences)",
+        help="sequences of the training windows; default: as --sequences",
     )
     c.set_defaults(func=_compare)
 
     w = sub.add_parser("windows", help="build a windows dataset and print its summary")
-    w.add_argument("--source", default="synthetic")
-    w.add_argument("--detector", default=None)
-    w.add_argument("--window", type=int, default=20)
-    w.add_argument("--stride", type=int, default=1)
-    w.add_argument("--split", default="all")
-    w.add_argument("--seed", type=int, default=0)
-    w.add_argument("--kitti-root", default=None)
+    w.add_argument("--source", default="synthetic", choices=SOURCES, help="where the tracks come from")
+    w.add_argument(
+        "--detector", default=None, choices=DETECTORS, help="detector model; default: the source's (mono)"
+    )
+    w.add_argument("--window", type=int_at_least(2), default=20, help="frames per window T")
+    w.add_argument("--stride", type=positive_int, default=1, help="frames between window starts")
+    w.add_argument("--split", default="all", choices=SPLITS, help="sequences to cut")
+    w.add_argument("--seed", type=non_negative_int, default=0, help="data (scene and detector) seed")
+    w.add_argument("--kitti-root", default=None, help="KITTI tracking root; default: $KALPOSE_KITTI_ROOT")
     w.set_defaults(func=_windows)
 
     k = sub.add_parser("calibrate", help="simulated mono detector errors beside the real table")
-    k.add_argument("--source", default="kitti", help="kitti (default) or synthetic")
-    k.add_argument("--seed", type=int, default=0)
-    k.add_argument("--kitti-root", default=None)
+    k.add_argument("--source", default="kitti", choices=("kitti", "synthetic"), help="tracks to detect")
+    k.add_argument("--seed", type=non_negative_int, default=0, help="detector (and scene) seed")
+    k.add_argument("--kitti-root", default=None, help="KITTI tracking root; default: $KALPOSE_KITTI_ROOT")
     k.set_defaults(func=_calibrate)
-    g = sub.add_parser("debug", help="step-by-step table of one window for both branches (+ --plot)")
-    g.add_argument("--scenario", default="synthetic-mono")
-    g.add_argument("--window", type=int, default=0, help="window index in the scenario's split")
-    g.add_argument("--agent", default="kf-cv-tuned")
-    g.add_argument("--split", default=None)
-    g.add_argument("--detections", default=None)
-    g.add_argument("--weights", default=None, help="training-run directory (as for compare)")
-    g.add_argument("--seed", type=int, default=0)
-    g.add_argument("--kitti-root", default=None)
-    g.add_argument("--plot", default=None, help="write a PNG of the window here")
+
+    g = sub.add_parser(
+        "debug",
+        help="one window step by step: both branches and the COB of a bidirectional agent, else the "
+        "agent's own direction (+ --plot)",
+    )
+    g.add_argument("--scenario", default="synthetic-mono", choices=scenarios, help="windows to pick from")
+    g.add_argument("--window", type=non_negative_int, default=0, help="window index in the scenario's split")
+    g.add_argument("--agent", type=one_name(agent_names, "agent"), default="kf-cv-tuned", help="agent name")
+    g.add_argument("--split", default=None, help="split of the window; default: the scenario's")
+    g.add_argument("--detections", default=None, help="directory of KITTI result files (file scenarios)")
+    g.add_argument(
+        "--weights", default=None, help="training-run directory (as for compare); default: shipped"
+    )
+    g.add_argument("--seed", type=non_negative_int, default=0, help="data (scene and detector) seed")
+    g.add_argument("--kitti-root", default=None, help="KITTI tracking root; default: $KALPOSE_KITTI_ROOT")
+    g.add_argument("--plot", type=output_file, default=None, help="write a PNG of the window to this file")
     g.set_defaults(func=_debug)
 
     f = sub.add_parser(
@@ -287,17 +360,19 @@ def build_parser() -> argparse.ArgumentParser:
         "--detections DIR, --sequences, --out RUN (fits in RUN/kf_tuned.json), --method fast|scipy, "
         "--max-windows, --maxiter, --frame.",
     )
-    f.add_argument(
-        "scenario", help="synthetic-mono, kitti-mono, linear-gaussian, kitti-file, kitti-pointrcnn"
-    )
+    f.add_argument("scenario", choices=scenarios, help="scenario whose subtrain windows are fitted")
     f.set_defaults(func=_fit_kf, passthrough=True)
 
     d = sub.add_parser("demo", help="the main job on the embedded synthetic default")
-    d.add_argument("--out", default="runs/demo")
-    d.add_argument("--seed", type=int, default=0)
-    d.add_argument("--windows", type=int, default=None, help="score N evenly spread windows (default all)")
+    d.add_argument("--out", type=output_dir, default="runs/demo", help="folder for tables and figures")
+    d.add_argument("--seed", type=non_negative_int, default=0, help="data (scene and detector) seed")
+    d.add_argument(
+        "--windows", type=positive_int, default=None, help="score N evenly spread windows; default all"
+    )
     d.add_argument("--retrain", action="store_true", help="retrain the EDLKF branches quickly first")
-    d.add_argument("--retrain-iterations", type=int, default=300)
+    d.add_argument(
+        "--retrain-iterations", type=positive_int, default=300, help="iterations per branch with --retrain"
+    )
     d.set_defaults(func=_demo)
     from train.rl_cli import add_finetune_cli, add_tune_cli
     from train.supervised_cli import add_cli as add_train_cli
@@ -316,17 +391,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = build_parser()
-    ns, rest = parser.parse_known_args(argv)
-    if rest and not getattr(ns, "passthrough", False):
-        parser.error(f"unrecognized arguments: {' '.join(rest)}")
-    try:
-        if getattr(ns, "passthrough", False):
-            return int(ns.func(ns, rest))
-        return int(ns.func(ns))
-    except (ValueError, FileNotFoundError) as exc:
-        Console(stderr=True).print(f"[bold red]error:[/] {exc}")
-        return 2
+    """Run one ``kalpose`` command; returns its exit status (2: a refused option or input)."""
+    return run_main(build_parser(), argv)
 
 
 if __name__ == "__main__":

@@ -355,6 +355,12 @@ def run_main(parser: argparse.ArgumentParser, argv: Sequence[str] | None = None)
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return 128 + signal.SIGINT
-    except library_errors() as exc:
-        print(f"error: {' '.join(str(exc).split())}", file=sys.stderr)
-        return 2
+    except Exception as exc:
+        signum = getattr(exc, "signum", None)  # a run stopped by a signal (TrainingInterrupted)
+        if isinstance(signum, int):
+            print(f"stopped: {' '.join(str(exc).split())}", file=sys.stderr)
+            return 128 + signum
+        if isinstance(exc, library_errors()):
+            print(f"error: {' '.join(str(exc).split())}", file=sys.stderr)
+            return 2
+        raise

@@ -13,11 +13,11 @@ folder to ``kalpose smooth`` and score it with ``kalpose ap``.
 from __future__ import annotations
 
 import argparse
-from pathlib import Path
 from typing import Any
 
 from kalpose_env.simulated_detections import MonoFileModel, write_mono_detections
 from kalpose_env.windows import SPLITS, kitti_root, split_sequences
+from train.cli_args import non_negative_float, non_negative_int, output_dir
 
 
 def add_detect_parser(subparsers: Any) -> argparse.ArgumentParser:
@@ -28,18 +28,23 @@ def add_detect_parser(subparsers: Any) -> argparse.ArgumentParser:
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    p.add_argument("--out", type=Path, required=True, help="folder for the NNNN.txt files")
+    p.add_argument("--out", type=output_dir, required=True, help="folder for the NNNN.txt files")
     which = p.add_mutually_exclusive_group()
-    which.add_argument("--sequences", type=int, nargs="+", default=None, help="tracking sequences")
+    which.add_argument(
+        "--sequences", type=non_negative_int, nargs="+", default=None, help="tracking sequences"
+    )
     which.add_argument(
         "--split", choices=SPLITS, default="subval", help="sequences of a split (default subval)"
     )
-    p.add_argument("--seed", type=int, default=0, help="detector seed (the windows' --seed)")
+    p.add_argument("--seed", type=non_negative_int, default=0, help="detector seed (the windows' --seed)")
     p.add_argument(
         "--track-ids", action="store_true", help="write ground-truth track ids (a perfect tracker)"
     )
     p.add_argument(
-        "--fp-per-frame", type=float, default=MonoFileModel.fp_per_frame, help="false positives per frame"
+        "--fp-per-frame",
+        type=non_negative_float,
+        default=MonoFileModel.fp_per_frame,
+        help="false positives per frame",
     )
     p.add_argument("--kitti-root", default=None, help="KITTI tracking root (or KALPOSE_KITTI_ROOT)")
     p.set_defaults(func=run_detect)

@@ -12,9 +12,9 @@ from __future__ import annotations
 import argparse
 from typing import Any
 
-from rich.console import Console
-
 from kalpose_env.metrics import REWARDS
+from kalpose_env.windows import SCENARIOS
+from train.cli_args import non_negative_int, output_dir, positive_float, positive_int
 from train.rl_common import ALGO_NAMES, SHIPPED_SCENARIOS, Args
 from train.rl_finetune import ROLES, FinetuneArgs, finetune
 from train.rl_tune import run
@@ -30,7 +30,7 @@ def _tune_cmd(ns: argparse.Namespace) -> int:
                 scenario=scenario,
                 steps=ns.steps,
                 seed=ns.seed,
-                out=ns.out,
+                out=str(ns.out),
                 n_envs=ns.n_envs,
                 action_scale=ns.action_scale,
                 flip_gate=ns.flip_gate,
@@ -40,8 +40,8 @@ def _tune_cmd(ns: argparse.Namespace) -> int:
                 progress=not ns.no_progress,
             )
             s = run(args)
-            Console().print(
-                f"[bold]{algo}[/] on {scenario}: {s['env_steps']} env steps in {s['wall_s']:.1f} s; "
+            print(
+                f"{algo} on {scenario}: {s['env_steps']} env steps in {s['wall_s']:.1f} s; "
                 f"subtrain eval loss {s['best_eval_loss']:.4f} (saved, step {s['best_env_steps']}; "
                 f"final {s['final_eval_loss']:.4f}; base kf-cv-tuned {s['base_eval_loss']:.4f}); "
                 f"wrote {args.out}/{s['model']}"
@@ -56,13 +56,26 @@ def add_tune_cli(subparsers: Any) -> None:
     algos = [*ALGO_NAMES, "all"]
     p.add_argument("--algo", default=d.algo, choices=algos, help="ppo, recurrent-ppo, torchrl-ppo or all")
     p.add_argument(
-        "--scenario", default=d.scenario, help="synthetic-mono (default), kitti-mono or all (both)"
+        "--scenario",
+        default=d.scenario,
+        choices=[*SCENARIOS, "all"],
+        help=f"windows to train on; all: {' and '.join(SHIPPED_SCENARIOS)}",
     )
-    p.add_argument("--steps", type=int, default=d.steps, help="environment steps")
-    p.add_argument("--seed", type=int, default=d.seed)
-    p.add_argument("--out", default=d.out, help="output directory (agents/rl_models for the shipped ones)")
-    p.add_argument("--n-envs", type=int, default=d.n_envs)
-    p.add_argument("--action-scale", type=float, default=d.action_scale)
+    p.add_argument("--steps", type=positive_int, default=d.steps, help="environment steps")
+    p.add_argument("--seed", type=non_negative_int, default=d.seed, help="policy and sampling seed")
+    p.add_argument(
+        "--out",
+        type=output_dir,
+        default=d.out,
+        help="output directory (agents/rl_models for the shipped ones)",
+    )
+    p.add_argument("--n-envs", type=positive_int, default=d.n_envs, help="parallel environments")
+    p.add_argument(
+        "--action-scale",
+        type=positive_float,
+        default=d.action_scale,
+        help="a noise std is scaled by exp(action-scale × action)",
+    )
     p.add_argument("--flip-gate", action="store_true", help="let the policy move the heading-flip gate")
     p.add_argument("--rnn", default=d.rnn, choices=["gru", "lstm"], help="torchrl-ppo actor cell")
     p.add_argument("--raw-reward", action="store_true", help="train on the raw KalPose-v0 reward")
@@ -92,7 +105,7 @@ def _finetune_cmd(ns: argparse.Namespace) -> int:
             n_epochs=ns.n_epochs,
             critic_warmup=ns.critic_warmup,
             eval_every=ns.eval_every,
-            out=ns.out,
+            out=str(ns.out),
             ship=ns.ship,
             reward=ns.reward,
             progress=not ns.no_progress,
@@ -105,8 +118,8 @@ def _finetune_cmd(ns: argparse.Namespace) -> int:
             if s["improved"]
             else "no improvement: kept the supervised weights"
         )
-        Console().print(
-            f"[bold]{role}[/] on {args.scenario}: {s['env_steps']} env steps in {s['wall_s']:.0f} s; "
+        print(
+            f"{role} on {args.scenario}: {s['env_steps']} env steps in {s['wall_s']:.0f} s; "
             f"held-out val loss supervised {s['val_loss_supervised']:.4f} → final "
             f"{s['val_loss_final']:.4f}, best {s['val_loss_best']:.4f} ({verdict}); wrote {args.out}"
         )
@@ -117,19 +130,29 @@ def add_finetune_cli(subparsers: Any) -> None:
     """Add ``finetune-rl`` to ``kalpose``'s subparsers."""
     d = FinetuneArgs()
     p = subparsers.add_parser("finetune-rl", help="fine-tune a supervised EDLKF branch with torchrl PPO")
-    p.add_argument("--scenario", default=d.scenario)
-    p.add_argument("--role", default=d.role, choices=[*ROLES, "both"])
-    p.add_argument("--train-seed", type=int, default=d.train_seed, help="shipped supervised seed to start")
-    p.add_argument("--seed", type=int, default=d.seed)
-    p.add_argument("--steps", type=int, default=d.steps, help="environment steps (frames)")
-    p.add_argument("--n-envs", type=int, default=d.n_envs)
-    p.add_argument("--lr", type=float, default=d.lr, help="EDLKF learning rate")
-    p.add_argument("--episodes-per-env", type=int, default=d.episodes_per_env)
-    p.add_argument("--minibatch-episodes", type=int, default=d.minibatch_episodes)
-    p.add_argument("--n-epochs", type=int, default=d.n_epochs)
-    p.add_argument("--critic-warmup", type=int, default=d.critic_warmup, help="critic-only batches first")
-    p.add_argument("--eval-every", type=int, default=d.eval_every)
-    p.add_argument("--out", default=d.out)
+    p.add_argument("--scenario", default=d.scenario, choices=list(SCENARIOS), help="windows to train on")
+    p.add_argument("--role", default=d.role, choices=[*ROLES, "both"], help="EDLKF branch to fine-tune")
+    p.add_argument(
+        "--train-seed", type=non_negative_int, default=d.train_seed, help="shipped supervised seed to start"
+    )
+    p.add_argument("--seed", type=non_negative_int, default=d.seed, help="policy and sampling seed")
+    p.add_argument("--steps", type=positive_int, default=d.steps, help="environment steps (frames)")
+    p.add_argument("--n-envs", type=positive_int, default=d.n_envs, help="parallel environments")
+    p.add_argument("--lr", type=positive_float, default=d.lr, help="EDLKF learning rate")
+    p.add_argument(
+        "--episodes-per-env", type=positive_int, default=d.episodes_per_env, help="episodes per env per batch"
+    )
+    p.add_argument(
+        "--minibatch-episodes", type=positive_int, default=d.minibatch_episodes, help="episodes per minibatch"
+    )
+    p.add_argument("--n-epochs", type=positive_int, default=d.n_epochs, help="PPO epochs per batch")
+    p.add_argument(
+        "--critic-warmup", type=non_negative_int, default=d.critic_warmup, help="critic-only batches first"
+    )
+    p.add_argument(
+        "--eval-every", type=positive_int, default=d.eval_every, help="frames between held-out evaluations"
+    )
+    p.add_argument("--out", type=output_dir, default=d.out, help="output directory")
     p.add_argument("--ship", action="store_true", help="copy to agents/weights/SCENARIO_ROLE-rl[-REWARD].*")
     p.add_argument(
         "--reward",
@@ -139,11 +162,11 @@ def add_finetune_cli(subparsers: Any) -> None:
     )
     p.add_argument(
         "--init-std",
-        type=float,
+        type=positive_float,
         nargs=4,
         default=None,
         metavar=("X", "Y", "Z", "YAW"),
         help=f"initial σ of the Gaussian actor (m, m, m, rad; default {' '.join(map(str, d.init_std))})",
     )
-    p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=_finetune_cmd)

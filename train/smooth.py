@@ -68,6 +68,7 @@ from kalpose_env.detection_files import read_result_file, sequence_files, write_
 from kalpose_env.geometry import Z
 from kalpose_env.kitti import KittiFormatError, parse_ego_poses
 from kalpose_env.linking import LINK_PRESETS, LinkedTrack, LinkSettings, link_tracks
+from train.cli_args import int_at_least, non_negative_int, output_dir
 
 logger = logging.getLogger(__name__)
 
@@ -346,15 +347,17 @@ def add_smooth_parser(subparsers: Any) -> argparse.ArgumentParser:
     )
     p.add_argument("--detections", type=Path, required=True, help="folder of NNNN.txt result files")
     p.add_argument("--agent", required=True, help="agent name (see kalpose compare), e.g. rts-cv-tuned")
-    p.add_argument("--out", type=Path, required=True, help="folder for the smoothed NNNN.txt files")
+    p.add_argument("--out", type=output_dir, required=True, help="folder for the smoothed NNNN.txt files")
     p.add_argument(
         "--scenario",
         default="kitti-mono",
         help="whose shipped weights / noise fits to use (default kitti-mono)",
     )
     p.add_argument("--weights", type=Path, default=None, help="training-run directory with weights and fits")
-    p.add_argument("--sequences", type=int, nargs="+", default=None, help="only these sequences")
-    p.add_argument("--window", type=int, default=20, help="frames per window T of windowed agents")
+    p.add_argument("--sequences", type=non_negative_int, nargs="+", default=None, help="only these sequences")
+    p.add_argument(
+        "--window", type=int_at_least(2), default=20, help="frames per window T of windowed agents"
+    )
     p.add_argument(
         "--link",
         choices=sorted(LINK_PRESETS),
@@ -362,9 +365,14 @@ def add_smooth_parser(subparsers: Any) -> argparse.ArgumentParser:
         help="association gates: mono (image-based detectors, default) or lidar (tighter)",
     )
     p.add_argument(
-        "--max-gap", type=int, default=LinkSettings.max_gap, help="missed frames bridged in a track"
+        "--max-gap",
+        type=non_negative_int,
+        default=LinkSettings.max_gap,
+        help="missed frames bridged in a track",
     )
-    p.add_argument("--train-seed", type=int, default=0, help="training seed of shipped learned weights")
+    p.add_argument(
+        "--train-seed", type=non_negative_int, default=0, help="training seed of shipped learned weights"
+    )
     p.add_argument(
         "--frame",
         choices=("camera", "world"),

@@ -14,6 +14,17 @@ import sys
 from collections.abc import Sequence
 from typing import Any
 
+from train.cli_args import (
+    KalposeParser,
+    existing_dir,
+    non_negative_float,
+    non_negative_int,
+    open_fraction,
+    output_dir,
+    positive_float,
+    positive_int,
+    run_main,
+)
 from train.supervised import ALL_ROLES, TrainArgs, distributed, run_launched, ship_weights
 
 
@@ -31,10 +42,46 @@ def _parse_set(items: Sequence[str] | None) -> tuple[tuple[str, Any], ...]:
     return tuple(out)
 
 
-def _parse_roles(text: str) -> tuple[str, ...]:
+def _parse_roles(text: str | tuple[str, ...]) -> tuple[str, ...]:
+    if isinstance(text, tuple):
+        return text
     if text.strip() == "all":
         return ALL_ROLES
     return tuple(r.strip() for r in text.split(",") if r.strip())
+
+
+def role_list(text: str) -> tuple[str, ...]:
+    """``--roles``: comma-separated roles of :data:`~train.supervised.ALL_ROLES`, or ``all``."""
+    roles = _parse_roles(text)
+    if not roles:
+        raise argparse.ArgumentTypeError(f"needs at least one role, got {text!r}")
+    unknown = [r for r in roles if r not in ALL_ROLES]
+    if unknown:
+        raise argparse.ArgumentTypeError(
+            f"unknown role(s) {', '.join(unknown)}; valid: {', '.join(ALL_ROLES)}, all"
+        )
+    return roles
+
+
+def set_item(text: str) -> str:
+    """One ``--set KEY=VALUE`` item (checked for the ``=``; the key is checked by the EDLKF config)."""
+    if "=" not in text or not text.split("=", 1)[0].strip():
+        raise argparse.ArgumentTypeError(f"expects KEY=VALUE, got {text!r}")
+    return text
+
+
+def thread_count(text: str) -> int:
+    """``--threads``: 1 or 2 (the machines have two cores)."""
+    value = positive_int(text)
+    if value > 2:
+        raise argparse.ArgumentTypeError(f"must be 1 or 2 (torch threads per process), got {text!r}")
+    return value
+
+
+def _scenarios() -> list[str]:
+    from kalpose_env.windows import SCENARIOS
+
+    return list(SCENARIOS)
 
 
 def args_from_namespace(ns: argparse.Namespace) -> TrainArgs:
@@ -53,7 +100,7 @@ def args_from_namespace(ns: argparse.Namespace) -> TrainArgs:
         save_every=ns.save_every,
         seed=ns.seed,
         data_seed=ns.data_seed,
-        out=ns.out,
+        out=None if ns.out is None else str(ns.out),
         resume=ns.resume,
         jobs=ns.jobs,
         threads=ns.threads,
@@ -96,35 +143,68 @@ def _ship_cmd(ns: argparse.Namespace) -> int:
 def add_cli(subparsers: Any) -> None:
     """Add ``train`` and ``ship-weights`` to the ``kalpose`` command line."""
     d = TrainArgs()
+    scenarios = _scenarios()
     t = subparsers.add_parser("train", help="train the EDLKF branches and the learned COB (DeepKalPose)")
-    t.add_argument("--scenario", default=d.scenario, help="synthetic-mono, kitti-mono, linear-gaussian …")
     t.add_argument(
-        "--roles", default=",".join(d.roles), help=f"comma-separated from {', '.join(ALL_ROLES)}, or all"
+        "--scenario", default=d.scenario, choices=scenarios, help="scenario whose subtrain is used"
     )
-    t.add_argument("--iterations", type=int, default=d.iterations)
-    t.add_argument("--batch-size", type=int, default=d.batch_size)
-    t.add_argument("--lr", type=float, default=d.lr)
-    t.add_argument("--weight-decay", type=float, default=d.weight_decay)
-    t.add_argument("--clip", type=float, default=d.clip)
-    t.add_argument("--window", type=int, default=d.window)
-    t.add_argument("--val-fraction", type=float, default=d.val_fraction)
-    t.add_argument("--val-every", type=int, default=d.val_every)
-    t.add_argument("--save-every", type=int, default=d.save_every)
-    t.add_argument("--seed", type=int, default=d.seed)
-    t.add_argument("--data-seed", type=int, default=d.data_seed)
-    t.add_argument("--out", default=None, help="run directory (default runs/train/SCENARIO)")
+    t.add_argument(
+        "--roles",
+        type=role_list,
+        default=",".join(d.roles),
+        help=f"comma-separated from {', '.join(ALL_ROLES)}, or all",
+    )
+    t.add_argument("--iterations", type=positive_int, default=d.iterations, help="optimiser steps per EDLKF")
+    t.add_argument("--batch-size", type=positive_int, default=d.batch_size, help="windows per step")
+    t.add_argument("--lr", type=positive_float, default=d.lr, help="Adam learning rate")
+    t.add_argument(
+        "--weight-decay", type=non_negative_float, default=d.weight_decay, help="Adam weight decay"
+    )
+    t.add_argument("--clip", type=positive_float, default=d.clip, help="gradient-norm clipping threshold")
+    t.add_argument("--window", type=positive_int, default=d.window, help="frames per window T")
+    t.add_argument(
+        "--val-fraction", type=open_fraction, default=d.val_fraction, help="share of subtrain tracks held out"
+    )
+    t.add_argument(
+        "--val-every", type=positive_int, default=d.val_every, help="iterations between validations"
+    )
+    t.add_argument(
+        "--save-every", type=positive_int, default=d.save_every, help="iterations between resumable states"
+    )
+    t.add_argument(
+        "--seed", type=non_negative_int, default=d.seed, help="weight init, batch order, val split"
+    )
+    t.add_argument("--data-seed", type=non_negative_int, default=d.data_seed, help="windows dataset seed")
+    t.add_argument("--out", type=output_dir, default=None, help="run directory; default: runs/train/SCENARIO")
     t.add_argument("--resume", action="store_true", help="continue from ROLE.state checkpoints")
-    t.add_argument("--jobs", type=int, default=d.jobs, help="roles trained in parallel processes")
-    t.add_argument("--threads", type=int, default=d.threads, help="torch threads per process (≤ 2)")
+    t.add_argument("--jobs", type=positive_int, default=d.jobs, help="roles trained in parallel processes")
     t.add_argument(
-        "--set", nargs="*", default=None, help="EDLKF config overrides, e.g. init=first missed=skip"
+        "--threads", type=thread_count, default=d.threads, help="torch threads per process (1 or 2)"
     )
-    t.add_argument("--cob-iterations", type=int, default=d.cob_iterations)
-    t.add_argument("--cob-per", default=d.cob_per, help="learned COB weights per frame or window")
+    t.add_argument(
+        "--set",
+        type=set_item,
+        nargs="*",
+        default=None,
+        help="EDLKF config overrides, e.g. init=first missed=skip; default: none",
+    )
+    t.add_argument(
+        "--cob-iterations", type=positive_int, default=d.cob_iterations, help="optimiser steps of the COB"
+    )
+    t.add_argument(
+        "--cob-per",
+        default=d.cob_per,
+        choices=("frame", "window"),
+        help="learned COB weights per frame or window",
+    )
     t.add_argument("--ship", action="store_true", help="copy the best weights into agents/weights/")
-    t.add_argument("--no-progress", action="store_true")
-    t.add_argument("--max-windows", type=int, default=None)
-    t.add_argument("--n-tracks", type=int, default=None, help="linear-gaussian tracks per split")
+    t.add_argument("--no-progress", action="store_true", help="no progress bars")
+    t.add_argument(
+        "--max-windows", type=positive_int, default=None, help="use only N training windows; default: all"
+    )
+    t.add_argument(
+        "--n-tracks", type=positive_int, default=None, help="linear-gaussian tracks per split; default: 2000"
+    )
     t.add_argument(
         "--detections",
         default=None,
@@ -132,11 +212,15 @@ def add_cli(subparsers: Any) -> None:
         "kitti-pointrcnn reads its own by default",
     )
     t.add_argument(
-        "--sequences", type=int, nargs="+", default=None, help="training sequences; default: subtrain"
+        "--sequences",
+        type=non_negative_int,
+        nargs="+",
+        default=None,
+        help="training sequences; default: subtrain",
     )
     t.add_argument(
         "--val-sequences",
-        type=int,
+        type=non_negative_int,
         nargs="+",
         default=None,
         help="validate on these sequences, held out of training; default: --val-fraction of the tracks",
@@ -150,19 +234,18 @@ def add_cli(subparsers: Any) -> None:
     )
     t.set_defaults(func=_train_cmd)
     s = subparsers.add_parser("ship-weights", help="copy a training run's best weights into agents/weights/")
-    s.add_argument("--run", required=True, help="training run directory")
-    s.add_argument("--scenario", required=True)
-    s.add_argument("--roles", default="all")
+    s.add_argument("--run", type=existing_dir, required=True, help="training run directory")
+    s.add_argument("--scenario", required=True, choices=scenarios, help="scenario the run was trained on")
+    s.add_argument("--roles", type=role_list, default="all", help="roles to ship (comma-separated, or all)")
     s.set_defaults(func=_ship_cmd)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     """``python -m train.supervised …`` (what torchrun launches): the ``train`` subcommand's options."""
-    p = argparse.ArgumentParser(prog="python -m train.supervised")
+    p = KalposeParser(prog="python -m train.supervised")
     sub = p.add_subparsers(dest="command")
     add_cli(sub)
     argv = list(sys.argv[1:] if argv is None else argv)
     if not argv or argv[0] not in ("train", "ship-weights"):
         argv = ["train", *argv]
-    ns = p.parse_args(argv)
-    return int(ns.func(ns))
+    return run_main(p, argv)
