@@ -24,6 +24,9 @@ batched tensors straight from the windows dataset (never steps the env).
   ``Generator`` seeded by ``--seed``.
 * ``--jobs 2`` trains two roles at once in two processes (one thread each: the 2-core machine's
   fastest way, since one EDLKF step is many tiny ops that a second thread does not speed up).
+* SIGTERM or ^C stops a run between two optimiser steps, after saving every role's resumable
+  state; ``--jobs`` workers stop with it (and on their own if the parent dies), so the run
+  directory is always complete and ``--resume`` continues it (:mod:`~train.supervised.stop`).
 * DDP: ``torchrun --nproc_per_node=2 -m train.supervised --scenario ...`` (gloo on CPU) splits
   each batch of 128 over the ranks with a ``DistributedSampler``; gradients are averaged, so every
   rank holds the same weights; rank 0 logs and saves.
@@ -43,6 +46,8 @@ Where each part lives (each module imports only those above it in this list):
   shipping the best checkpoints.
 * :mod:`~train.supervised.loop` — one EDLKF role: optimiser, iterations, validation, best checkpoint.
 * :mod:`~train.supervised.cob` — the learned COB on the frozen branches.
+* :mod:`~train.supervised.stop` — stopping cleanly on SIGTERM / ^C / the parent's death, and the
+  ``--jobs`` worker processes that stop with the parent.
 * :mod:`~train.supervised.run` — one run: the roles in order, in processes or on DDP ranks, then
   the COB, ``summary.json`` and shipping.
 
@@ -57,6 +62,7 @@ from train.supervised.ddp import distributed
 from train.supervised.loop import mean_loss, train_edlkf
 from train.supervised.run import ddp_spawn, run_launched, run_training
 from train.supervised.run_dir import LOG_FIELDS, RunDir, load_state, save_state, ship_weights
+from train.supervised.stop import StopFlag, TrainingInterrupted
 
 __all__ = [
     "ALL_ROLES",
@@ -68,7 +74,9 @@ __all__ = [
     "Batchable",
     "RoleSpec",
     "RunDir",
+    "StopFlag",
     "TrainArgs",
+    "TrainingInterrupted",
     "ddp_spawn",
     "distributed",
     "load_state",

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -59,8 +60,12 @@ def train_edlkf(
     train_ds: WindowsDataset,
     val_ds: WindowsDataset,
     position: int = 0,
+    should_stop: Callable[[], bool] | None = None,
 ) -> dict[str, Any]:
-    """Train one EDLKF role; the best checkpoint (by validation loss) ends in ``RUN/ROLE``."""
+    """Train one EDLKF role; the best checkpoint (by validation loss) ends in ``RUN/ROLE``.
+
+    ``should_stop`` is asked after every optimiser step; once it answers true the resumable state
+    is saved and the role returns early (a SIGTERM: :mod:`train.supervised.stop`)."""
     rank, world = distributed()
     if args.batch_size % world:
         raise ValueError(f"batch size {args.batch_size} must be divisible by the world size {world}")
@@ -138,6 +143,7 @@ def train_edlkf(
             if rank == 0:
                 run.write_log(role, rows)
         stop = args.stop_after is not None and done >= args.stop_after
+        stop = stop or (should_stop is not None and should_stop())  # SIGTERM: save the state, stop
         if rank == 0 and (done % args.save_every == 0 or done == args.iterations or stop):
             save_state(
                 state_path,

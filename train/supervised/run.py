@@ -11,9 +11,10 @@ in-process gloo ranks.
 from __future__ import annotations
 
 import os
+import signal
 import time
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, replace
+from pathlib import Path
 from typing import Any
 
 import torch
@@ -26,16 +27,44 @@ from train.supervised.data import train_val_windows
 from train.supervised.ddp import distributed, join_torchrun_group, leave_group
 from train.supervised.loop import train_edlkf
 from train.supervised.run_dir import RunDir, ship_weights
+from train.supervised.stop import StopFlag, TrainingInterrupted, run_in_processes, stop_on_signals
 
 
-def _role_worker(role: str, args: TrainArgs, position: int) -> dict[str, Any]:
+def _role_worker(role: str, args: TrainArgs, position: int, stop: StopFlag) -> dict[str, Any]:
     torch.set_num_threads(max(1, min(2, args.threads)))
     _, train_ds, val_ds = train_val_windows(args)
-    return train_edlkf(role, args, train_ds, val_ds, position=position)
+    return train_edlkf(role, args, train_ds, val_ds, position=position, should_stop=stop)
 
 
-def run_training(args: TrainArgs) -> dict[str, Any]:
-    """Train ``args.roles`` for ``args.scenario``; returns (and writes) ``summary.json``."""
+def run_training(args: TrainArgs, stop: StopFlag | None = None) -> dict[str, Any]:
+    """Train ``args.roles`` for ``args.scenario``; returns (and writes) ``summary.json``.
+
+    SIGTERM or ^C (or ``stop`` set by the caller) stops the run between two optimiser steps after
+    saving every role's resumable state, and stops the ``--jobs`` workers with it
+    (:mod:`train.supervised.stop`); it then raises :class:`TrainingInterrupted`. Under DDP the
+    signals keep their default action (a rank stopping alone would hang the others).
+    """
+    flag = stop if stop is not None else StopFlag()
+    if distributed()[1] > 1:
+        return _run_training(args, flag)
+    with stop_on_signals(flag):
+        return _run_training(args, flag)
+
+
+def _interrupted(flag: StopFlag, out: Path, roles: list[str]) -> TrainingInterrupted:
+    signum = flag.signum or signal.SIGTERM
+    try:
+        name = signal.Signals(signum).name
+    except ValueError:
+        name = f"signal {signum}"
+    return TrainingInterrupted(
+        signum,
+        f"{name}: training of {', '.join(roles)} stopped between two steps; every worker has stopped "
+        f"and the resumable state is saved in {out} (continue with --resume)",
+    )
+
+
+def _run_training(args: TrainArgs, flag: StopFlag) -> dict[str, Any]:
     unknown = [r for r in args.roles if r not in ALL_ROLES]
     if unknown:
         raise ValueError(f"unknown role(s) {', '.join(unknown)}; valid: {', '.join(ALL_ROLES)}, all")
@@ -48,15 +77,14 @@ def run_training(args: TrainArgs) -> dict[str, Any]:
     nets = [r for r in args.roles if r != COB_ROLE]
     results: dict[str, Any] = {}
     if args.jobs > 1 and world == 1 and len(nets) > 1:
-        import multiprocessing as mp
-
-        with ProcessPoolExecutor(max_workers=args.jobs, mp_context=mp.get_context("spawn")) as pool:
-            futs = {r: pool.submit(_role_worker, r, args, i % args.jobs) for i, r in enumerate(nets)}
-            for r, f in futs.items():
-                results[r] = f.result()
+        results.update(run_in_processes(_role_worker, nets, args, args.jobs, flag))
     else:
         for r in nets:
-            results[r] = train_edlkf(r, args, train_ds, val_ds)
+            if flag():
+                break
+            results[r] = train_edlkf(r, args, train_ds, val_ds, should_stop=flag)
+    if flag():
+        raise _interrupted(flag, out, nets)
     if args.stop_after is None and COB_ROLE in args.roles:
         results[COB_ROLE] = train_cob(args, train_ds, val_ds)
     summary = {

@@ -16,6 +16,7 @@ pickle) and :mod:`kalpose_env.atomic`.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -68,7 +69,14 @@ class RunDir:
 def save_state(
     path: Path, model: EDLKF, opt: torch.optim.Optimizer, iteration: int, info: dict[str, Any]
 ) -> None:
-    """The resumable training state: weights, Adam moments and step, iteration and log."""
+    """The resumable training state: weights, Adam moments and step, iteration and log.
+
+    A ``best_val`` of ``inf`` (no validation yet: a state saved, or a run stopped, before the first
+    one) is stored as ``null``, since artefacts hold finite numbers only; :func:`load_state` reads
+    it back as ``inf``."""
+    info = dict(info)
+    if "best_val" in info and not math.isfinite(float(info["best_val"])):
+        info["best_val"] = None
     tensors: dict[str, Tensor] = {f"model.{k}": v for k, v in model.state_dict().items()}
     params = list(model.parameters())
     for i, p in enumerate(params):
@@ -94,6 +102,8 @@ def save_state(
 def load_state(path: Path, model: EDLKF, opt: torch.optim.Optimizer) -> dict[str, Any]:
     """Restore what :func:`save_state` wrote into ``model`` and ``opt``; returns the meta."""
     tensors, meta = load_tensors(path, kind="train-state")
+    if "best_val" in meta and meta["best_val"] is None:
+        meta["best_val"] = math.inf
     if meta.get("config") != model.config.to_dict():
         raise CheckpointError(f"{path}: saved with another EDLKF config; cannot resume")
     load_state_into(model, {k: v for k, v in tensors.items() if k.startswith("model.")}, str(path), "model.")
