@@ -191,7 +191,9 @@ def _demo(ns: argparse.Namespace) -> int:
 
 
 def _debug(ns: argparse.Namespace) -> int:
-    from train.debug import debug_window
+    from rich.console import Console
+
+    from train.debug import debug_window, report
     from train.evaluate import CompareArgs, scenario_windows, weights_kwargs
 
     args = CompareArgs(
@@ -200,22 +202,26 @@ def _debug(ns: argparse.Namespace) -> int:
     run_kw = weights_kwargs(ns.weights, ns.scenario) if ns.agent != "raw" else {}
     ds = scenario_windows(args)
     train = scenario_windows(args, split="subtrain") if ns.agent != "raw" else None
-    debug_window(
+    result = debug_window(
         ds,
         ns.window,
         ns.agent,
         ns.plot,
+        direction=ns.direction,
         scenario=ns.scenario,
         train=train,
         model=ds.model,
         seed=ns.seed,
         **run_kw,
     )
+    console = Console()  # the terminal's width (COLUMNS, else 80 when not a terminal)
+    for part in report(result):
+        console.print(part)
     return 0
 
 
 def _fit_kf(ns: argparse.Namespace, rest: Sequence[str]) -> int:
-    from agents.kalman.fit import main as fit_main
+    from agents.kalman.fit_cli import main as fit_main
 
     return int(fit_main([ns.scenario, *rest]))
 
@@ -343,6 +349,13 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--scenario", default="synthetic-mono", choices=scenarios, help="windows to pick from")
     g.add_argument("--window", type=non_negative_int, default=0, help="window index in the scenario's split")
     g.add_argument("--agent", type=one_name(agent_names, "agent"), default="kf-cv-tuned", help="agent name")
+    g.add_argument(
+        "--direction",
+        choices=("forward", "backward"),
+        default=None,
+        help="stream direction of a filter that takes either (Kalman filters, raw, RL tuners); "
+        "default: the agent's own (forward for those)",
+    )
     g.add_argument("--split", default=None, help="split of the window; default: the scenario's")
     g.add_argument("--detections", default=None, help="directory of KITTI result files (file scenarios)")
     g.add_argument(

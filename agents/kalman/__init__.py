@@ -13,7 +13,8 @@ The modules, in import order (each imports only the ones above it):
 * :mod:`agents.kalman.estimate` — ``estimate_poses``: the pose output of a filter or smoother.
 * :mod:`agents.kalman.models` — CV / CA motion models, :class:`KFNoise`, ``make_spec``.
 * :mod:`agents.kalman.params` — :class:`FitSettings` and the stored fits (``load_tuned``).
-* :mod:`agents.kalman.fit` — noise fitting (ML, paper loss), ``fit_and_store`` and its CLI.
+* :mod:`agents.kalman.fit` — noise fitting (ML, paper loss); :mod:`agents.kalman.fit_cli` —
+  ``fit_and_store`` and its CLI.
 * :mod:`agents.kalman.agent` — the agents ``kf-cv``, ``kf-ca``, ``rts-cv``, ``kf-cv-tuned``,
   ``rts-cv-tuned``, ``kf-true``, ``rts-true`` (registered on import).
 * :mod:`agents.kalman.fastfit` — the same noise fits with exact (autograd) gradients, reused by
@@ -31,7 +32,8 @@ from agents.kalman.agent import KalmanAgent, make_model_based, make_true, make_t
 from agents.kalman.equations import UpdateResult, kf_predict, kf_step, kf_update
 from agents.kalman.estimate import estimate_poses
 from agents.kalman.filter import FilterResult, kf_filter, spec_step
-from agents.kalman.fit import fit_and_store, fit_noise
+from agents.kalman.fit import fit_noise
+from agents.kalman.fit_cli import fit_and_store
 from agents.kalman.models import KFNoise, MotionModel, make_spec, spec_from_linear_gaussian
 from agents.kalman.params import FitSettings, load_tuned
 from agents.kalman.smoother import SmoothResult, rts_smooth

@@ -1,5 +1,5 @@
 """``python -m agents.kalman SCENARIO [--models cv ca] ...``: refit and store the KF noise."""
 
-from agents.kalman.fit import main
+from agents.kalman.fit_cli import main
 
 raise SystemExit(main())

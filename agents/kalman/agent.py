@@ -285,7 +285,7 @@ def make_tuned(
         return KalmanAgent(spec_for(fit.noise, s), smoother=smoother)
     warnings.warn(
         f"no stored {model_name}/{obj} noise for scenario {sc!r} and no train= windows: "
-        "using the generic noise (run agents.kalman.fit.fit_and_store)",
+        "using the generic noise (run agents.kalman.fit_cli.fit_and_store)",
         stacklevel=2,
     )
     nz = MONO_NOISE if s.depth_dependent else FIXED_NOISE

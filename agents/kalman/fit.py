@@ -19,22 +19,17 @@ the paper loss is scored on the estimates moved back into the camera frame. Stor
 
 The fitted values are stored in ``agents/params/kf_tuned.json`` (:mod:`agents.kalman.params`).
 Regenerate them with ``python -m agents.kalman linear-gaussian --models cv ca`` (or
-:func:`fit_and_store`). ``kalpose fit-kf SCENARIO`` is the same command line; it fits with exact
-gradients by default (``--method fast``, :mod:`agents.kalman.fastfit`, a progress line every 10
-iterations) and ``--method scipy`` runs the searches above. A user's detections:
+:func:`agents.kalman.fit_cli.fit_and_store`). ``kalpose fit-kf SCENARIO`` is the same command
+line; it fits with exact gradients by default (``--method fast``, :mod:`agents.kalman.fastfit`, a
+progress line every 10 iterations) and ``--method scipy`` runs the searches above. A user's detections:
 ``kalpose fit-kf kitti-file --detections DIR [--sequences …] --out RUN`` fits on those files and
 writes ``RUN/kf_tuned.json``, which ``kalpose compare / debug / smooth --weights RUN`` read.
 """
 
 from __future__ import annotations
 
-import argparse
-import json
-import logging
-import os
 import time
-from collections.abc import Sequence
-from typing import Any, Final
+from typing import Final
 
 import numpy as np
 import numpy.typing as npt
@@ -44,22 +39,18 @@ from agents.kalman.estimate import estimate_poses, pose_fallback
 from agents.kalman.filter import kf_filter
 from agents.kalman.models import FIXED_NOISE, MONO_NOISE, KFNoise
 from agents.kalman.params import (
-    PARAMS_PATH,
     FitResult,
     FitSettings,
-    default_settings,
-    frame_key,
     spec_for,
-    store_fit,
 )
-from kalpose_env.ego import check_frame, poses_to_camera, poses_to_world, relative_to_first
+from kalpose_env.ego import poses_to_camera, poses_to_world, relative_to_first
 from kalpose_env.geometry import POSE_DIM
 from kalpose_env.metrics import paper_loss
-from kalpose_env.windows import scenario_windows
 
 FloatArray = npt.NDArray[np.float64]
 OBJECTIVES: Final[tuple[str, ...]] = ("ml", "paper-kf", "paper-rts")
-#: How :func:`fit_and_store` searches: ``scipy`` (this module) or ``fast`` (exact gradients).
+#: How :func:`agents.kalman.fit_cli.fit_and_store` searches: ``scipy`` (this module) or ``fast``
+#: (exact gradients).
 FIT_METHODS: Final[tuple[str, ...]] = ("scipy", "fast")
 #: File name of the fits in a run directory (``--out RUN``; ``--weights RUN`` reads it).
 RUN_PARAMS_NAME: Final[str] = "kf_tuned.json"
@@ -225,136 +216,3 @@ def fit_noise(
     return FitResult(
         noise, settings, objective, float(res.fun), int(res.nfev), len(z), z.shape[1], wall, maxiter
     )
-
-
-def fit_and_store(
-    scenario: str,
-    models: Sequence[str] = ("cv",),
-    objectives: Sequence[str] = OBJECTIVES,
-    *,
-    seed: int = 0,
-    max_windows: int | None = 2000,
-    maxiter: int = 200,
-    path: str | os.PathLike[str] = PARAMS_PATH,
-    frame: str = "camera",
-    method: str = "scipy",
-    **options: Any,
-) -> dict[str, dict[str, FitResult]]:
-    """Fit the noise of each model × objective on the scenario's ``subtrain`` split and store it.
-
-    ``max_windows`` subsamples the training windows (evenly, deterministic) to bound the time;
-    ``frame="world"`` fits the world-frame filter (stored under ``SCENARIO@world``);
-    ``method``: ``"scipy"`` (:func:`fit_noise`) or ``"fast"`` (exact gradients,
-    :func:`agents.kalman.fastfit.fit_noise_fast`; camera frame only); ``options`` go to
-    :func:`~kalpose_env.windows.scenario_windows` (``detections``, ``sequences``, ``kitti_root`` …).
-
-    Raises:
-        ValueError: an unknown method, ``fast`` in the world frame, or training windows without a
-            single detected frame (a fit on missed frames would only return its start).
-        FileNotFoundError: a detections directory without the file of a training sequence.
-    """
-    check_frame(frame)
-    if method not in FIT_METHODS:
-        raise ValueError(f"unknown fit method {method!r}; valid: {', '.join(FIT_METHODS)}")
-    if method == "fast" and frame != "camera":
-        raise ValueError("the fast fit runs the camera-frame filter only; use method 'scipy' for frame world")
-    ds = scenario_windows(scenario, "subtrain", seed=seed, **options).spread(max_windows)
-    meas, det, gt = ds.meas, ds.detected, ds.gt
-    if not np.asarray(det).any():
-        raise ValueError(
-            f"the subtrain windows of {scenario!r} hold no detected frame: nothing to fit the noise to"
-        )
-    poses = ds.T_world_cam if frame == "world" else None
-    out: dict[str, dict[str, FitResult]] = {}
-    for model in models:
-        settings = default_settings(scenario, model)
-        if method == "fast":
-            from agents.kalman.fastfit import fit_noise_fast  # fastfit imports this module
-
-            ml = fit_noise_fast(meas, det, gt, settings, objective="ml", maxiter=maxiter)
-        else:
-            ml = fit_noise(meas, det, gt, settings, objective="ml", maxiter=maxiter, T_world_cam=poses)
-        out[model] = {}
-        for obj in objectives:
-            if obj == "ml":
-                fit = ml
-            elif method == "fast":
-                fit = fit_noise_fast(meas, det, gt, settings, objective=obj, init=ml.noise, maxiter=maxiter)
-            else:
-                fit = fit_noise(
-                    meas, det, gt, settings, objective=obj, init=ml.noise, maxiter=maxiter, T_world_cam=poses
-                )
-            store_fit(frame_key(scenario, frame), fit, split="subtrain", seed=seed, path=path)
-            out[model][obj] = fit
-    return out
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    """CLI: ``python -m agents.kalman SCENARIO [--models cv ca] [--objectives ...]`` (= ``kalpose
-    fit-kf``); ``--detections DIR`` fits on a directory of result files, ``--out RUN`` stores the
-    fits in ``RUN/kf_tuned.json`` instead of the shipped file."""
-    ap = argparse.ArgumentParser(prog="kalpose fit-kf", description=__doc__.split("\n")[0])
-    ap.add_argument("scenario")
-    ap.add_argument("--models", nargs="+", default=["cv"])
-    ap.add_argument("--objectives", nargs="+", default=list(OBJECTIVES))
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--max-windows", type=int, default=2000)
-    ap.add_argument("--maxiter", type=int, default=200)
-    ap.add_argument("--path", default=None, help=f"fits file to merge into (default {PARAMS_PATH})")
-    ap.add_argument("--out", default=None, help=f"run directory: store the fits in OUT/{RUN_PARAMS_NAME}")
-    ap.add_argument(
-        "--frame", default="camera", choices=("camera", "world"), help="fit the camera- or world-frame filter"
-    )
-    ap.add_argument(
-        "--method",
-        default="fast",
-        choices=FIT_METHODS,
-        help="fast: exact gradients (default, camera frame); scipy: finite differences / Nelder-Mead",
-    )
-    ap.add_argument("--detections", default=None, help="directory of KITTI result files (file scenarios)")
-    ap.add_argument("--sequences", type=int, nargs="+", default=None, help="training sequences")
-    ap.add_argument("--kitti-root", default=None, help="KITTI tracking root (or KALPOSE_KITTI_ROOT)")
-    a = ap.parse_args(argv)
-    if a.out is not None and a.path is not None:
-        ap.error("give --out RUN or --path FILE, not both")
-    path = os.path.join(a.out, RUN_PARAMS_NAME) if a.out is not None else (a.path or str(PARAMS_PATH))
-    if not logging.getLogger().handlers:
-        logging.basicConfig(level=logging.INFO, format="%(message)s")
-    options: dict[str, Any] = {}
-    if a.detections is not None:
-        options["detections"] = a.detections
-    if a.sequences is not None:
-        options["sequences"] = a.sequences
-    if a.kitti_root is not None:
-        options["kitti_root"] = a.kitti_root
-    res = fit_and_store(
-        a.scenario,
-        a.models,
-        a.objectives,
-        seed=a.seed,
-        max_windows=a.max_windows,
-        maxiter=a.maxiter,
-        path=path,
-        frame=a.frame,
-        method=a.method,
-        **options,
-    )
-    print(f"stored the {a.scenario} fits in {path}")
-    for model, fits in res.items():
-        for obj, fit in fits.items():
-            print(
-                json.dumps(
-                    {
-                        "model": model,
-                        "objective": obj,
-                        "value": fit.value,
-                        "n_eval": fit.n_eval,
-                        "noise": fit.noise.to_dict(),
-                    }
-                )
-            )
-    return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())
