@@ -19,6 +19,11 @@ Arrays (N windows, T frames):
                              for a source without ego motion; :mod:`kalpose_env.ego`)
 ``sequence``    (N,)         sequence index;  ``track`` (N,) track id;  ``first_frame`` (N,)
 =============== ============ =========================================================
+
+Why this file is long: it is the one data path's entry point — the dataset class, the cutting of
+tracks into windows, the option/sequence checks every builder shares, the scenario table and the
+build cache — and about twenty modules import these names from here; the scenario table is the
+part to move out (to ``kalpose_env/scenarios.py``) when it grows again.
 """
 
 from __future__ import annotations
