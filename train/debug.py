@@ -1,11 +1,19 @@
-"""``kalpose debug``: one window, step by step, for the forward and backward branch of an agent.
+"""``kalpose debug``: one window, step by step, as the agent runs it.
 
-Prints a per-step table (measurement, prior, innovation, gain diagonal, posterior, ground truth,
-error) for each branch, says which branch the COB kept and why, and optionally writes one figure
-of the window: bird's-eye view, error per step, gain magnitudes.
+The per-step table shows measurement, prior, innovation, gain diagonal, posterior, ground truth
+and error. What is tabled is what the agent does:
 
-Bidirectional agents expose ``debug_branches() -> (forward_agent, backward_agent, cob)``; any other
-agent is run as its own forward and backward branch and combined with the paper's empirical COB.
+* a **bidirectional** agent (DeepKalPose: it has ``debug_branches() -> (forward agent, backward
+  agent, COB)``) gets one table per branch, the branch its COB kept and why, and the error of
+  each branch and of the combination;
+* any **other** agent gets one table, in its own direction: a one-branch EDLKF runs the way it
+  was trained (``edlkf-backward`` on the reversed window), a filter that takes either direction
+  (Kalman filters and smoothers, ``raw``, the RL tuners) runs forward unless ``direction`` says
+  otherwise; no backward branch or COB is invented for it.
+
+:func:`debug_window` computes and returns all of it (nothing is printed: the CLI prints
+:func:`report`); :func:`plot_window` draws one figure of the window: bird's-eye view (equal axis
+scales), error per step, gain magnitudes.
 """
 
 from __future__ import annotations
@@ -16,12 +24,11 @@ from typing import Any
 
 import numpy as np
 import numpy.typing as npt
-from rich.console import Console
 from rich.table import Table
 
 from agents import make_agent
 from agents.base import Agent
-from kalpose_env.cob import CobFn, empirical_cob, end_depths
+from kalpose_env.cob import CobFn, end_depths
 from kalpose_env.geometry import TRANSLATION, YAW, X, Z
 from kalpose_env.windows import WindowsDataset
 
@@ -29,19 +36,31 @@ Trace = dict[str, npt.NDArray[Any]]
 
 
 def branch_traces(agent: Agent, ds: WindowsDataset) -> tuple[Trace, Trace, CobFn]:
-    """Traces of the forward and backward branch (stream order) and the COB that combines them."""
+    """Traces of the forward and backward branch (stream order) of a bidirectional agent and the
+    COB that combines them; ValueError for an agent without ``debug_branches``."""
     branches = getattr(agent, "debug_branches", None)
-    if callable(branches):
-        fwd_agent, bwd_agent, cob = branches()
-    else:
-        fwd_agent, bwd_agent, cob = agent, agent, empirical_cob
+    if not callable(branches):
+        raise ValueError(f"{type(agent).__name__} is not bidirectional (no debug_branches)")
+    fwd_agent, bwd_agent, cob = branches()
     return fwd_agent.trace(ds, "forward"), bwd_agent.trace(ds, "backward"), cob
+
+
+def agent_direction(agent: Agent, requested: str | None = None) -> str:
+    """The direction a one-direction agent runs in: its own ``branch`` (one-branch EDLKF agents),
+    else ``requested`` or forward. A request against the agent's own branch is refused."""
+    own = getattr(agent, "branch", None)
+    if own is not None and requested is not None and requested != own:
+        raise ValueError(
+            f"{agent.name} runs {own} only; --direction {requested} would run it on a stream it "
+            "was not trained for"
+        )
+    return str(own or requested or "forward")
 
 
 def _vec(v: npt.NDArray[Any]) -> str:
     if np.all(np.isnan(v)):
         return "–"
-    return ",".join(f"{x:.2f}" for x in v[:3]) + f",{np.degrees(v[3]):.1f}°"
+    return " ".join(f"{x:.2f}" for x in v[:3]) + f" {np.degrees(v[3]):.1f}°"
 
 
 def branch_table(tr: Trace, title: str) -> Table:
@@ -60,12 +79,12 @@ def branch_table(tr: Trace, title: str) -> Table:
         "err m",
         "err °",
     ):
-        t.add_column(col, justify="right")
+        t.add_column(col, justify="right", overflow="fold")
     nan4 = np.full(4, np.nan)
     for k in range(tr["posterior"].shape[1]):
         det = bool(tr["detected"][0, k])
         gain = tr.get("gain")
-        g = "–" if gain is None else ",".join(f"{x:.2f}" for x in np.diag(gain[0, k]))
+        g = "–" if gain is None else " ".join(f"{x:.2f}" for x in np.diag(gain[0, k]))
         err = tr["error"][0, k]
         t.add_row(
             str(k),
@@ -98,45 +117,98 @@ def debug_window(
     ds: WindowsDataset,
     index: int,
     agent_name: str,
-    plot: str | None = None,
-    console: Console | None = None,
+    plot: str | Path | None = None,
+    direction: str | None = None,
     **agent_kwargs: Any,
 ) -> dict[str, Any]:
-    """Print the step tables of window ``index`` and return the traces and the COB choice."""
+    """The traces of window ``index`` as ``agent_name`` runs it (module doc), nothing printed.
+
+    Returns ``branches`` (name → trace in that branch's stream order), ``estimate`` (1, T, 4) in
+    forward time (the COB's combination for a bidirectional agent), ``errors`` (mean translation
+    error per branch, and ``COB``), and for a bidirectional agent ``choice`` (the weight of the
+    backward branch) and ``cob_reason``; plus ``header`` and ``plot`` (the PNG written, if any).
+    """
     if not 0 <= index < ds.n_windows:
         raise ValueError(f"--window must be in [0, {ds.n_windows}), got {index}")
-    console = console or Console(width=200)
     one = ds.subset([index])
     agent = make_agent(agent_name, **agent_kwargs)
-    fwd, bwd, cob = branch_traces(agent, one)
-    fwd_est = fwd["posterior"]
-    bwd_est = np.ascontiguousarray(bwd["posterior"][:, ::-1])
-    combined, choice = cob(fwd_est, bwd_est, one.meas, one.detected)
+    out: dict[str, Any] = {"agent": agent_name}
+    forward_time: dict[str, npt.NDArray[np.float64]] = {}
+    if callable(getattr(agent, "debug_branches", None)):
+        if direction is not None:
+            raise ValueError(f"{agent_name} runs both directions and combines them; drop --direction")
+        fwd, bwd, cob = branch_traces(agent, one)
+        out["branches"] = {"forward": fwd, "backward": bwd}
+        forward_time["forward"] = fwd["posterior"]
+        forward_time["backward"] = np.ascontiguousarray(bwd["posterior"][:, ::-1])
+        combined, choice = cob(forward_time["forward"], forward_time["backward"], one.meas, one.detected)
+        forward_time["COB"] = combined
+        out["choice"] = float(choice[0])
+        out["cob_reason"] = cob_reason(one, float(choice[0]))
+        out["estimate"] = combined
+    else:
+        way = agent_direction(agent, direction)
+        tr = agent.trace(one, way)  # type: ignore[arg-type]
+        out["branches"] = {way: tr}
+        est = tr["posterior"] if way == "forward" else np.ascontiguousarray(tr["posterior"][:, ::-1])
+        forward_time[way] = est
+        out["estimate"] = est
+    out["errors"] = {
+        name: float(np.linalg.norm(e[0][..., TRANSLATION] - one.gt[0][..., TRANSLATION], axis=-1).mean())
+        for name, e in forward_time.items()
+    }
     ids = one.ids(0)
-    console.print(
-        f"[bold]{agent_name}[/] on window {index}: {ids['source']} sequence {ids['sequence']} track "
+    out["header"] = (
+        f"{agent_name} on window {index}: {ids['source']} sequence {ids['sequence']} track "
         f"{ids['track']} frames {ids['first_frame']}–{ids['first_frame'] + one.window - 1}, "
         f"{int(one.detected.sum())}/{one.window} detected, "
         f"depth {one.depth.min():.1f}–{one.depth.max():.1f} m"
     )
-    console.print(branch_table(fwd, "forward branch (k = frame)"))
-    console.print(branch_table(bwd, "backward branch (k = T-1-frame)"))
-    console.print(cob_reason(one, float(choice[0])))
-    errs = {
-        name: float(np.linalg.norm(e[0][..., TRANSLATION] - one.gt[0][..., TRANSLATION], axis=-1).mean())
-        for name, e in (("forward", fwd_est), ("backward", bwd_est), ("COB", combined))
-    }
-    console.print("mean translation error: " + ", ".join(f"{k} {v:.2f} m" for k, v in errs.items()))
     if plot:
-        plot_window(one, fwd, bwd, combined, Path(plot), title=f"{agent_name} · window {index}")
-        console.print(f"wrote {plot}")
-    return {"forward": fwd, "backward": bwd, "combined": combined, "choice": float(choice[0]), "errors": errs}
+        out["plot"] = plot_window(
+            one, out["branches"], forward_time, Path(plot), title=f"{agent_name} · window {index}"
+        )
+    return out
+
+
+def report(result: dict[str, Any]) -> list[Any]:
+    """What ``kalpose debug`` prints for a :func:`debug_window` result: rich renderables in order."""
+    parts: list[Any] = [result["header"]]
+    for name, tr in result["branches"].items():
+        order = "k = frame" if name == "forward" else "k = T-1-frame"
+        title = f"{name} branch ({order})" if "choice" in result else f"{result['agent']}, {name} ({order})"
+        parts.append(branch_table(tr, title))
+    if "cob_reason" in result:
+        parts.append(result["cob_reason"])
+    parts.append(
+        "mean translation error: " + ", ".join(f"{k} {v:.2f} m" for k, v in result["errors"].items())
+    )
+    if "plot" in result:
+        parts.append(f"wrote {result['plot']}")
+    return parts
+
+
+#: Line styles of the estimates in :func:`plot_window` (the COB on top, thick and dashed).
+STYLES: dict[str, dict[str, Any]] = {
+    "forward": {"color": "#1f77b4", "marker": "o", "ms": 3, "lw": 1.2},
+    "backward": {"color": "#ff7f0e", "marker": "s", "ms": 3, "lw": 1.2},
+    "COB": {"color": "#9467bd", "ls": "--", "lw": 2.6, "zorder": 5},
+}
+
+#: Colours of the gain components x, y, z, yaw (apart from the branch colours).
+GAIN_COLORS = ("#17becf", "#bcbd22", "#8c564b", "#e377c2")
 
 
 def plot_window(
-    ds: WindowsDataset, fwd: Trace, bwd: Trace, combined: npt.NDArray[np.float64], path: Path, title: str = ""
+    ds: WindowsDataset,
+    branches: dict[str, Trace],
+    estimates: dict[str, npt.NDArray[np.float64]],
+    path: Path,
+    title: str = "",
 ) -> Path:
-    """One figure of a window: bird's-eye view, error per step, gain magnitudes."""
+    """One figure of a window: bird's-eye view (equal scales on both axes), error per step (lower
+    is better) and gain magnitudes; ``branches`` are traces in stream order, ``estimates``
+    (1, T, 4) in forward time by label (a branch, or ``COB``). Legends sit below the panels."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -144,44 +216,53 @@ def plot_window(
 
     from kalpose_env.atomic import atomic_write_bytes
 
-    fwd_est = fwd["posterior"][0]
-    bwd_est = bwd["posterior"][0][::-1]
     gt, det = ds.gt[0], ds.detected[0]
-    fig, axes = plt.subplots(1, 3, figsize=(15, 4.5))
+    fig, axes = plt.subplots(1, 3, figsize=(16, 5.6))
     ax = axes[0]
-    ax.plot(gt[:, X], gt[:, Z], "k-", lw=2.5, label="ground truth")
-    ax.plot(ds.meas[0, det, X], ds.meas[0, det, Z], "x", color="grey", label="detections")
-    ax.plot(fwd_est[:, X], fwd_est[:, Z], "o-", ms=3, label="forward")
-    ax.plot(bwd_est[:, X], bwd_est[:, Z], "s-", ms=3, label="backward")
-    ax.plot(combined[0, :, X], combined[0, :, Z], "-", lw=2, alpha=0.6, label="COB")
+    ax.plot(gt[:, X], gt[:, Z], "k-", lw=3, alpha=0.8, label="ground truth")
+    ax.plot(ds.meas[0, det, X], ds.meas[0, det, Z], "x", color="grey", ms=7, label="detections")
+    for name, est in estimates.items():
+        style = STYLES.get(name, {"color": "#1f77b4", "marker": "o", "ms": 3, "lw": 1.2})
+        ax.plot(est[0, :, X], est[0, :, Z], label=name, **style)
+    ax.set_aspect("equal", adjustable="datalim")
     ax.set_xlabel("x (m, right)")
     ax.set_ylabel("z (m, forward)")
-    ax.set_title("bird's-eye view")
-    ax.legend(fontsize=8)
+    ax.set_title("bird's-eye view (equal scales)")
     ax.grid(alpha=0.3)
     ax = axes[1]
     k = np.arange(ds.window)
-    for name, est in (("forward", fwd_est), ("backward", bwd_est), ("COB", combined[0])):
-        ax.plot(k, np.linalg.norm(est[:, TRANSLATION] - gt[:, TRANSLATION], axis=-1), "o-", ms=3, label=name)
-    ax.plot(k[~det], np.zeros((~det).sum()), "v", color="red", label="missed")
+    for name, est in estimates.items():
+        style = STYLES.get(name, {"color": "#1f77b4", "marker": "o", "ms": 3, "lw": 1.2})
+        err = np.linalg.norm(est[0][:, TRANSLATION] - gt[:, TRANSLATION], axis=-1)
+        ax.plot(k, err, label=name, **style)
+    if (~det).any():
+        ax.plot(k[~det], np.zeros((~det).sum()), "v", color="red", ms=7, clip_on=False, label="missed frame")
+    ax.set_ylim(bottom=0)
     ax.set_xlabel("frame index in the window")
-    ax.set_ylabel("translation error (m)")
+    ax.set_ylabel("translation error (m) — lower is better")
     ax.set_title("error per step")
-    ax.legend(fontsize=8)
     ax.grid(alpha=0.3)
     ax = axes[2]
-    for name, tr, flip in (("forward", fwd, False), ("backward", bwd, True)):
+    drawn = False
+    for name, tr in branches.items():
         if "gain" not in tr:
             continue
         g = np.abs(np.diagonal(tr["gain"][0], axis1=-2, axis2=-1))
-        g = g[::-1] if flip else g
-        for j, lab in enumerate(("x", "y", "z", "yaw")):
-            ax.plot(k, g[:, j], "-" if not flip else "--", label=f"{name} K[{lab}]")
+        g = g[::-1] if name == "backward" else g
+        for j, lab in enumerate(("x", "y", "z", "yaw")):  # colour: the component; dashes: backward
+            ls = "--" if name == "backward" else "-"
+            ax.plot(k, g[:, j], ls, color=GAIN_COLORS[j], label=f"{name} K[{lab}]")
+        drawn = True
+    if not drawn:
+        ax.text(0.5, 0.5, "this agent has no gain", ha="center", va="center", transform=ax.transAxes)
     ax.set_xlabel("frame index in the window")
     ax.set_ylabel("|gain| (diagonal)")
     ax.set_title("gain magnitudes")
-    ax.legend(fontsize=7, ncol=2)
     ax.grid(alpha=0.3)
+    for ax in axes:
+        handles, labels = ax.get_legend_handles_labels()
+        if handles:
+            ax.legend(handles, labels, fontsize=8, loc="upper center", bbox_to_anchor=(0.5, -0.14), ncol=3)
     fig.suptitle(title)
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=110, bbox_inches="tight")

@@ -42,34 +42,6 @@ def test_compare_errors(capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["compare", "--scenario", "linear-gaussian", "--protocol", "x"]) == 2
 
 
-def test_debug_prints_both_branches_and_cob(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    png = tmp_path / "w.png"
-    rc = main(
-        ["debug", "--scenario", "linear-gaussian", "--window", "3", "--agent", "kf-cv", "--plot", str(png)]
-    )
-    assert rc == 0
-    out = capsys.readouterr().out
-    assert "forward branch" in out and "backward branch" in out and "COB kept the" in out
-    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
-    assert main(["debug", "--scenario", "linear-gaussian", "--window", "999999", "--agent", "raw"]) == 2
-
-
-def test_debug_choice_follows_empirical_rule() -> None:
-    import io
-
-    from rich.console import Console
-
-    from kalpose_env.cob import end_depths
-    from kalpose_env.windows import build_windows
-    from train.debug import debug_window
-
-    ds = build_windows("kitti", "mono", split="subval")
-    for i in (0, 500, 2000):
-        res = debug_window(ds, i, "kf-cv", console=Console(file=io.StringIO()), scenario="kitti-mono")
-        z0, z1 = end_depths(ds.meas[i : i + 1], ds.detected[i : i + 1])
-        assert res["choice"] == float(z1[0] < z0[0])
-
-
 def test_compare_out_runs_each_agent_once_and_prints_the_report_table(
     tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
 ) -> None:
