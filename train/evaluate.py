@@ -6,6 +6,7 @@ arrays the env streams), so all rows of a table see exactly the same windows and
 
 from __future__ import annotations
 
+import logging
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -17,6 +18,8 @@ from kalpose_env import windows
 from kalpose_env.atomic import atomic_write_json
 from kalpose_env.metrics import PROTOCOLS, evaluate
 from kalpose_env.windows import SCENARIOS, WindowsDataset
+
+logger = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -118,7 +121,7 @@ def run_compare(args: CompareArgs) -> dict[str, Any]:
         raise ValueError(f"unknown agent(s) {', '.join(unknown)}; valid agents: {', '.join(agent_names())}")
     ds = subsample(scenario_windows(args), args.windows)
     if "association" in ds.notes:
-        print(ds.notes["association"])
+        logger.info("%s", ds.notes["association"])
     train_split = "subtrain"
     train_ds: WindowsDataset | None = None
     results: dict[str, Any] = {}
@@ -162,11 +165,8 @@ def run_full_report(
     """``kalpose compare --out DIR``: both protocols, seeds of learned agents, tables 2–5, figures;
     for KITTI scenarios (unless ``ap`` is False) Table 1, the AP of raw and smoothed detections
     (:mod:`train.ap_table`, ``result["ap"]``)."""
-    from rich.console import Console
-
     from train import report
 
-    console = Console(stderr=True)
     ds = subsample(scenario_windows(args), args.windows)
     train_ds = scenario_windows(args, split="subtrain") if any(a != "raw" for a in args.agents) else None
     kwargs = {"scenario": args.scenario, "train": train_ds, "model": ds.model, "seed": args.seed}
@@ -175,7 +175,7 @@ def run_full_report(
     kwargs.update(weights_kwargs(args.weights, args.scenario))
     kwargs.update(agent_kwargs or {})
     runs = report.run_agents(
-        args.agents, ds, kwargs, train_seeds, progress=lambda n: console.print(f"  running {n} …")
+        args.agents, ds, kwargs, train_seeds, progress=lambda n: logger.info("  running %s …", n)
     )
     out_dir = Path(out)
     result: dict[str, Any] = {
@@ -198,7 +198,7 @@ def run_full_report(
 
     if ap and ap_table.applies(args.scenario):
         result["ap"] = ap_table.ap_results(
-            args, kwargs, out_dir, train_seeds, progress=lambda n: console.print(f"  {n} …")
+            args, kwargs, out_dir, train_seeds, progress=lambda n: logger.info("  %s …", n)
         )
     report.write_report(result, out_dir)
     return result
