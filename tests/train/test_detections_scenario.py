@@ -132,7 +132,7 @@ def test_fit_kf_out_run_and_compare_debug_weights(
     assert other["ared_pct"] != pytest.approx(want["ared_pct"], rel=1e-6)
     dbg = ["debug", "--scenario", "kitti-file", "--detections", str(POINTRCNN), "--split", "subtrain"]
     assert main([*dbg, "--agent", "rts-cv-tuned", "--weights", str(run), "--window", "3"]) == 0
-    assert "forward branch" in capsys.readouterr().out
+    assert "rts-cv-tuned on window 3: kitti sequence" in capsys.readouterr().out
     # a run without a fit of the scenario, a missing run, a run without the learned weights
     pr = ["compare", "--scenario", "kitti-pointrcnn", "--agents", "kf-cv-tuned", "--windows", "20"]
     assert main([*pr, "--weights", str(run)]) == 2

@@ -60,7 +60,7 @@ def test_train_on_a_directory_validates_on_held_out_sequences(
         assert res[name]["ared_pct"] == pytest.approx(want["ared_pct"], rel=1e-9)
     dbg = ["debug", *det, "--split", "subtrain", "--agent", "deepkalpose", "--weights", str(run)]
     assert main(dbg) == 0
-    assert "backward branch" in capsys.readouterr().out
+    assert "deepkalpose on window 0: kitti sequence" in capsys.readouterr().out
 
 
 def test_training_split_without_detections_is_an_error(
