@@ -14,9 +14,10 @@ known: ``rts-oracle`` is the smoother of :mod:`agents.kalman.robust_fit` given
 
 Per axis the model is then exactly the detector's: ``z_t − mean_t = p_t + std_t u_t`` with a
 unit AR(1) ``u`` (a 10⁻⁴ white share keeps the innovation variances positive). The motion prior
-(constant velocity; ``motion="ca"`` constant acceleration) and its process noise q are fitted on
-the training windows (subtrain) exactly as for ``rts-robust-tuned``, with the oracle's own error
-model. What remains is the error no window smoother can tell from motion.
+(constant velocity; ``motion="ca"`` constant acceleration), its process noise q and the mixture
+over its scale are fitted on the training windows (subtrain) exactly as for ``rts-robust-tuned``,
+with the oracle's own error model. What remains is the error no window smoother can tell from
+motion.
 
 Only this agent reads the hidden states, and only through :meth:`OracleAgent.estimate` on a
 :class:`~kalpose_env.windows.WindowsDataset` built by the simulated detector: bare measurements

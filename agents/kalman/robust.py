@@ -89,13 +89,15 @@ def motion_blocks(
 
 @dataclass(frozen=True)
 class AxisResult:
-    """Filtered and smoothed means (N, T, 4, s), the heavy-tail multipliers used (N, T) and the
-    per-axis started mask (N, T, 4)."""
+    """Filtered and smoothed means (N, T, 4, s), the heavy-tail multipliers used (N, T), the
+    per-axis started mask (N, T, 4) and each axis's innovation log-likelihood (N, 4),
+    ``Σ_t −½ (y_t² / S_t + log S_t)`` over its updates (the first frame's included)."""
 
     x: FloatArray
     xs: FloatArray | None
     mult: FloatArray
     started: BoolArray
+    loglik: FloatArray
 
 
 def axis_filter(
@@ -141,6 +143,7 @@ def axis_filter(
     st_f = np.empty((t, n, POSE_DIM), dtype=bool)
     mult = np.ones((n, t))
     p_tail = np.full(n, tail.prob if tail is not None else 0.0)
+    loglik = np.zeros((n, POSE_DIM))
     for k in range(t):
         zk, vk = z[:, k], valid[:, k]
         xp = np.einsum("aij,naj->nai", F, x)
@@ -197,6 +200,7 @@ def axis_filter(
             S = np.einsum("naj,naj->na", hP, h) + rk
         K = hP / S[..., None]  # P⁻ hᵀ / S (P⁻ symmetric)
         yk = np.where(upd, y, 0.0)
+        loglik -= 0.5 * np.where(upd, yk**2 / S + np.log(np.where(upd, S, 1.0)), 0.0)
         xn = xp + K * yk[..., None]
         if wrap_yaw:
             xn[:, YAW, 0] = wrap_angle(xn[:, YAW, 0])
@@ -227,6 +231,7 @@ def axis_filter(
                 Si = np.einsum("naj,naj->na", hPi, hi) + rk
                 Ki = hPi / Si[..., None]
                 yi = zi - np.einsum("nai,nai->na", hi, xi)
+                loglik -= 0.5 * np.where(init, yi**2 / Si + np.log(np.where(init, Si, 1.0)), 0.0)
                 xi2 = xi + Ki * yi[..., None]
                 Pi2 = Pi - Ki[..., :, None] * hPi[..., None, :]
                 Pi2 = 0.5 * (Pi2 + np.swapaxes(Pi2, -1, -2))
@@ -237,7 +242,7 @@ def axis_filter(
     xf = np.moveaxis(xs_f, 0, 1)
     stf = np.moveaxis(st_f, 0, 1)
     if not smoother:
-        return AxisResult(xf, None, mult, stf)
+        return AxisResult(xf, None, mult, stf, loglik)
     Finv = np.linalg.inv(F)
     xsm = np.empty_like(xs_f)
     xsm[t - 1] = xs_f[t - 1]
@@ -252,7 +257,7 @@ def axis_filter(
         if wrap_yaw:
             xk[:, YAW, 0] = wrap_angle(xk[:, YAW, 0])
         xsm[k] = xk
-    return AxisResult(xf, np.moveaxis(xsm, 0, 1), mult, stf)
+    return AxisResult(xf, np.moveaxis(xsm, 0, 1), mult, stf, loglik)
 
 
 def clean_yaw(

@@ -7,9 +7,10 @@
 =================== =========================================================================
 
 Factory keyword arguments: ``scenario``, ``train`` (training windows; default the scenario's
-``subtrain``), the switches ``ar1``, ``heavy_tail``, ``motion``, ``bias``, ``yaw_clean`` (the
-ablation; all off is the plain ``rts-cv-tuned`` / ``kf-cv-tuned``), ``max_windows`` (training
-windows used by the fit, evenly spread; default 3000). Fits are kept per process.
+``subtrain``), the switches ``ar1``, ``heavy_tail``, ``tail_em``, ``motion``, ``prior_mix``,
+``bias``, ``yaw_clean`` (the ablation; all off is the plain ``rts-cv-tuned`` / ``kf-cv-tuned``),
+``max_windows`` (training windows used by the fit, evenly spread; default 3000). Fits are kept
+per process.
 """
 
 from __future__ import annotations
@@ -22,6 +23,8 @@ from agents.kalman.robust_fit import RobustModel, RobustSwitches, estimate_robus
 from kalpose_env.windows import WindowsDataset, scenario_windows
 
 _FITS: dict[tuple[Any, ...], RobustModel] = {}
+#: The switches of :class:`RobustSwitches`, each a factory keyword.
+SWITCHES = ("ar1", "heavy_tail", "tail_em", "motion", "prior_mix", "bias", "yaw_clean")
 
 
 class RobustAgent(Agent):
@@ -38,7 +41,7 @@ class RobustAgent(Agent):
 def switches_from(kw: dict[str, Any]) -> RobustSwitches:
     """The switches given among factory keyword arguments (defaults for the rest)."""
     base = RobustSwitches()
-    vals = {k: kw[k] for k in ("ar1", "heavy_tail", "motion", "bias", "yaw_clean") if kw.get(k) is not None}
+    vals = {k: kw[k] for k in SWITCHES if kw.get(k) is not None}
     return RobustSwitches(**{**base.__dict__, **vals})
 
 
@@ -74,7 +77,7 @@ def make_robust(
 
 
 #: The factory's keyword arguments besides the common ones (:func:`agents.make_agent` refuses others).
-ROBUST_KEYWORDS = ("ar1", "heavy_tail", "motion", "bias", "yaw_clean", "max_windows")
+ROBUST_KEYWORDS = (*SWITCHES, "max_windows")
 
 
 def _register() -> None:

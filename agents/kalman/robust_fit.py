@@ -3,9 +3,17 @@
 :class:`RobustSwitches` turns each piece of :mod:`agents.kalman.robust` on or off (the ablation):
 
 * ``ar1`` — AR(1) measurement-error states (coloured detector noise);
-* ``heavy_tail`` — the two-state scale mixture estimated in the forward pass (IRLS weights);
+* ``heavy_tail`` — the two-state scale mixture of the errors (a tail state shared by the axes);
+* ``tail_em`` — with ``heavy_tail``: the tail state estimated by EM over the whole window
+  (:func:`~agents.kalman.tail_hmm.tail_posterior` on the smoothed residuals, the smoother re-run
+  with the posterior weights, :data:`EM_ITERS` times); off, or in the causal filter: estimated
+  inside the forward pass from the innovations (IRLS weights, :func:`~agents.kalman.robust.axis_filter`);
 * ``motion`` — ``"ca"``: constant acceleration for x, y, z and constant yaw rate, ``"cv"``:
-  constant velocity and a yaw random walk (the plain model's);
+  constant velocity and a yaw random walk (the plain model's), ``"cv-yaw-rate"``: constant
+  velocity and constant yaw rate (:data:`MOTIONS`);
+* ``prior_mix`` — the smoother averages, per window and axis, over three motion priors
+  ``q / f, q, q · f`` weighted by their likelihoods of the window (Bayesian averaging over the
+  prior's scale; ``f = q_spread`` fitted per axis from 1, 2, 4); off: one prior;
 * ``bias`` — depth-dependent relative depth bias removed at the estimated depth,
   ``z ← ẑ / (1 + b(z̄))``;
 * ``yaw_clean`` — flips and yaw outliers resolved by consistency with the neighbouring frames
@@ -16,12 +24,16 @@ Every switch off is the plain model-based smoother with the scenario's fitted CV
 
 :func:`fit_robust` fits everything on training windows (the scenario's ``subtrain``) from their
 ground truth: per depth bin (``DEPTH_EDGES``) the median relative depth error (the bias) and the
-robust (1.4826·MAD) std of each axis's error; the lag-1 correlation ρ of the normalised errors;
-the tail probability and scale by EM on the pooled normalised x, y, z errors (and the persistence
-from the tail posteriors); the motion prior's initial velocity / acceleration spread from the
-ground-truth trajectories; and the motion prior's process noise q per axis by a grid search of
-the smoother's own error on the training windows. Estimates run two passes: the error stds are
-read at the measured depth first, then at the smoothed depth.
+robust (1.4826·MAD) std of each axis's error; with ``tail_em`` the tail chain ``(π, S, λ)`` and ρ
+per axis by maximum likelihood of the normalised errors under the chain with AR(1) errors
+(:func:`~agents.kalman.tail_hmm.fit_tail_chain`), else the lag-1 correlation ρ of "core" pairs
+and a two-scale EM on the pooled x, y, z errors (both biased low: the cut-off drops the large,
+correlated pairs); the motion prior's initial velocity / acceleration spread from the
+ground-truth trajectories; then per axis, by the smoother's own error on the training windows
+(:func:`axis_scores`): the process noise q (a grid of factors 2 apart), the white share of the
+error variance (:data:`_WHITE_GRID`), q once more (factors √2 apart) and the prior mixture's
+spread (:data:`_SPREAD_GRID`). Estimates run two passes (``1 + EM_ITERS`` with the EM): the error
+stds are read at the measured depth first, then at the smoothed depth.
 
 The oracle (:mod:`agents.kalman.oracle`) passes the detector's true per-frame error model
 through ``known`` (:class:`KnownErrors`) instead of the fitted one.
@@ -41,6 +53,7 @@ import numpy.typing as npt
 from agents.inputs import check_windows
 from agents.kalman.models import KFNoise
 from agents.kalman.robust import AxisResult, PlainR, TailModel, axis_filter, clean_yaw, motion_blocks
+from agents.kalman.tail_hmm import fit_tail_chain, tail_posterior
 from kalpose_env.geometry import DT, POSE_DIM, YAW, Z, wrap_angle
 
 FloatArray = npt.NDArray[np.float64]
@@ -48,8 +61,20 @@ BoolArray = npt.NDArray[np.bool_]
 LOG = logging.getLogger(__name__)
 #: Depth bin edges (m) of the fitted error profiles; values sit at the bin centres.
 DEPTH_EDGES: Final[tuple[float, ...]] = (0.0, 10.0, 20.0, 30.0, 40.0, 50.0, 60.0, 80.0, 200.0)
-_Q_GRID: Final[FloatArray] = np.geomspace(1 / 1024, 4, 13)
+_Q_GRID: Final[FloatArray] = np.geomspace(1 / 4096, 4, 15)
 _WHITE: Final[float] = 0.1
+#: Motion priors: the polynomial order of each axis (x, y, z, yaw).
+MOTIONS: Final[dict[str, tuple[int, ...]]] = {
+    "cv": (1, 1, 1, 0),
+    "cv-yaw-rate": (1, 1, 1, 1),
+    "ca": (2, 2, 2, 1),
+}
+#: E-steps of the tail-state EM (each followed by a smoother pass; a third changes ARED < 0.1 %).
+EM_ITERS: Final[int] = 2
+#: Candidate white shares of the fit (per axis, by the smoother's own training error).
+_WHITE_GRID: Final[tuple[float, ...]] = (0.05, 0.1, 0.2, 0.3, 0.5)
+#: Candidate spreads of the mixture over motion-prior scales (1: no mixture).
+_SPREAD_GRID: Final[tuple[float, ...]] = (1.0, 2.0, 4.0)
 
 
 @dataclass(frozen=True)
@@ -58,16 +83,21 @@ class RobustSwitches:
 
     ar1: bool = True
     heavy_tail: bool = True
+    tail_em: bool = True
     motion: str = "cv"
+    prior_mix: bool = True
     bias: bool = True
     yaw_clean: bool = True
 
     @property
     def plain(self) -> bool:
-        return not (self.ar1 or self.heavy_tail or self.bias or self.yaw_clean) and self.motion == "cv"
+        on = self.ar1 or self.heavy_tail or self.prior_mix or self.bias or self.yaw_clean
+        return not on and self.motion == "cv"
 
     def orders(self) -> tuple[int, ...]:
-        return (2, 2, 2, 1) if self.motion == "ca" else (1, 1, 1, 0)
+        if self.motion not in MOTIONS:
+            raise ValueError(f"unknown motion {self.motion!r}; valid: {', '.join(MOTIONS)}")
+        return MOTIONS[self.motion]
 
 
 @dataclass(frozen=True)
@@ -90,6 +120,11 @@ class RobustModel:
     tail: TailModel
     plain: KFNoise | None = None
     info: dict[str, Any] = field(default_factory=dict)
+    #: White share ``f_w`` (4,) of each axis's error variance (the rest is the AR(1) part).
+    white: FloatArray | float = _WHITE
+    #: Per axis, the smoother averages over the motion priors ``q / spread``, ``q``, ``q · spread``
+    #: (:func:`_prior_mix`); 1: one prior.
+    q_spread: FloatArray | float = 1.0
 
     def sigma_at(self, depth: FloatArray) -> FloatArray:
         """(…, 4) absolute error stds at depths (…): z's relative std times the depth."""
@@ -202,24 +237,29 @@ def estimate_robust(
     res: AxisResult | None = None
     pose = np.stack([_ffill(np.where(valid, z[..., a], 0.0), valid) for a in range(3)], axis=-1)
     pose[..., Z] = depth
-    for _ in range(2):
+    em = known is None and sw.heavy_tail and sw.tail_em and smoother
+    mult: FloatArray | None = None
+    n_pass = 1 + EM_ITERS if em else 2
+    for k in range(n_pass):
         zz = zc.copy()
         if known is not None:
             at = np.concatenate([pose, np.zeros_like(pose[..., :1])], axis=-1)
             mean, sig = known.error_model(at, known.box_height, known.fx, known.error_scale)
             zz[..., :3] = z[..., :3] - mean[..., :3]
-            white = _ORACLE_WHITE
+            white: FloatArray | float = _ORACLE_WHITE
         else:
             if sw.bias:
                 zz[..., Z] = z[..., Z] / (1.0 + model.bias_at(depth))
             sig = model.sigma_at(depth)
-            white = _WHITE if ar else 1.0
+            if mult is not None:
+                sig = sig * mult[..., None]
+            white = model.white if ar else 1.0
         if ar:
             c = sig * np.sqrt(1.0 - white)
             r = sig**2 * white
         else:
             c, r = None, sig**2
-        tail = model.tail if (sw.heavy_tail and known is None) else None
+        tail = model.tail if (sw.heavy_tail and known is None and not em) else None
         res = axis_filter(
             zz,
             v4,
@@ -234,14 +274,61 @@ def estimate_robust(
             heading_flip=flip,
             smoother=smoother,
         )
+        spread = np.broadcast_to(np.asarray(model.q_spread, dtype=np.float64), (POSE_DIM,))
+        if k == n_pass - 1 and smoother and np.any(spread > 1.0):
+            res = _prior_mix(res, spread, orders, model, zz, v4, iv, c, r, ar, wrap_yaw, flip)
         xs = res.xs if smoother else res.x
         assert xs is not None
         new_depth = xs[..., Z, 0]
         depth = np.where(res.started[..., Z], np.clip(new_depth, 1.0, None), depth)
         pose = np.where(res.started[..., :3], xs[..., :3, 0], pose)
         pose[..., Z] = depth
+        if em and k < EM_ITERS:  # E-step: tail posteriors from the residuals at the new depth
+            zr = zz.copy()
+            if sw.bias:
+                zr[..., Z] = z[..., Z] / (1.0 + model.bias_at(depth))
+            resid = zr - xs[..., 0]
+            post = tail_posterior(resid, model.sigma_at(depth), v4, model.rho, model.tail)
+            mult = 1.0 / np.sqrt((1.0 - post) + post / model.tail.scale**2)
     assert res is not None
     return _poses(res.xs if smoother else res.x, res.started, smoother)
+
+
+def _prior_mix(
+    res: AxisResult,
+    spread: FloatArray,
+    orders: tuple[int, ...],
+    model: RobustModel,
+    zz: FloatArray,
+    v4: BoolArray,
+    iv: FloatArray,
+    c: FloatArray | None,
+    r: FloatArray,
+    ar: bool,
+    wrap_yaw: bool,
+    flip: bool,
+) -> AxisResult:
+    """The smoothed means averaged over motion priors ``q · spread^j`` (j = −1, 0, 1; ``res`` is
+    j = 0), each weighted per window and axis by its likelihood ``exp(ℓ_j)`` of the window's
+    measurements (equal prior weights): Bayesian averaging over the prior's scale, so a window
+    of a braking or turning car takes a looser prior and a steady one a stiffer one. A wrapped
+    yaw (no clean-up) is not averaged."""
+    assert res.xs is not None
+    runs = [res]
+    for j in (-1.0, 1.0):
+        F, Q, _ = motion_blocks(orders, model.q * spread**j, model.rho if ar else None)
+        runs.append(
+            axis_filter(
+                zz, v4, F, Q, iv, c=c, r=r, ar=ar, wrap_yaw=wrap_yaw, heading_flip=flip, smoother=True
+            )
+        )
+    ll = np.stack([x.loglik for x in runs])  # (3, N, 4)
+    w = np.exp(ll - ll.max(axis=0, keepdims=True))
+    w = w / w.sum(axis=0, keepdims=True)
+    if wrap_yaw:
+        w[:, :, YAW] = np.array([1.0, 0.0, 0.0])[:, None]
+    xs = sum(w[i][:, None, :, None] * x.xs for i, x in enumerate(runs) if x.xs is not None)
+    return replace(res, xs=np.asarray(xs))
 
 
 def _poses(x: FloatArray | None, started: BoolArray, smoother: bool) -> FloatArray:
@@ -372,8 +459,12 @@ def fit_robust(
     z, valid = check_windows(meas, detected)
     g = np.asarray(gt, dtype=np.float64)
     centres, sigma, bias, r = error_profiles(z, valid, g)
-    rho = lag1_rho(r) if known is None else np.full(POSE_DIM, known.rho)
-    tail = fit_tail(r)
+    if known is not None:
+        rho, tail = np.full(POSE_DIM, known.rho), fit_tail(r)
+    elif switches.heavy_tail and switches.tail_em:
+        tail, rho = fit_tail_chain(r)
+    else:
+        rho, tail = lag1_rho(r), fit_tail(r)
     vel = np.diff(g, axis=1) / DT
     vel[..., YAW] = wrap_angle(np.diff(g[..., YAW], axis=1)) / DT
     acc = np.diff(vel, axis=1) / DT
@@ -393,19 +484,44 @@ def fit_robust(
     model = RobustModel(switches, centres, sigma, bias, rho, q0, init_var, tail, plain)
     if switches.plain and known is None:
         return model
-    scores = np.empty((len(grid), POSE_DIM))
-    for i, f in enumerate(grid):
-        est = estimate_robust(replace(model, q=q0 * f), z, valid, smoother=smoother, known=known)
-        scores[i] = axis_scores(est, g, np.asarray(detected, dtype=bool))
-    best = np.argmin(scores, axis=0)
+    det = np.asarray(detected, dtype=bool)
+
+    def search(candidates: list[RobustModel]) -> tuple[npt.NDArray[np.intp], FloatArray]:
+        """Per axis, the candidate whose smoother scores best on the training windows."""
+        sc = np.array(
+            [
+                axis_scores(estimate_robust(m, z, valid, smoother=smoother, known=known), g, det)
+                for m in candidates
+            ]
+        )
+        return np.argmin(sc, axis=0), sc.min(axis=0)
+
+    best, _ = search([replace(model, q=q0 * f) for f in grid])
     q = q0 * grid[best]
+    white = np.full(POSE_DIM, model.white)
+    if switches.ar1 and known is None:
+        # the white share (the AR(1) model's slack for what it misses), then q once more, finer
+        opts = np.asarray(_WHITE_GRID)
+        iw, _ = search([replace(model, q=q, white=np.full(POSE_DIM, w)) for w in opts])
+        white = opts[iw]
+        steps = np.array([2**-0.5, 1.0, 2**0.5])
+        iq, _ = search([replace(model, q=q * f, white=white) for f in steps])
+        q = q * steps[iq]
+    spread = np.ones(POSE_DIM)
+    if smoother and switches.prior_mix:  # the smoother's only: the weights use the whole window
+        opts = np.asarray(_SPREAD_GRID)
+        isp, _ = search([replace(model, q=q, white=white, q_spread=np.full(POSE_DIM, f)) for f in opts])
+        spread = opts[isp]
     LOG.info(
-        "robust fit %s: q %s (grid index %s), rho %s, tail %s, %.1f s",
+        "robust fit %s: q %s (grid index %s), white %s, prior spread %s, rho %s, tail %s, %.1f s",
         switches,
         np.round(q, 4),
         best,
+        np.round(white, 2),
+        spread,
         np.round(rho, 3),
         tail,
         time.perf_counter() - t0,
     )
-    return replace(model, q=q, info={"grid_best": best.tolist(), "seconds": time.perf_counter() - t0})
+    info = {"grid_best": best.tolist(), "seconds": time.perf_counter() - t0}
+    return replace(model, q=q, white=white, q_spread=spread, info=info)

@@ -1,5 +1,6 @@
-"""The robust smoother (agents.kalman.robust*): plain when every switch is off, AR(1) states
-against a closed form, heavy-tail weights reject an outlier, the yaw clean-up fixes flips."""
+"""The robust smoother (agents.kalman.robust*): plain when every switch is off, AR(1) states and the
+window likelihood against closed forms, heavy-tail weights reject an outlier, the yaw clean-up
+fixes flips, the tail EM and the prior-scale mixture pay on kitti-mono."""
 
 from __future__ import annotations
 
@@ -13,7 +14,7 @@ from agents.kalman.robust_fit import RobustSwitches, estimate_robust, fit_robust
 from kalpose_env.geometry import POSE_DIM
 from kalpose_env.windows import build_windows
 
-OFF = RobustSwitches(ar1=False, heavy_tail=False, motion="cv", bias=False, yaw_clean=False)
+OFF = RobustSwitches(ar1=False, heavy_tail=False, motion="cv", prior_mix=False, bias=False, yaw_clean=False)
 
 
 @pytest.fixture(scope="module")
@@ -64,7 +65,7 @@ def _ar1_dense(z, c, r, rho, q, dt, p_var0):  # type: ignore[no-untyped-def]
     return post[0::d]
 
 
-def test_ar1_smoother_equals_the_dense_gaussian_posterior():
+def test_ar1_smoother_equals_the_dense_gaussian_posterior() -> None:
     rng = np.random.default_rng(3)
     t, rho, q, dt = 15, 0.7, 0.8, 0.1
     z = np.cumsum(rng.normal(0, 0.2, t)) + 5.0
@@ -91,7 +92,7 @@ def test_ar1_smoother_equals_the_dense_gaussian_posterior():
     np.testing.assert_allclose(res.xs[0, :, 0, 0], ref, rtol=0, atol=1e-7)
 
 
-def test_heavy_tail_weights_reject_an_injected_outlier():
+def test_heavy_tail_weights_reject_an_injected_outlier() -> None:
     rng = np.random.default_rng(0)
     n, t = 200, 20
     truth = np.linspace(10, 12, t)
@@ -111,7 +112,7 @@ def test_heavy_tail_weights_reject_an_injected_outlier():
     assert e_rob < 0.25 * e_plain
 
 
-def test_yaw_clean_fixes_injected_flips_and_drops_outliers():
+def test_yaw_clean_fixes_injected_flips_and_drops_outliers() -> None:
     rng = np.random.default_rng(1)
     n, t = 500, 20
     heading = rng.uniform(-np.pi, np.pi, n)[:, None] + np.linspace(0, 0.3, t)[None, :]
@@ -127,3 +128,81 @@ def test_yaw_clean_fixes_injected_flips_and_drops_outliers():
     assert np.mean(flipped[flips]) > 0.99 and np.mean(flipped[~flips]) < 0.005
     assert np.mean(~good[outl]) > 0.9 and np.mean(~good[~outl]) < 0.01
     assert np.max(err[good]) < 0.2
+
+
+def test_loglik_is_the_dense_gaussian_density_of_the_window() -> None:
+    """Σ −½ (y²/S + log S) over the updates = log N(z; H m, H Σ Hᵀ + R) + (T/2) log 2π (the
+    prediction-error decomposition), the same joint Gaussian as :func:`_ar1_dense`."""
+    rng = np.random.default_rng(5)
+    t, rho, q, dt, p_var0 = 12, 0.6, 0.5, 0.1, 1e4
+    z = np.cumsum(rng.normal(0, 0.2, t)) + 3.0
+    c = rng.uniform(0.2, 0.6, t)
+    r = rng.uniform(0.01, 0.05, t)
+    F, Q, s = motion_blocks((1, 1, 1, 1), np.full(POSE_DIM, q), np.full(POSE_DIM, rho), dt)
+    iv = np.ones((POSE_DIM, s))
+    iv[:, 1] = 10.0**2
+    res = axis_filter(
+        np.repeat(z[None, :, None], POSE_DIM, axis=2),
+        np.ones((1, t, POSE_DIM), bool),
+        F,
+        Q,
+        iv,
+        c=np.repeat(c[None, :, None], POSE_DIM, 2),
+        r=np.repeat(r[None, :, None], POSE_DIM, 2),
+        ar=True,
+        pos_var0=p_var0,
+    )
+    d = 3
+    Fd = np.array([[1, dt, 0], [0, 1, 0], [0, 0, rho]])
+    g = np.array([dt**2 / 2, dt])
+    Qd = np.zeros((3, 3))
+    Qd[:2, :2] = q**2 * np.outer(g, g)
+    Qd[2, 2] = 1 - rho**2
+    blocks = [np.diag([p_var0, 10.0**2, 1.0])]
+    for _ in range(1, t):
+        blocks.append(Fd @ blocks[-1] @ Fd.T + Qd)
+    cov = np.zeros((t * d, t * d))
+    for i in range(t):
+        for j in range(i, t):
+            cij = np.linalg.matrix_power(Fd, j - i) @ blocks[i]
+            cov[j * d : (j + 1) * d, i * d : (i + 1) * d] = cij
+            cov[i * d : (i + 1) * d, j * d : (j + 1) * d] = cij.T
+    H = np.zeros((t, t * d))
+    for k in range(t):
+        H[k, k * d] = 1.0
+        H[k, k * d + 2] = c[k]
+    mean = np.zeros(t * d)
+    mean[0::d] = z[0]
+    S = H @ cov @ H.T + np.diag(r)
+    y = z - H @ mean
+    dense = -0.5 * (y @ np.linalg.solve(S, y) + np.linalg.slogdet(S)[1])
+    np.testing.assert_allclose(res.loglik[0], dense, rtol=1e-9)
+
+
+def test_tail_em_and_prior_mix_beat_the_forward_weights(mono):  # type: ignore[no-untyped-def]
+    """On kitti-mono (fitted on subtrain): the smoother's EM over the tail state beats the forward
+    in-loop weights and no tail model (by about 8 %), the mixture over prior scales helps the yaw
+    most (Mederr −18 %)."""
+    from dataclasses import replace
+
+    from kalpose_env.metrics import evaluate
+
+    train = build_windows("kitti", "mono", split="subtrain", seed=0).spread(500)
+    plain, _ = load_tuned("kitti-mono", "cv", "paper-rts")  # type: ignore[misc]
+    scores: dict[tuple[str, bool], dict[str, float]] = {}
+    for name, sw in (
+        ("em", RobustSwitches()),
+        ("forward", RobustSwitches(tail_em=False)),
+        ("none", RobustSwitches(heavy_tail=False)),
+    ):
+        model = fit_robust(train.meas, train.detected, train.gt, sw, plain=plain)
+        for mix in (True, False):
+            m = model if mix else replace(model, q_spread=1.0)
+            est = estimate_robust(m, mono.meas, mono.detected)
+            res = evaluate(est, mono.gt, mono.detected, mono.depth, mono.occlusion, "detected")
+            scores[name, mix] = {k: float(res[k]) for k in ("ared_pct", "mederr_deg")}  # type: ignore[arg-type]
+        assert np.all(np.isin(model.white, (0.05, 0.1, 0.2, 0.3, 0.5)))
+        assert np.all(np.isin(model.q_spread, (1.0, 2.0, 4.0)))
+    assert scores["em", True]["ared_pct"] < 0.96 * scores["forward", True]["ared_pct"]
+    assert scores["em", False]["ared_pct"] < 0.96 * scores["none", False]["ared_pct"]
+    assert scores["em", True]["mederr_deg"] < 0.95 * scores["em", False]["mederr_deg"]
