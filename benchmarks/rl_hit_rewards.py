@@ -140,8 +140,10 @@ def _rows(path: Path) -> list[dict[str, str]]:
         return list(csv.DictReader(fh))
 
 
-def curves_figure(scenario: str, path: Path) -> Path | None:
-    """Held-out / eval hit rate against env steps, minus the start's, one line per seed and reward."""
+def curves_figure(scenario: str, path: Path, variants: dict[str, Path] | None = None) -> Path | None:
+    """Held-out / eval hit rate against env steps, minus the start's, one line per seed and reward;
+    ``variants``: label → a ``kalpose finetune-rl --out`` curve (``ROLE-rl-REWARD.log.csv``) of a run
+    that was not shipped, drawn dashed in the fine-tuning panel."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -177,6 +179,16 @@ def curves_figure(scenario: str, path: Path) -> Path | None:
                 label = f"edlkf-forward-rl-{reward}" if s == 0 else None
                 axes[1].plot(xs, ys, "-o", ms=3, color=colors[reward], alpha=0.8, label=label)
                 drawn = True
+    for (label, f), c in zip(
+        (variants or {}).items(), ("tab:green", "tab:purple", "tab:orange"), strict=False
+    ):
+        pts = [r for r in _rows(f) if r["val_loss"] not in ("", "nan")]
+        base = float(pts[0]["val_loss"])
+        xs = [float(r["env_steps"]) for r in pts]
+        axes[1].plot(
+            xs, [100.0 * (base - float(r["val_loss"])) for r in pts], "--s", ms=3, color=c, label=label
+        )
+        drawn = True
     if not drawn:
         plt.close(fig)
         return None
@@ -217,8 +229,20 @@ def main() -> int:
     )
     ap.add_argument("--out", default=None, help="directory for results.json and table.md")
     ap.add_argument("--figure", default=None, help="PNG of the learning curves")
+    ap.add_argument(
+        "--variant",
+        action="append",
+        default=[],
+        metavar="LABEL=CSV",
+        help="an unshipped fine-tuning curve to draw",
+    )
+    ap.add_argument("--figure-only", action="store_true", help="draw the figure, score nothing")
     ns = ap.parse_args()
     t0 = time.perf_counter()
+    variants = {v.split("=", 1)[0]: Path(v.split("=", 1)[1]) for v in ns.variant}
+    if ns.figure_only:
+        print(f"figure: {curves_figure(ns.scenario, Path(ns.figure), variants)}")
+        return 0
     names = ns.agents.split(",") if ns.agents else shipped_agents(ns.scenario)
     args = CompareArgs(scenario=ns.scenario, agents=tuple(names))
     ds = scenario_windows(args)
@@ -239,7 +263,7 @@ def main() -> int:
         )
         atomic_write_text(out / "table.md", text)
     if ns.figure:
-        fig = curves_figure(ns.scenario, Path(ns.figure))
+        fig = curves_figure(ns.scenario, Path(ns.figure), variants)
         print(f"figure: {fig}")
     print(f"({time.perf_counter() - t0:.0f} s)")
     return 0
