@@ -52,6 +52,33 @@ class EDLKFModule(TensorDictModuleBase):
 
     in_keys: ``window``, ``window_mask``, ``step``, ``is_init`` and the carry keys;
     out_keys: ``action`` and ``("next", carry key)`` for each carry key.
+
+    Two transforms make it work on an env, as for torchrl's ``GRUModule``:
+
+    * ``InitTracker()`` writes ``is_init`` (True at the first step of each episode): there the
+      carry restarts from the new window's x̂_0. Without it the module raises ``KeyError``
+      (it cannot tell a new episode from the next step, and guessing would carry the last
+      window's state into the next one);
+    * ``module.make_tensordict_primer()`` declares the carry keys to the env, so a reset puts a
+      zero carry in the tensordict and ``step_mdp`` hands ``("next", key)`` to the next step.
+
+    ::
+
+        from torchrl.collectors import Collector
+        from torchrl.envs import GymEnv, InitTracker, TransformedEnv
+
+        import kalpose_env  # registers KalPose-v0
+        from agents import make_agent
+        from agents.torchrl_policy import EDLKFModule
+
+        edlkf = make_agent("edlkf-forward", scenario="synthetic-mono").model  # the shipped network
+        env = TransformedEnv(GymEnv("KalPose-v0", split="subval"), InitTracker())
+        module = EDLKFModule(edlkf)
+        env.append_transform(module.make_tensordict_primer())
+        data = env.rollout(20, module)  # one window: data["action"] (20, 4), the EDLKF's estimates
+
+    The actions equal the batched EDLKF on the same windows (tested, also with a ``Collector``
+    and a ``SerialEnv``). Only the observation is read; ``info["gt"]`` never reaches the module.
     """
 
     def __init__(self, edlkf: EDLKF) -> None:

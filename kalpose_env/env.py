@@ -133,6 +133,28 @@ class KalPoseEnv(gym.Env[ObsType, npt.NDArray[np.float32]]):
     (window), ``direction``, ``ids`` (source, sequence, track, first frame) and, in sequential
     mode, ``lap`` (see Starting State).
 
+    **``info["gt"]`` is the ground truth, there for scoring and debugging: a policy must never
+    see it** (nor ``depth``, the true depth, ``episode_metrics`` or ``estimates``, which are scored
+    against it). The observation holds only what a filter may know. SB3's ``predict`` /
+    ``evaluate_policy`` and torchrl's collectors hand a policy the observation alone; a hand-written
+    loop must not pass ``info`` to it (or train on ``info["gt"]`` as an input).
+
+    ## Vector envs and autoreset
+
+    Gymnasium 1.x vector envs reset a finished sub-env in one of two ways
+    (``gym.make_vec(..., vector_kwargs={"autoreset_mode": gym.vector.AutoresetMode.SAME_STEP})``):
+
+    * ``NEXT_STEP`` (the default): the step that ends an episode returns its last observation;
+      the *next* ``step`` ignores its action, resets the sub-env and returns the new episode's
+      first observation (``step == 0``) with reward 0.
+    * ``SAME_STEP``: the step that ends an episode already returns the new episode's first
+      observation (the last one is in ``info["final_obs"]``).
+
+    A recurrent policy must therefore restart at ``step == 0`` rather than count steps or wait
+    for SB3's ``episode_start``: every KalPose agent does, so both modes give the returns of a
+    single env (SB3's own ``VecEnv`` behaves like ``SAME_STEP``). See Starting State for
+    ``shards=n``, which gives the n sub-envs n different windows.
+
     ## Arguments
 
     ```python
