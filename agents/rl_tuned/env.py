@@ -81,6 +81,10 @@ class KalPoseTuningEnv(gym.Env[TuningObs, npt.NDArray[np.float32]]):
       env's (``episode_metrics``, ``estimates``) plus ``kf_action`` (the scaled action).
     * Truncation: never.
 
+    Every step's ``info`` is the inner KalPose-v0's, so ``info["gt"]`` is the frame's ground
+    truth (with ``base_reward`` under ``relative_reward``): for scoring, never for the policy,
+    whose observation is the 13 filter features alone.
+
     ## Arguments
 
     ```python
