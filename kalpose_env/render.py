@@ -1,10 +1,14 @@
 """Rendering of KalPose-v0: an ANSI text row per step and an RGB bird's-eye view.
 
 The renderer is handed what it draws, an :class:`EpisodeView` (the env builds one in
-``KalPoseEnv.render``); it knows nothing of the env. The bird's-eye view looks down on the
-camera's x–z plane (x right, z forward/up in the image): ground truth in green, detections in red,
-the agent's estimates so far in blue. It is drawn with numpy only (no plotting library), so
-``rgb_array`` is cheap enough for video recording.
+``KalPoseEnv.render``); it knows nothing of the env. The bird's-eye view (``rgb_array``,
+:data:`IMAGE_SIZE` pixels square) looks down on the camera's x–z plane with **equal scales** on
+both axes (metres, x right, z forward): ground truth in green, the detections shown so far as red
+crosses, the agent's estimates so far in blue (the current one ringed), axes with tick labels, a
+legend below the plot and the step and error in the title. The axis limits are those of the
+whole window, so the frames of one episode share them (a video does not jump). It is drawn with
+matplotlib's Agg canvas (no pyplot state, no window): about 0.1 s a frame, a debugging and
+video tool rather than something to call in a training loop.
 """
 
 from __future__ import annotations
@@ -38,7 +42,8 @@ class EpisodeView:
     steps: int
 
 
-IMAGE_SIZE: Final[int] = 256
+#: Side of the ``rgb_array`` image in pixels (a multiple of 16, as video encoders want).
+IMAGE_SIZE: Final[int] = 480
 GT_COLOR: Final[tuple[int, int, int]] = (40, 170, 60)
 DET_COLOR: Final[tuple[int, int, int]] = (220, 50, 50)
 EST_COLOR: Final[tuple[int, int, int]] = (40, 80, 230)
@@ -62,53 +67,47 @@ def ansi_row(view: EpisodeView) -> str:
     )
 
 
-def _draw(
-    img: npt.NDArray[np.uint8],
-    px: npt.NDArray[np.int64],
-    py: npt.NDArray[np.int64],
-    color: tuple[int, int, int],
-    radius: int,
-) -> None:
-    h, w, _ = img.shape
-    for dx in range(-radius, radius + 1):
-        for dy in range(-radius, radius + 1):
-            if dx * dx + dy * dy > radius * radius:
-                continue
-            x, y = px + dx, py + dy
-            ok = (x >= 0) & (x < w) & (y >= 0) & (y < h)
-            img[y[ok], x[ok]] = color
+def _rgb(color: tuple[int, int, int]) -> tuple[float, float, float]:
+    return (color[0] / 255, color[1] / 255, color[2] / 255)
 
 
 def birdseye(view: EpisodeView, size: int = IMAGE_SIZE) -> npt.NDArray[np.uint8]:
-    """(size, size, 3) uint8 bird's-eye view of the episode so far."""
-    img = np.full((size, size, 3), 250, dtype=np.uint8)
-    gt = view.gt
-    det = view.detected
+    """(size, size, 3) uint8 bird's-eye view of the episode so far (module doc)."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    dpi = 100
+    fig = Figure(figsize=(size / dpi, size / dpi), dpi=dpi)
+    canvas = FigureCanvasAgg(fig)
+    ax = fig.add_axes((0.15, 0.17, 0.8, 0.75))
+    gt, det = view.gt, view.detected
     shown = max(view.steps, 1)
-    pts: list[npt.NDArray[np.float64]] = [gt[:, [X, Z]], view.meas[det][:, [X, Z]].astype(np.float64)]
-    allp = np.concatenate([p for p in pts if p.shape[0]], axis=0)
-    centre = allp.mean(axis=0)
-    half = max(float(np.abs(allp - centre).max()) * 1.2, 5.0)
-
-    def to_px(p: npt.NDArray[np.floating]) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.int64]]:
-        u = ((p[:, 0] - centre[0]) / half * 0.5 + 0.5) * (size - 1)
-        v = (0.5 - (p[:, 1] - centre[1]) / half * 0.5) * (size - 1)
-        return u.round().astype(np.int64), v.round().astype(np.int64)
-
-    # grid lines every 5 m
-    for g in np.arange(np.floor((centre[0] - half) / 5) * 5, centre[0] + half, 5.0):
-        u = round(float(((g - centre[0]) / half * 0.5 + 0.5) * (size - 1)))
-        if 0 <= u < size:
-            img[:, u] = 225
-    for g in np.arange(np.floor((centre[1] - half) / 5) * 5, centre[1] + half, 5.0):
-        v = round(float((0.5 - (g - centre[1]) / half * 0.5) * (size - 1)))
-        if 0 <= v < size:
-            img[v, :] = 225
-    _draw(img, *to_px(gt[:, [X, Z]]), GT_COLOR, 2)
     seen = det.copy()
     seen[shown:] = False
-    if seen.any():
-        _draw(img, *to_px(view.meas[seen][:, [X, Z]]), DET_COLOR, 2)
+    pts = [gt[:, [X, Z]], view.meas[det][:, [X, Z]].astype(np.float64)]
+    allp = np.concatenate([p for p in pts if p.shape[0]], axis=0)
+    centre = allp.mean(axis=0)
+    half = max(float(np.abs(allp - centre).max()) * 1.15, 3.0)
+    ax.plot(gt[:, X], gt[:, Z], "-", color=_rgb(GT_COLOR), lw=2.5, label="ground truth")
+    meas = view.meas[seen]
+    ax.plot(meas[:, X], meas[:, Z], "x", color=_rgb(DET_COLOR), ms=7, mew=1.6, label="detections")
+    est = view.estimates[: view.steps]
+    ax.plot(est[:, X], est[:, Z], "o-", color=_rgb(EST_COLOR), ms=4, lw=1.2, label="estimates")
     if view.steps > 0:
-        _draw(img, *to_px(view.estimates[: view.steps][:, [X, Z]]), EST_COLOR, 1)
+        ax.plot(est[-1:, X], est[-1:, Z], "o", ms=11, mfc="none", mec=_rgb(EST_COLOR), mew=1.8)
+    ax.set_xlim(centre[0] - half, centre[0] + half)
+    ax.set_ylim(centre[1] - half, centre[1] + half)
+    ax.set_aspect("equal", adjustable="box")
+    ax.set_xlabel("x (m, right)")
+    ax.set_ylabel("z (m, forward)")
+    ax.grid(alpha=0.3)
+    k = max(view.steps - 1, 0)
+    title = f"step {view.steps} of {len(gt)}"
+    if view.steps > 0:
+        err = float(np.linalg.norm(view.estimates[k, :3] - gt[k, :3]))
+        title += f" · error {err:.2f} m"
+    ax.set_title(title, fontsize=10)
+    fig.legend(loc="lower center", ncol=3, fontsize=8, frameon=False, bbox_to_anchor=(0.55, 0.005))
+    canvas.draw()
+    img = np.asarray(canvas.buffer_rgba())[..., :3].copy()
     return img
