@@ -22,6 +22,10 @@ What each kind of agent does inside (one dispatch, :meth:`WorldFrameAgent.estima
   so it is evaluated at the prediction's camera depth and turned into the world
   (:func:`~agents.kalman.estimate.estimate_poses_world`). A tuned filter whose noise was also
   fitted in the world frame (a stored ``SCENARIO@world`` fit) runs with that noise there.
+* An agent with its own world-frame model (``estimate_world_frame(meas, detected, T_world_cam)``:
+  the robust smoothers, :mod:`agents.kalman.robust_agent`) runs it; one that needs the windows
+  dataset itself (``estimate_world_dataset(ds, direction)``: ``rts-oracle``, which reads the
+  simulated detector's hidden states) gets it in :meth:`WorldFrameAgent.estimate`.
 * DeepKalPose (:class:`~agents.deepkalpose.agent.DeepKalPoseAgent`): each branch runs in the world
   frame of its own stream (forward: the first frame, backward: the last), as it would stepping the
   env, and the COB chooses between the camera-frame results on the camera-frame measurements
@@ -88,6 +92,9 @@ DEFAULT_FRAMES: Final[dict[str, str]] = {
     "rts-cv": "world",
     "kf-cv-tuned": "world",
     "rts-cv-tuned": "world",
+    "kf-robust-tuned": "world",
+    "rts-robust-tuned": "world",
+    "rts-oracle": "world",
 }
 
 
@@ -123,6 +130,9 @@ def world_estimate(
     if isinstance(agent, KalmanAgent):
         spec = agent.world_spec if agent.world_spec is not None else agent.spec
         return estimate_poses_world(spec, z, valid, T, smoother=agent.smoother)
+    own = getattr(agent, "estimate_world_frame", None)
+    if own is not None:  # an agent with its own world-frame model (the robust smoothers)
+        return np.asarray(own(z, valid, T), dtype=np.float64)
     if isinstance(agent, DeepKalPoseAgent):
         fwd_agent, bwd_agent, cob = agent.debug_branches()
         fwd = world_estimate(fwd_agent, z, valid, T)
@@ -192,6 +202,9 @@ class WorldFrameAgent(Agent):
         """Batched world-frame estimates over a windows dataset (its ``T_world_cam``), in forward
         time; ``direction`` as :meth:`Agent.estimate` (default: the inner agent's)."""
         d = direction or self.default_direction
+        own = getattr(self.inner, "estimate_world_dataset", None)
+        if own is not None:  # needs the dataset itself (rts-oracle: the detector's hidden states)
+            return np.asarray(own(ds, d), dtype=np.float64)
         if d == "forward":
             return self.estimate_world(np.asarray(ds.meas), np.asarray(ds.detected), ds.T_world_cam)
         if d == "backward":

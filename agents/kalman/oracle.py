@@ -19,10 +19,12 @@ over its scale are fitted on the training windows (subtrain) exactly as for ``rt
 with the oracle's own error model. What remains is the error no window smoother can tell from
 motion.
 
-Only this agent reads the hidden states, and only through :meth:`OracleAgent.estimate` on a
+Like ``rts-robust-tuned`` it smooths in the world frame by default (:data:`agents.frame.DEFAULT_FRAMES`,
+the ego motion removed from the motion prior, the error model kept in the camera frame);
+``frame="camera"`` smooths camera-frame tracks. Only this agent reads the hidden states, and only
+through :meth:`OracleAgent.estimate` (or ``estimate_world_dataset``) on a
 :class:`~kalpose_env.windows.WindowsDataset` built by the simulated detector: bare measurements
-(``estimate_arrays``, env stepping, detection files, the world-frame wrapper) carry no states and
-are refused with an error.
+(``estimate_arrays``, env stepping, detection files) carry no states and are refused with an error.
 
 Factory keyword arguments: ``scenario`` (``synthetic-mono`` or ``kitti-mono``), ``train``
 (training windows; default the scenario's ``subtrain``), ``motion``, ``max_windows`` (3000).
@@ -30,6 +32,7 @@ Factory keyword arguments: ``scenario`` (``synthetic-mono`` or ``kitti-mono``), 
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -64,22 +67,48 @@ class OracleAgent(Agent):
     #: Detection files carry no hidden states: Table 1 (:mod:`train.ap_table`) leaves this agent out.
     smooths_files = False
 
-    def __init__(self, model: RobustModel) -> None:
-        self.model = model
+    def __init__(self, fit: Callable[[bool], RobustModel]) -> None:
+        self._fit = fit
+
+    @property
+    def model(self) -> RobustModel:
+        """The camera-frame model (fitted when first needed)."""
+        return self._fit(False)
+
+    @property
+    def world_model(self) -> RobustModel:
+        """The model for smoothing in the world frame (training windows' ego poses)."""
+        return self._fit(True)
 
     def estimate_arrays(self, meas: FloatArray, detected: BoolArray) -> FloatArray:
         raise ValueError(
             "rts-oracle needs the simulated detector's hidden states of a windows dataset: call "
-            "estimate(ds) on mono windows (bare measurements — env steps, detection files, the "
-            "world-frame wrapper — carry none)"
+            "estimate(ds) on mono windows (bare measurements — env steps, detection files — carry none)"
         )
 
+    def estimate_world_frame(
+        self, meas: FloatArray, detected: BoolArray, T_world_cam: FloatArray
+    ) -> FloatArray:
+        """Refused like :meth:`estimate_arrays`: bare measurements carry no hidden states."""
+        return self.estimate_arrays(meas, detected)
+
     def estimate(self, ds: WindowsDataset, direction: Direction = "forward") -> FloatArray:
+        """Camera-frame smoothing of the windows ``ds`` with their hidden detector states."""
+        return self._estimate(ds, direction, world=False)
+
+    def estimate_world_dataset(self, ds: WindowsDataset, direction: Direction = "forward") -> FloatArray:
+        """The same, smoothed in the world frame (``ds.T_world_cam``; how
+        :class:`~agents.frame.WorldFrameAgent` runs this agent)."""
+        return self._estimate(ds, direction, world=True)
+
+    def _estimate(self, ds: WindowsDataset, direction: Direction, world: bool) -> FloatArray:
         if direction == "backward":
-            return np.ascontiguousarray(self.estimate(ds.reversed())[:, ::-1])
+            return np.ascontiguousarray(self._estimate(ds.reversed(), "forward", world)[:, ::-1])
         if direction != "forward":
             raise ValueError(f"unknown direction {direction!r}; valid: forward, backward")
-        return estimate_robust(self.model, ds.meas, ds.detected, known=known_errors(ds))
+        model = self.world_model if world else self.model
+        poses = ds.T_world_cam if world else None
+        return estimate_robust(model, ds.meas, ds.detected, known=known_errors(ds), T_world_cam=poses)
 
     def trace(self, ds: WindowsDataset, direction: Direction = "forward") -> dict[str, npt.NDArray[Any]]:
         """:meth:`Agent.trace` keys with :meth:`estimate` as ``posterior`` (no filter internals)."""
@@ -114,12 +143,17 @@ def make_oracle(
         )
     sw = RobustSwitches(ar1=True, heavy_tail=False, motion=motion or "cv", bias=False, yaw_clean=False)
     tr = training_windows(scenario, train, max_windows)
-    key = (scenario, tr.config, tr.n_windows, sw)
-    model = _FITS.get(key)
-    if model is None:
-        model = fit_robust(tr.meas, tr.detected, tr.gt, sw, known=known_errors(tr))
-        _FITS[key] = model
-    return OracleAgent(model)
+
+    def fit(world: bool) -> RobustModel:
+        key = (scenario, tr.config, tr.n_windows, sw, world)
+        model = _FITS.get(key)
+        if model is None:
+            poses = tr.T_world_cam if world else None
+            model = fit_robust(tr.meas, tr.detected, tr.gt, sw, known=known_errors(tr), T_world_cam=poses)
+            _FITS[key] = model
+        return model
+
+    return OracleAgent(fit)
 
 
 def _register() -> None:

@@ -10,11 +10,14 @@ Factory keyword arguments: ``scenario``, ``train`` (training windows; default th
 ``subtrain``), the switches ``ar1``, ``heavy_tail``, ``tail_em``, ``motion``, ``prior_mix``,
 ``bias``, ``yaw_clean`` (the ablation; all off is the plain ``rts-cv-tuned`` / ``kf-cv-tuned``),
 ``max_windows`` (training windows used by the fit, evenly spread; default 3000). Fits are kept
-per process.
+per process and made when first needed, one per frame: both agents run in the world frame by
+default (:data:`agents.frame.DEFAULT_FRAMES`: the ego motion removed from the motion prior, the
+error model kept in the camera frame; ``frame="camera"`` smooths camera-frame tracks).
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Any
 
 from agents.base import Agent, BoolArray, FloatArray, register_agent
@@ -28,14 +31,35 @@ SWITCHES = ("ar1", "heavy_tail", "tail_em", "motion", "prior_mix", "bias", "yaw_
 
 
 class RobustAgent(Agent):
-    """A fitted :class:`RobustModel` run as smoother or causal filter."""
+    """A :class:`RobustModel` run as smoother or causal filter, fitted when first needed: for the
+    camera frame (:attr:`model`) or, run by :class:`~agents.frame.WorldFrameAgent`, for the world
+    frame (:attr:`world_model`, :meth:`estimate_world_frame`)."""
 
-    def __init__(self, model: RobustModel, *, smoother: bool) -> None:
-        self.model = model
+    def __init__(self, fit: Callable[[bool], RobustModel], *, smoother: bool) -> None:
+        self._fit = fit
         self.smoother = smoother
+
+    @property
+    def model(self) -> RobustModel:
+        """The camera-frame model."""
+        return self._fit(False)
+
+    @property
+    def world_model(self) -> RobustModel:
+        """The model fitted for smoothing in the world frame (training windows' ego poses)."""
+        return self._fit(True)
 
     def estimate_arrays(self, meas: FloatArray, detected: BoolArray) -> FloatArray:
         return estimate_robust(self.model, meas, detected, smoother=self.smoother)
+
+    def estimate_world_frame(
+        self, meas: FloatArray, detected: BoolArray, T_world_cam: FloatArray
+    ) -> FloatArray:
+        """Camera-frame estimates (N, T, 4) smoothed in the world frame (the ego motion removed from
+        the motion prior; :func:`~agents.kalman.robust_fit.estimate_robust` with ``T_world_cam``)."""
+        return estimate_robust(
+            self.world_model, meas, detected, smoother=self.smoother, T_world_cam=T_world_cam
+        )
 
 
 def switches_from(kw: dict[str, Any]) -> RobustSwitches:
@@ -64,16 +88,28 @@ def make_robust(
     """A robust agent fitted on ``train`` (or the scenario's subtrain windows)."""
     sw = switches_from(kw)
     tr = training_windows(scenario, train, max_windows)
-    key = (scenario, tr.config, tr.n_windows, sw, smoother)
-    model = _FITS.get(key)
-    if model is None:
-        stored = load_tuned(scenario, "cv", "paper-rts" if smoother else "paper-kf")
-        plain = stored[0] if stored is not None else None
-        if sw.plain and plain is None:
-            raise ValueError(f"every switch off needs the stored CV fit of scenario {scenario!r}")
-        model = fit_robust(tr.meas, tr.detected, tr.gt, sw, plain=plain, smoother=smoother)
-        _FITS[key] = model
-    return RobustAgent(model, smoother=smoother)
+
+    def fit(world: bool) -> RobustModel:
+        key = (scenario, tr.config, tr.n_windows, sw, smoother, world)
+        model = _FITS.get(key)
+        if model is None:
+            if world and sw.plain:
+                raise ValueError(
+                    "every switch off is the plain smoother of the camera frame (rts-cv-tuned / kf-cv-tuned "
+                    "run in the world frame with their own fit): make this agent with frame='camera'"
+                )
+            stored = load_tuned(scenario, "cv", "paper-rts" if smoother else "paper-kf")
+            plain = stored[0] if stored is not None else None
+            if sw.plain and plain is None:
+                raise ValueError(f"every switch off needs the stored CV fit of scenario {scenario!r}")
+            poses = tr.T_world_cam if world else None
+            model = fit_robust(
+                tr.meas, tr.detected, tr.gt, sw, plain=plain, smoother=smoother, T_world_cam=poses
+            )
+            _FITS[key] = model
+        return model
+
+    return RobustAgent(fit, smoother=smoother)
 
 
 #: The factory's keyword arguments besides the common ones (:func:`agents.make_agent` refuses others).

@@ -54,6 +54,7 @@ from agents.inputs import check_windows
 from agents.kalman.models import KFNoise
 from agents.kalman.robust import AxisResult, PlainR, TailModel, axis_filter, clean_yaw, motion_blocks
 from agents.kalman.tail_hmm import fit_tail_chain, tail_posterior
+from kalpose_env.ego import relative_to_first, yaw_to_world
 from kalpose_env.geometry import DT, POSE_DIM, YAW, Z, wrap_angle
 
 FloatArray = npt.NDArray[np.float64]
@@ -188,10 +189,18 @@ def estimate_robust(
     *,
     smoother: bool = True,
     known: KnownErrors | None = None,
+    T_world_cam: npt.ArrayLike | None = None,
 ) -> FloatArray:
-    """Poses (N, T, 4) of the robust smoother (``smoother=False``: the causal filter)."""
+    """Poses (N, T, 4) of the robust smoother (``smoother=False``: the causal filter).
+
+    ``T_world_cam`` (N, T, 4, 4): filter in the world frame of each window's first camera
+    (:class:`WorldMap`: the ego motion removed from the motion prior); the error model — bias,
+    stds, tail residuals — stays in the camera frame, where the detector errs, and the poses come
+    back in the camera frame."""
     z, valid = check_windows(meas, detected)
     sw = model.switches
+    if T_world_cam is not None and sw.plain and known is None:
+        raise ValueError("the plain model (every switch off) runs in the camera frame only")
     if sw.plain and known is None:
         assert model.plain is not None
         nz = model.plain
@@ -225,6 +234,7 @@ def estimate_robust(
         wrap_yaw, flip = False, False
     else:
         wrap_yaw, flip = True, True
+    world = None if T_world_cam is None else WorldMap.from_poses(T_world_cam, zc[..., YAW], valid)
     orders = sw.orders()
     F, Q, s = motion_blocks(orders, model.q, model.rho if (sw.ar1 or known is not None) else None)
     iv = np.ones((POSE_DIM, s))
@@ -254,14 +264,16 @@ def estimate_robust(
             if mult is not None:
                 sig = sig * mult[..., None]
             white = model.white if ar else 1.0
+        zf = zz if world is None else world.to_world(zz)
+        sf = sig if world is None else world.std(sig)
         if ar:
-            c = sig * np.sqrt(1.0 - white)
-            r = sig**2 * white
+            c = sf * np.sqrt(1.0 - white)
+            r = sf**2 * white
         else:
-            c, r = None, sig**2
+            c, r = None, sf**2
         tail = model.tail if (sw.heavy_tail and known is None and not em) else None
         res = axis_filter(
-            zz,
+            zf,
             v4,
             F,
             Q,
@@ -276,22 +288,74 @@ def estimate_robust(
         )
         spread = np.broadcast_to(np.asarray(model.q_spread, dtype=np.float64), (POSE_DIM,))
         if k == n_pass - 1 and smoother and np.any(spread > 1.0):
-            res = _prior_mix(res, spread, orders, model, zz, v4, iv, c, r, ar, wrap_yaw, flip)
+            res = _prior_mix(res, spread, orders, model, zf, v4, iv, c, r, ar, wrap_yaw, flip)
         xs = res.xs if smoother else res.x
         assert xs is not None
-        new_depth = xs[..., Z, 0]
-        depth = np.where(res.started[..., Z], np.clip(new_depth, 1.0, None), depth)
-        pose = np.where(res.started[..., :3], xs[..., :3, 0], pose)
+        est = xs[..., 0] if world is None else world.to_camera(xs[..., 0])
+        depth = np.where(res.started[..., Z], np.clip(est[..., Z], 1.0, None), depth)
+        pose = np.where(res.started[..., :3], est[..., :3], pose)
         pose[..., Z] = depth
         if em and k < EM_ITERS:  # E-step: tail posteriors from the residuals at the new depth
             zr = zz.copy()
             if sw.bias:
                 zr[..., Z] = z[..., Z] / (1.0 + model.bias_at(depth))
-            resid = zr - xs[..., 0]
+            resid = zr - est
             post = tail_posterior(resid, model.sigma_at(depth), v4, model.rho, model.tail)
             mult = 1.0 / np.sqrt((1.0 - post) + post / model.tail.scale**2)
     assert res is not None
-    return _poses(res.xs if smoother else res.x, res.started, smoother)
+    out = _poses(res.xs if smoother else res.x, res.started, smoother)
+    if world is None:
+        return out
+    out = world.to_camera(out)
+    out[..., YAW] = wrap_angle(out[..., YAW])
+    has: BoolArray = np.any(res.started, axis=1)  # (N, 4): axes never started stay 0
+    return np.where(has[:, None, :], out, 0.0)
+
+
+@dataclass(frozen=True)
+class WorldMap:
+    """Camera-frame poses of N windows ↔ the world frame of each window's first camera.
+
+    ``A`` (N, T, 3, 3), ``t`` (N, T, 3): the camera of frame k in the frame-0 camera
+    (:func:`~kalpose_env.ego.relative_to_first`); ``dyaw`` (N, T) the yaw it adds
+    (:func:`~kalpose_env.ego.yaw_to_world` at the measured yaw: a turn about the vertical adds
+    the same to every heading). Positions ``p_w = A p + t`` (back: ``A⁻¹ (p_w − t)``; the
+    recorded ego rotations are not exactly orthonormal), yaw ``θ_w = θ + dyaw`` (continuous in,
+    continuous out). A camera-frame error std becomes ``sqrt(diag(A diag(σ²) Aᵀ))`` per
+    world axis (the per-axis smoother drops the correlations a rotation adds: the ego turns a
+    few degrees within a window)."""
+
+    A: FloatArray
+    t: FloatArray
+    dyaw: FloatArray
+    A_inv: FloatArray
+
+    @classmethod
+    def from_poses(cls, T_world_cam: npt.ArrayLike, yaw: FloatArray, valid: BoolArray) -> WorldMap:
+        rel = relative_to_first(T_world_cam)
+        if rel.shape[:2] != yaw.shape:
+            raise ValueError(f"T_world_cam must have shape {(*yaw.shape, 4, 4)}, got {rel.shape}")
+        th = np.where(valid, yaw, 0.0)
+        dyaw = np.asarray(wrap_angle(yaw_to_world(th, rel) - th), dtype=np.float64)
+        A = rel[..., :3, :3]
+        return cls(A, rel[..., :3, 3], dyaw, np.asarray(np.linalg.inv(A), dtype=np.float64))
+
+    def to_world(self, pose: FloatArray) -> FloatArray:
+        out = np.empty_like(pose)
+        out[..., :3] = np.einsum("ntij,ntj->nti", self.A, pose[..., :3]) + self.t
+        out[..., YAW] = pose[..., YAW] + self.dyaw
+        return out
+
+    def to_camera(self, pose_w: FloatArray) -> FloatArray:
+        out = np.empty_like(pose_w)
+        out[..., :3] = np.einsum("ntij,ntj->nti", self.A_inv, pose_w[..., :3] - self.t)
+        out[..., YAW] = pose_w[..., YAW] - self.dyaw
+        return out
+
+    def std(self, sigma: FloatArray) -> FloatArray:
+        out = sigma.copy()
+        out[..., :3] = np.sqrt(np.einsum("ntij,ntj->nti", self.A**2, sigma[..., :3] ** 2))
+        return out
 
 
 def _prior_mix(
@@ -453,8 +517,10 @@ def fit_robust(
     known: KnownErrors | None = None,
     smoother: bool = True,
     grid: FloatArray = _Q_GRID,
+    T_world_cam: npt.ArrayLike | None = None,
 ) -> RobustModel:
-    """Fit a :class:`RobustModel` on training windows (module docstring)."""
+    """Fit a :class:`RobustModel` on training windows (module docstring); with ``T_world_cam``
+    (the training windows' camera poses) the motion prior for smoothing in the world frame."""
     t0 = time.perf_counter()
     z, valid = check_windows(meas, detected)
     g = np.asarray(gt, dtype=np.float64)
@@ -490,7 +556,11 @@ def fit_robust(
         """Per axis, the candidate whose smoother scores best on the training windows."""
         sc = np.array(
             [
-                axis_scores(estimate_robust(m, z, valid, smoother=smoother, known=known), g, det)
+                axis_scores(
+                    estimate_robust(m, z, valid, smoother=smoother, known=known, T_world_cam=T_world_cam),
+                    g,
+                    det,
+                )
                 for m in candidates
             ]
         )

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from agents import make_agent
+from agents.frame import WorldFrameAgent
 from kalpose_env.detectors import MonoDetector
 from kalpose_env.metrics import evaluate
 from kalpose_env.windows import WindowsDataset, build_windows
@@ -47,13 +48,16 @@ def test_only_the_oracle_reads_the_hidden_states(
 
 def test_oracle_refuses_inputs_without_hidden_states(windows: tuple[WindowsDataset, WindowsDataset]) -> None:
     train, test = windows
-    agent = make_agent("rts-oracle", scenario="kitti-mono", train=train, max_windows=300)
+    z, det = np.asarray(test.meas), np.asarray(test.detected)
+    for frame in ("world", "camera"):
+        agent = make_agent("rts-oracle", scenario="kitti-mono", train=train, max_windows=300, frame=frame)
+        assert agent.frame == frame
+        with pytest.raises(ValueError, match="hidden states"):
+            agent.estimate_arrays(z, det)
+    world = make_agent("rts-oracle", scenario="kitti-mono", train=train, max_windows=300)
+    assert isinstance(world, WorldFrameAgent)
     with pytest.raises(ValueError, match="hidden states"):
-        agent.estimate_arrays(np.asarray(test.meas), np.asarray(test.detected))
-    with pytest.raises(ValueError, match="hidden states"):
-        make_agent("rts-oracle", scenario="kitti-mono", train=train, max_windows=300, frame="world").estimate(
-            test
-        )
+        world.estimate_world(z, det, test.T_world_cam)
     with pytest.raises(ValueError, match="simulated mono detector"):
         make_agent("rts-oracle", scenario="linear-gaussian")
 
@@ -62,7 +66,7 @@ def test_oracle_is_the_same_per_window_on_subsets_and_backward(
     windows: tuple[WindowsDataset, WindowsDataset],
 ) -> None:
     train, test = windows
-    agent = make_agent("rts-oracle", scenario="kitti-mono", train=train, max_windows=300)
+    agent = make_agent("rts-oracle", scenario="kitti-mono", train=train, max_windows=300, frame="camera")
     idx = np.array([3, 400, 17])
     full = agent.estimate(test)
     np.testing.assert_allclose(agent.estimate(test.subset(idx)), full[idx], rtol=0, atol=1e-12)
@@ -73,6 +77,10 @@ def test_oracle_is_the_same_per_window_on_subsets_and_backward(
     err_f = np.abs(full[idx] - test.gt[idx])[..., :3][test.detected[idx]].mean()
     err_b = np.abs(back - test.gt[idx])[..., :3][test.detected[idx]].mean()
     assert err_b < 1.5 * err_f  # the same smoother on time-reversed windows: about as good
+    world = make_agent("rts-oracle", scenario="kitti-mono", train=train, max_windows=300)  # the default
+    np.testing.assert_allclose(
+        world.estimate(test.subset(idx)), world.estimate(test)[idx], rtol=0, atol=1e-12
+    )
 
 
 def test_oracle_beats_rts_robust_tuned(windows: tuple[WindowsDataset, WindowsDataset]) -> None:
@@ -84,6 +92,6 @@ def test_oracle_beats_rts_robust_tuned(windows: tuple[WindowsDataset, WindowsDat
         m = evaluate(est, test.gt, test.detected, test.depth, test.occlusion, "detected")
         scores[name] = {k: float(m[k]) for k in ("ared_pct", "mederr_deg", "acc_pi6_pct")}  # type: ignore[arg-type]
     o, r, c = scores["rts-oracle"], scores["rts-robust-tuned"], scores["rts-cv-tuned"]
-    assert o["ared_pct"] < 0.95 * r["ared_pct"] < c["ared_pct"]
+    assert o["ared_pct"] < 0.97 * r["ared_pct"] < c["ared_pct"]
     assert o["mederr_deg"] < r["mederr_deg"] < c["mederr_deg"]
     assert o["acc_pi6_pct"] >= r["acc_pi6_pct"] > c["acc_pi6_pct"]

@@ -206,3 +206,22 @@ def test_tail_em_and_prior_mix_beat_the_forward_weights(mono):  # type: ignore[n
     assert scores["em", True]["ared_pct"] < 0.96 * scores["forward", True]["ared_pct"]
     assert scores["em", False]["ared_pct"] < 0.96 * scores["none", False]["ared_pct"]
     assert scores["em", True]["mederr_deg"] < 0.95 * scores["em", False]["mederr_deg"]
+
+
+def test_world_frame_with_identity_poses_is_the_camera_frame(mono):  # type: ignore[no-untyped-def]
+    from agents.kalman.robust_fit import WorldMap
+    from kalpose_env.ego import identity_poses
+
+    train = build_windows("kitti", "mono", split="subtrain", seed=0).spread(300)
+    model = fit_robust(train.meas, train.detected, train.gt, RobustSwitches(), grid=np.array([1.0]))
+    ds = mono.spread(100)
+    cam = estimate_robust(model, ds.meas, ds.detected)
+    world = estimate_robust(model, ds.meas, ds.detected, T_world_cam=identity_poses(ds.n_windows, ds.window))
+    np.testing.assert_allclose(world, cam, rtol=0, atol=1e-12)
+    # the map and its inverse; the world std of a rotated camera-frame std
+    wm = WorldMap.from_poses(ds.T_world_cam, np.asarray(ds.meas[..., 3]), np.asarray(ds.detected))
+    p = np.asarray(ds.gt)
+    np.testing.assert_allclose(wm.to_camera(wm.to_world(p)), p, rtol=0, atol=1e-9)
+    sig = np.abs(np.random.default_rng(0).normal(size=p.shape)) + 0.1
+    cov = np.einsum("ntij,ntj,ntkj->ntik", wm.A, sig[..., :3] ** 2, wm.A)
+    np.testing.assert_allclose(wm.std(sig)[..., :3] ** 2, np.diagonal(cov, axis1=-2, axis2=-1), rtol=1e-12)
