@@ -20,7 +20,8 @@ The modules, in import order (each imports only the ones above it):
 * :mod:`agents.kalman.fastfit` — the same noise fits with exact (autograd) gradients, reused by
   data hash.
 * :mod:`agents.kalman.robust` (engine: AR(1) error states, heavy-tail weights, yaw clean-up),
-  :mod:`agents.kalman.robust_fit` (its model fitted on subtrain) and
+  :mod:`agents.kalman.tail_hmm` (the heavy-tail state's Markov chain), :mod:`agents.kalman.robust_model`
+  (the model and its estimates), :mod:`agents.kalman.robust_fit` (fitted on subtrain) and
   :mod:`agents.kalman.robust_agent` — ``rts-robust-tuned``, ``kf-robust-tuned``.
 * :mod:`agents.kalman.oracle` — ``rts-oracle``: the robust smoother given the simulated mono
   detector's true error model and hidden per-frame states (the mono scenarios' bound).

@@ -2,7 +2,7 @@
 
 On ``linear-gaussian`` the true model makes ``rts-true`` the optimum. The mono scenarios have no
 linear-Gaussian truth, but their detector (:class:`~kalpose_env.detectors.MonoDetector`) is
-known: ``rts-oracle`` is the smoother of :mod:`agents.kalman.robust_fit` given
+known: ``rts-oracle`` is the smoother of :mod:`agents.kalman.robust_model` given
 
 * the detector's true error model — per-axis bias and std at a pose
   (:meth:`~kalpose_env.detectors.MonoDetector.error_model`, ray coupling included), evaluated at
@@ -40,7 +40,8 @@ import numpy.typing as npt
 
 from agents.base import Agent, BoolArray, Direction, FloatArray, register_agent
 from agents.kalman.robust_agent import training_windows
-from agents.kalman.robust_fit import KnownErrors, RobustModel, RobustSwitches, estimate_robust, fit_robust
+from agents.kalman.robust_fit import fit_robust
+from agents.kalman.robust_model import KnownErrors, RobustModel, RobustSwitches, estimate_robust
 from kalpose_env.hidden_states import hidden_windows
 from kalpose_env.windows import SCENARIOS, WindowsDataset
 

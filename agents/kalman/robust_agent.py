@@ -1,7 +1,7 @@
 """The robust model-based agents: ``rts-robust-tuned`` (whole window) and ``kf-robust-tuned`` (causal).
 
 =================== =========================================================================
-``rts-robust-tuned`` the robust smoother of :mod:`agents.kalman.robust_fit` (AR(1) errors,
+``rts-robust-tuned`` the robust smoother of :mod:`agents.kalman.robust_model` (AR(1) errors,
                     heavy tails, motion prior, depth bias, yaw clean-up), fitted on subtrain
 ``kf-robust-tuned``  the same model as a causal filter (the yaw clean-up uses past frames only)
 =================== =========================================================================
@@ -22,7 +22,8 @@ from typing import Any
 
 from agents.base import Agent, BoolArray, FloatArray, register_agent
 from agents.kalman.params import load_tuned
-from agents.kalman.robust_fit import RobustModel, RobustSwitches, estimate_robust, fit_robust
+from agents.kalman.robust_fit import fit_robust
+from agents.kalman.robust_model import RobustModel, RobustSwitches, estimate_robust
 from kalpose_env.windows import WindowsDataset, scenario_windows
 
 _FITS: dict[tuple[Any, ...], RobustModel] = {}
@@ -56,7 +57,7 @@ class RobustAgent(Agent):
         self, meas: FloatArray, detected: BoolArray, T_world_cam: FloatArray
     ) -> FloatArray:
         """Camera-frame estimates (N, T, 4) smoothed in the world frame (the ego motion removed from
-        the motion prior; :func:`~agents.kalman.robust_fit.estimate_robust` with ``T_world_cam``)."""
+        the motion prior; :func:`~agents.kalman.robust_model.estimate_robust` with ``T_world_cam``)."""
         return estimate_robust(
             self.world_model, meas, detected, smoother=self.smoother, T_world_cam=T_world_cam
         )
