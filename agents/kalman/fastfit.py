@@ -19,7 +19,7 @@ import logging
 import os
 import time
 from pathlib import Path
-from typing import Any, Final
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
@@ -33,8 +33,6 @@ from agents.kalman.torch_filter import AxisLayout, Windows, objective_and_grad
 FloatArray = npt.NDArray[np.float64]
 BoolArray = npt.NDArray[np.bool_]
 LOG = logging.getLogger(__name__)
-_LOG_2PI: Final[float] = float(np.log(2.0 * np.pi))
-_PI: Final[float] = float(np.pi)
 
 
 def fit_noise_fast(
