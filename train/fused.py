@@ -20,6 +20,9 @@ Recipe (each choice is a :class:`FusedTrainConfig` field):
    the smoothed MSE plus ``λ_f`` (``filter_weight``) times the forward pass's own MSE: the RTS
    smoother is optimal on top of the optimal filter, so both terms share their minimum on a linear
    Gaussian model, and the second gives the forward gains a direct signal. Yaw errors are wrapped.
+   On the KITTI / synthetic scenarios ``loss="ared"`` replaces the squared error of a frame by
+   ``||Δt|| / ||t|| + λ_ψ |wrap Δψ|`` (the ARED metric and a wrapped-L1 yaw term; ``1 − cos`` is flat
+   near 0), missed frames weighted ``missed_weight``.
 5. **Optimiser.** AdamW, learning rate warmed up over the first epoch and decayed on a cosine to
    ``lr / 100``, gradient norm clipped at 1.
 
@@ -34,7 +37,7 @@ import math
 import time
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 import torch
@@ -68,6 +71,12 @@ class FusedTrainConfig:
     hidden: int = 64
     gain_bound: float = 1.0
     axis_weights: tuple[float, float, float, float] = (1.0, 1.0, 1.0, 1.0)
+    #: ``mse`` (linear-gaussian: the metric) or ``ared`` (relative translation error + λ_ψ |Δψ|).
+    loss: Literal["mse", "ared"] = "mse"
+    #: λ_ψ of the ``ared`` loss's wrapped-L1 yaw term.
+    yaw_weight: float = 1.0
+    #: Loss weight of missed frames in the ``ared`` loss (detected frames: 1).
+    missed_weight: float = 0.25
     #: Use at most this many training windows per epoch (0: all).
     max_windows: int = 0
 
@@ -83,6 +92,8 @@ class FusedTrainConfig:
             raise ValueError(f"max_windows must be >= 0, got {self.max_windows}")
         if not (self.lr > 0 and self.weight_decay >= 0 and self.filter_weight >= 0 and self.gain_bound > 0):
             raise ValueError("lr and gain_bound must be > 0, weight_decay and filter_weight >= 0")
+        if not (self.yaw_weight >= 0 and self.missed_weight >= 0):
+            raise ValueError("yaw_weight and missed_weight must be >= 0")
         if len(self.axis_weights) != 4 or not all(w >= 0 for w in self.axis_weights):
             raise ValueError(f"axis_weights must be 4 non-negative numbers, got {self.axis_weights}")
 
@@ -98,12 +109,16 @@ class Batch:
     z: torch.Tensor
     m: torch.Tensor
     gt: torch.Tensor
+    #: (N, T) distance of the true position from the camera, ``||t||`` (the ARED denominator).
+    dist: torch.Tensor
+    #: (N,) depth of each window's first detection (``z`` is relative to it).
+    depth: torch.Tensor
 
     def __len__(self) -> int:
         return int(self.z.shape[0])
 
     def take(self, idx: torch.Tensor) -> Batch:
-        return Batch(self.z[idx], self.m[idx], self.gt[idx])
+        return Batch(self.z[idx], self.m[idx], self.gt[idx], self.dist[idx], self.depth[idx])
 
 
 def to_batch(ds: WindowsDataset) -> Batch:
@@ -115,6 +130,8 @@ def to_batch(ds: WindowsDataset) -> Batch:
         torch.from_numpy(rel.astype(np.float32)),
         torch.from_numpy(valid),
         torch.from_numpy(gt.astype(np.float32)),
+        torch.from_numpy(np.linalg.norm(np.asarray(ds.gt)[..., :3], axis=-1).clip(1e-3).astype(np.float32)),
+        torch.from_numpy(first[:, 2].astype(np.float32)),
     )
 
 
@@ -167,33 +184,52 @@ def make_config(cfg: FusedTrainConfig, ds: WindowsDataset) -> FusedConfig:
     )
 
 
+def _yaw_wrapped(d: torch.Tensor) -> torch.Tensor:
+    yaw = torch.remainder(d[..., YAW] + math.pi, 2 * math.pi) - math.pi
+    return torch.cat([d[..., :YAW], yaw.unsqueeze(-1)], dim=-1)
+
+
+def ared_frame_losses(p: torch.Tensor, b: Batch, cfg: FusedTrainConfig) -> torch.Tensor:
+    """(N, T) ``ared`` loss of positions ``p`` per frame: ``||Δt|| / ||t|| + λ_ψ |wrap Δψ|``."""
+    d = _yaw_wrapped(p - b.gt)
+    rel = torch.sqrt((d[..., :YAW] ** 2).sum(dim=-1) + 1e-12) / b.dist
+    return rel + cfg.yaw_weight * d[..., YAW].abs()
+
+
 def losses(net: FusedNet, b: Batch, cfg: FusedTrainConfig) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """``(L, smoothed MSE, filtered MSE)`` of the batch (module docstring, 4); the MSEs unweighted."""
-    out = net(b.z, b.m)
-    w = torch.tensor(cfg.axis_weights, dtype=b.z.dtype)
-
-    def sq(p: torch.Tensor) -> torch.Tensor:
-        d = p - b.gt
-        yaw = torch.remainder(d[..., YAW] + math.pi, 2 * math.pi) - math.pi
-        d = torch.cat([d[..., :YAW], yaw.unsqueeze(-1)], dim=-1)
-        return d * d
-
-    es, ef = sq(out.p_smooth), sq(out.p_filt)
-    total = (es * w).mean() + cfg.filter_weight * (ef * w).mean()
-    return total, es.mean(), ef.mean()
+    """``(L, smoothed, filtered)`` of the batch (module docstring, 4): the total and its two terms
+    (for ``mse`` the terms are the plain MSEs over frames and axes, every frame counted; for ``ared``
+    detected frames weigh 1, missed ones ``missed_weight``)."""
+    out = net(b.z, b.m, b.depth)
+    if cfg.loss == "mse":
+        w = torch.tensor(cfg.axis_weights, dtype=b.z.dtype)
+        ds, df = _yaw_wrapped(out.p_smooth - b.gt), _yaw_wrapped(out.p_filt - b.gt)
+        es, ef = ds * ds, df * df
+        return (es * w).mean() + cfg.filter_weight * (ef * w).mean(), es.mean(), ef.mean()
+    wf = torch.where(b.m, 1.0, cfg.missed_weight).to(b.z.dtype)
+    ls = (ared_frame_losses(out.p_smooth, b, cfg) * wf).sum() / wf.sum()
+    lf = (ared_frame_losses(out.p_filt, b, cfg) * wf).sum() / wf.sum()
+    return ls + cfg.filter_weight * lf, ls, lf
 
 
 def evaluate(net: FusedNet, b: Batch, cfg: FusedTrainConfig) -> dict[str, float]:
-    """Selection score (the loss) and the smoothed / filtered MSE in dB over all of ``b``."""
+    """Selection score (the loss) over all of ``b`` and the metrics: smoothed / filtered MSE in dB
+    (``mse``), or ARED % and Mederr ° of the smoothed poses on detected frames (``ared``)."""
     net.eval()
     with torch.no_grad():
-        tot, es, ef = losses(net, b, cfg)
+        tot, ls, lf = losses(net, b, cfg)
+        if cfg.loss == "mse":
+            ev = {"smooth_db": 10 * math.log10(float(ls)), "filter_db": 10 * math.log10(float(lf))}
+        else:
+            out = net(b.z, b.m, b.depth)
+            d = _yaw_wrapped(out.p_smooth - b.gt)[b.m]
+            ev = {
+                "ared_pct": 100.0
+                * float((torch.linalg.vector_norm(d[:, :YAW], dim=-1) / b.dist[b.m]).mean()),
+                "mederr_deg": math.degrees(float(d[:, YAW].abs().median())),
+            }
     net.train()
-    return {
-        "score": float(tot),
-        "smooth_db": 10 * math.log10(float(es)),
-        "filter_db": 10 * math.log10(float(ef)),
-    }
+    return {"score": float(tot), **ev}
 
 
 def oracle_reference(ds: WindowsDataset) -> dict[str, float]:
@@ -324,7 +360,11 @@ def config_to_dict_part(part: dict[str, Any]) -> dict[str, Any]:
 
 
 def _fmt(ev: dict[str, float]) -> str:
-    return f"score {ev['score']:.5f}, smoothed {ev['smooth_db']:.3f} dB, filtered {ev['filter_db']:.3f} dB"
+    if "smooth_db" in ev:
+        return (
+            f"score {ev['score']:.5f}, smoothed {ev['smooth_db']:.3f} dB, filtered {ev['filter_db']:.3f} dB"
+        )
+    return f"score {ev['score']:.5f}, ARED {ev['ared_pct']:.3f} %, Mederr {ev['mederr_deg']:.3f}°"
 
 
 def train_seeds(

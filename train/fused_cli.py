@@ -27,7 +27,8 @@ def _scenarios() -> list[str]:
 def command_line(ns: argparse.Namespace, out: Any) -> str:
     """The command, every option spelled out, that reproduces this training (kept in the checkpoint)."""
     argv = ["kalpose", "train-fused", "--scenario", ns.scenario, "--seeds", ",".join(map(str, ns.seeds))]
-    for opt in ("epochs", "batch_size", "lr", "filter_weight", "hidden", "max_windows", "threads"):
+    opts = ("epochs", "batch_size", "lr", "filter_weight", "hidden", "max_windows", "loss", "yaw_weight")
+    for opt in (*opts, "missed_weight", "threads"):
         argv += ["--" + opt.replace("_", "-"), str(getattr(ns, opt))]
     argv += ["--out", str(out)] + (["--ship"] if ns.ship else [])
     return shlex.join(argv)
@@ -37,6 +38,8 @@ def _train_fused_cmd(ns: argparse.Namespace) -> int:
     from train.fused import FusedTrainConfig, train_seeds
 
     torch.set_num_threads(ns.threads)
+    if ns.loss is None:
+        ns.loss = "mse" if ns.scenario == "linear-gaussian" else "ared"
     cfg = FusedTrainConfig(
         scenario=ns.scenario,
         epochs=ns.epochs,
@@ -45,6 +48,9 @@ def _train_fused_cmd(ns: argparse.Namespace) -> int:
         filter_weight=ns.filter_weight,
         hidden=ns.hidden,
         max_windows=ns.max_windows,
+        loss=ns.loss,
+        yaw_weight=ns.yaw_weight,
+        missed_weight=ns.missed_weight,
     )
     out = ns.out or output_dir(f"runs/fused/{ns.scenario}")
     for p in train_seeds(cfg, list(ns.seeds), out, do_ship=ns.ship, command=command_line(ns, out)):
@@ -82,6 +88,20 @@ def add_fused_cli(subparsers: Any) -> None:
         type=non_negative_int,
         default=d.max_windows,
         help="training windows per epoch (0: all)",
+    )
+    t.add_argument(
+        "--loss",
+        choices=("mse", "ared"),
+        default=None,
+        help="mse (the metric on linear-gaussian) or ared (ARED + λ_ψ |Δψ|); "
+        "default: mse on linear-gaussian, ared elsewhere",
+    )
+    t.add_argument("--yaw-weight", type=non_negative_float, default=d.yaw_weight, help="λ_ψ of the ared loss")
+    t.add_argument(
+        "--missed-weight",
+        type=non_negative_float,
+        default=d.missed_weight,
+        help="ared loss weight of missed frames",
     )
     t.add_argument("--threads", type=positive_int, default=1, help="torch threads")
     t.add_argument("--out", type=output_dir, default=None, help="run directory; default runs/fused/SCENARIO")

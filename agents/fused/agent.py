@@ -50,13 +50,13 @@ class FusedAgent(Agent):
         z, valid = check_windows(meas, detected)
         rel64, first = relative_to_first(z, valid)
         rel = rel64.astype(np.float32)
+        depth = torch.from_numpy(first[:, 2].astype(np.float32))
         filt = np.empty_like(z)
         smooth = np.empty_like(z)
         with torch.no_grad():
             for lo in range(0, len(z), _CHUNK):
-                out = self.net(
-                    torch.from_numpy(rel[lo : lo + _CHUNK]), torch.from_numpy(valid[lo : lo + _CHUNK])
-                )
+                zc, mc = torch.from_numpy(rel[lo : lo + _CHUNK]), torch.from_numpy(valid[lo : lo + _CHUNK])
+                out = self.net(zc, mc, depth[lo : lo + _CHUNK])
                 filt[lo : lo + _CHUNK] = out.p_filt.numpy()
                 smooth[lo : lo + _CHUNK] = out.p_smooth.numpy()
         filt += first[:, None]

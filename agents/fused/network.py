@@ -74,6 +74,10 @@ class FusedConfig:
     gain_bound: float = 1.0
     #: Wrap the output yaw to [−π, π) (the linear-gaussian source keeps its yaw unwrapped).
     wrap_output: bool = True
+    #: Monocular detectors: position scales grow with the window's depth d (its first detected z,
+    #: at least 1 m) as ``scales · d / ref_depth``, and both GRUs also get ``log(d / ref_depth)``.
+    depth_context: bool = False
+    ref_depth: float = 20.0
 
     def __post_init__(self) -> None:
         if not (self.dt > 0 and math.isfinite(self.dt)):
@@ -86,6 +90,13 @@ class FusedConfig:
             raise ValueError(f"hidden must be positive, got {self.hidden}")
         if not self.gain_bound > 0:
             raise ValueError(f"gain_bound must be > 0, got {self.gain_bound}")
+        if not (self.ref_depth > 0 and math.isfinite(self.ref_depth)):
+            raise ValueError(f"ref_depth must be a positive number of metres, got {self.ref_depth}")
+
+    @property
+    def n_context(self) -> int:
+        """Per-window inputs both GRUs get besides the per-step features (1 with depth_context)."""
+        return 1 if self.depth_context else 0
 
     def to_dict(self) -> dict[str, Any]:
         return config_to_dict(self)
@@ -180,7 +191,7 @@ def fused_recursion(
         m: detection mask (N, T), float or bool.
         p_init, u_init: the prior ``x⁻_0`` (N, 4) each; ``u_init`` is zeroed on random-walk axes.
         cv: (4,) 1 on constant-velocity axes, 0 on random-walk ones.
-        scales: (4,) the feature scales.
+        scales: (4,) or (N, 4) the feature scales.
         gains: the gain source.
     """
     n, t, _ = z.shape
@@ -284,9 +295,10 @@ class FusedNet(nn.Module):
         self.config = cfg = config or FusedConfig()
         h = cfg.hidden
         self.v0 = nn.Parameter(torch.zeros(POSE_DIM))
-        self.fwd_gru = nn.GRUCell(N_FWD_IN, h)
+        c = cfg.n_context
+        self.fwd_gru = nn.GRUCell(N_FWD_IN + c, h)
         self.fwd_head = nn.Linear(h, 2 * POSE_DIM)
-        self.bwd_gru = nn.GRUCell(N_BWD_IN + h, h)
+        self.bwd_gru = nn.GRUCell(N_BWD_IN + c + h, h)
         self.bwd_head = nn.Linear(h, 4 * POSE_DIM)
         with torch.no_grad():  # start at κ_p = 0.5, κ_u = 0.1 b, B = 0: a plausible filter and smoother
             for head in (self.fwd_head, self.bwd_head):
@@ -298,6 +310,7 @@ class FusedNet(nn.Module):
         self._hf: torch.Tensor | None = None
         self._hb: torch.Tensor | None = None
         self._hf_seq: list[torch.Tensor] = []
+        self._ctx: torch.Tensor | None = None
 
     # GainSource -----------------------------------------------------------------------------
     def start(self, n: int, t: int, like: torch.Tensor) -> None:
@@ -305,14 +318,17 @@ class FusedNet(nn.Module):
         self._hb = like.new_zeros(n, self.config.hidden)
         self._hf_seq = []
 
+    def _with_context(self, feats: torch.Tensor) -> torch.Tensor:
+        return feats if self._ctx is None else torch.cat([feats, self._ctx], dim=-1)
+
     def forward_gain(self, k: int, feats: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        self._hf = self.fwd_gru(feats, self._hf)
+        self._hf = self.fwd_gru(self._with_context(feats), self._hf)
         self._hf_seq.append(self._hf)
         out = self.fwd_head(self._hf)
         return torch.sigmoid(out[:, :POSE_DIM]), self.config.gain_bound * torch.tanh(out[:, POSE_DIM:])
 
     def backward_gain(self, k: int, feats: torch.Tensor) -> torch.Tensor:
-        self._hb = self.bwd_gru(torch.cat([feats, self._hf_seq[k]], dim=-1), self._hb)
+        self._hb = self.bwd_gru(torch.cat([self._with_context(feats), self._hf_seq[k]], dim=-1), self._hb)
         b = self.config.gain_bound * torch.tanh(self.bwd_head(self._hb)).view(-1, POSE_DIM, 2, 2)
         keep = torch.ones(POSE_DIM, 2, 2, dtype=b.dtype, device=b.device)
         keep[:, 0, 1] = self.cv
@@ -321,14 +337,28 @@ class FusedNet(nn.Module):
         return b * keep
 
     # ----------------------------------------------------------------------------------------
-    def forward(self, z: torch.Tensor, m: torch.Tensor) -> Passes:
-        """Both passes over windows ``z`` (N, T, 4) with mask ``m`` (N, T), in absolute coordinates."""
+    def forward(self, z: torch.Tensor, m: torch.Tensor, depth: torch.Tensor | None = None) -> Passes:
+        """Both passes over windows ``z`` (N, T, 4) with mask ``m`` (N, T).
+
+        ``depth`` (N,): the depth of each window's first detection when ``z`` is given relative to
+        it (as the agent and the trainer do); None: ``z`` is absolute and the depth is read from it.
+        """
         mf = m.to(z.dtype)
         origin = first_detected(z, mf)
         rel = (z - origin[:, None]) * mf[..., None]
         p0 = torch.zeros_like(origin)
         u0 = (self.v0 * self.config.dt).to(z.dtype).expand_as(origin)
-        out = fused_recursion(rel, mf, p0, u0, self.cv, self.scales, self)
+        scales: torch.Tensor = self.scales
+        self._ctx = None
+        if self.config.depth_context:
+            # the absolute depth: the agent and the trainer pass windows relative to their first
+            # detection, so the origin's depth comes in ``depth`` (see :meth:`forward`'s argument)
+            d = (depth if depth is not None else origin[:, 2]).clamp_min(1.0).to(z.dtype)
+            ratio = (d / self.config.ref_depth)[:, None]
+            grow = torch.cat([ratio.expand(-1, 3), torch.ones_like(ratio)], dim=-1)
+            scales = self.scales.to(z.dtype) * grow
+            self._ctx = torch.log(ratio)
+        out = fused_recursion(rel, mf, p0, u0, self.cv, scales, self)
         shift = origin[:, None]
         return Passes(
             p_filt=out.p_filt + shift,

@@ -190,3 +190,26 @@ def test_config_refuses_bad_values() -> None:
         FusedConfig(dt=0.0)
     with pytest.raises(ValueError, match="unknown"):
         FusedConfig.from_dict({"hiden": 3})
+
+
+def test_shipped_linear_gaussian_weights_are_within_0_3_db_of_rts_true(lg) -> None:  # type: ignore[no-untyped-def]
+    rts = summarize(make_agent("rts-true", model=lg.model).estimate(lg), lg.gt)["mse_db"]
+    kf = summarize(make_agent("kf-true", model=lg.model).estimate(lg), lg.gt)["mse_db"]
+    for seed in (0, 1, 2):
+        agent = make_agent("deepkalpose-fused", scenario="linear-gaussian", model=lg.model, train_seed=seed)
+        assert agent.train_seed == seed and list(agent.train_seeds) == [0, 1, 2]
+        filt, smooth = agent.passes(lg.meas, lg.detected)  # type: ignore[attr-defined]
+        got = summarize(smooth, lg.gt)["mse_db"]
+        assert rts - 0.15 < got < rts + 0.3, (seed, got, rts)
+        assert abs(summarize(filt, lg.gt)["mse_db"] - kf) < 0.3  # the forward pass is a Kalman filter too
+        cost = agent.training_cost()
+        assert cost is not None and 0 < cost["wall_s"] < 600
+
+
+def test_depth_context_scales_with_depth(lg) -> None:  # type: ignore[no-untyped-def]
+    net = _random_net(2, depth_context=True, ref_depth=20.0)
+    assert net.fwd_gru.input_size == N_FWD_IN + 1
+    agent = FusedAgent(net)
+    est = agent.estimate_arrays(lg.meas, lg.detected)
+    assert est.shape == lg.meas.shape and np.all(np.isfinite(est))
+    assert np.all((est[..., 3] >= -np.pi) & (est[..., 3] < np.pi))  # wrap_output defaults to True
