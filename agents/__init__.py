@@ -3,6 +3,7 @@
 from agents import deepkalpose as _deepkalpose  # noqa: F401
 from agents import frame as _frame  # noqa: F401  (make_agent's frame= : the world-frame wrapper)
 from agents import fused as _fused  # noqa: F401  (registers "deepkalpose-fused")
+from agents import hybrid as _hybrid  # noqa: F401  (registers "hybrid-rts")
 from agents import kalman as _kalman  # noqa: F401
 from agents import raw as _raw  # noqa: F401  (registers "raw")
 from agents import rl_tuned as _rl_tuned  # noqa: F401

@@ -95,6 +95,7 @@ DEFAULT_FRAMES: Final[dict[str, str]] = {
     "kf-robust-tuned": "world",
     "rts-robust-tuned": "world",
     "rts-oracle": "world",
+    "hybrid-rts": "world",
 }
 
 

@@ -64,6 +64,7 @@ BUILD_OPTIONS: Final[tuple[str, ...]] = (
     "detector_kwargs",
     "n_tracks",
     "track_length",
+    "detector_seed",
 )
 
 
@@ -513,7 +514,9 @@ def build_windows(
         stride: offset between consecutive windows of a track (paper: 1).
         split: ``subtrain``, ``subval`` or ``all``.
         seed: seeds the scenes and the detector noise.
-        **options: ``kitti_root``, ``sequences``, ``detections`` (file detector directory),
+        **options: ``detector_seed`` (seeds the detector noise alone: the same tracks measured
+            afresh, as the learned smoothers train on new detector draws every epoch; default
+            ``seed``), ``kitti_root``, ``sequences``, ``detections`` (file detector directory),
             ``score_threshold``, ``detector_kwargs`` (dict for the detector), ``n_tracks`` and
             ``track_length`` (linear-gaussian). Any other keyword raises TypeError; ``sequences``
             must be distinct indices the source has (:func:`check_sequences`).
@@ -530,7 +533,8 @@ def build_windows(
         return hit
     tracks, model = make_tracks(source, split, seed, window, **options)
     det = make_detector(detector, source, model, **options)
-    detections = det.detect(tracks, seed)
+    det_seed = options.get("detector_seed")
+    detections = det.detect(tracks, seed if det_seed is None else int(det_seed))
     ds = cut_windows(tracks, detections, window, stride, key, model)
     stats = getattr(det, "stats", None)
     if stats is not None and hasattr(stats, "summary"):

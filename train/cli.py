@@ -8,6 +8,7 @@ Commands ('kalpose COMMAND --help' lists each one's options with their choices a
              debug        one window step by step (measurement, prior, gain, posterior) [+ --plot]
              demo         every agent on the embedded synthetic scenes with the shipped weights
   train      train        the EDLKF branches and the learned COB (DeepKalPose), supervised
+             train-hybrid hybrid-rts: a learned correction of the robust smoother, on fresh noise
              train-fused  deepkalpose-fused: a learned forward filter and RTS smoother, end to end
              ship-weights copy a training run's best weights into agents/weights/
              fit-kf       fit the model-based KF / RTS noise on subtrain
@@ -392,6 +393,9 @@ def build_parser() -> argparse.ArgumentParser:
     from train.supervised_cli import add_cli as add_train_cli
 
     add_train_cli(sub)
+    from train.hybrid_cli import add_hybrid_cli
+
+    add_hybrid_cli(sub)
     from train.fused_cli import add_fused_cli
 
     add_fused_cli(sub)
