@@ -12,8 +12,9 @@ import argparse
 import json
 import sys
 from collections.abc import Sequence
-from typing import Any
+from typing import Any, Final
 
+from agents.edlkf import GAINS, INITS, MISSED
 from train.cli_args import (
     KalposeParser,
     existing_dir,
@@ -26,6 +27,15 @@ from train.cli_args import (
     run_main,
 )
 from train.supervised import ALL_ROLES, TrainArgs, distributed, run_launched, ship_weights
+from train.supervised.config import KNOWN_ROLES, LOSSES, LR_SCHEDULES, RECIPES, SELECTIONS
+
+
+def unit_fraction(text: str) -> float:
+    """A number in [0, 1]."""
+    value = non_negative_float(text)
+    if value > 1.0:
+        raise argparse.ArgumentTypeError(f"must be in [0, 1], got {text!r}")
+    return value
 
 
 def _parse_set(items: Sequence[str] | None) -> tuple[tuple[str, Any], ...]:
@@ -55,10 +65,10 @@ def role_list(text: str) -> tuple[str, ...]:
     roles = _parse_roles(text)
     if not roles:
         raise argparse.ArgumentTypeError(f"needs at least one role, got {text!r}")
-    unknown = [r for r in roles if r not in ALL_ROLES]
+    unknown = [r for r in roles if r not in KNOWN_ROLES]
     if unknown:
         raise argparse.ArgumentTypeError(
-            f"unknown role(s) {', '.join(unknown)}; valid: {', '.join(ALL_ROLES)}, all"
+            f"unknown role(s) {', '.join(unknown)}; valid: {', '.join(KNOWN_ROLES)}, all"
         )
     return roles
 
@@ -84,14 +94,33 @@ def _scenarios() -> list[str]:
     return list(SCENARIOS)
 
 
+#: ``kalpose train`` options that default to the recipe's value (None = not given): TrainArgs field
+#: → namespace attribute.
+RECIPE_OPTIONS: Final[dict[str, str]] = {
+    "iterations": "iterations",
+    "lr": "lr",
+    "loss": "loss",
+    "lr_schedule": "lr_schedule",
+    "warmup": "warmup",
+    "lr_final": "lr_final",
+    "fresh_data": "fresh_data",
+    "select": "select",
+}
+#: ``kalpose train`` options that are EDLKF config switches (added after the recipe's, before --set).
+EDLKF_OPTIONS: Final[tuple[str, ...]] = ("init", "gain", "gain_bound", "missed")
+
+
 def args_from_namespace(ns: argparse.Namespace) -> TrainArgs:
-    """The :class:`~train.supervised.TrainArgs` of a parsed ``kalpose train`` command line."""
-    return TrainArgs(
+    """The :class:`~train.supervised.TrainArgs` of a parsed ``kalpose train`` command line: the
+    ``--recipe``'s fields, under the options given (an option left out takes the recipe's value)."""
+    given = {f: getattr(ns, a) for f, a in RECIPE_OPTIONS.items() if getattr(ns, a, None) is not None}
+    switches = tuple((k, getattr(ns, k)) for k in EDLKF_OPTIONS if getattr(ns, k, None) is not None)
+    return TrainArgs.from_recipe(
+        getattr(ns, "recipe", "paper"),
+        **given,
         scenario=ns.scenario,
         roles=_parse_roles(ns.roles),
-        iterations=ns.iterations,
         batch_size=ns.batch_size,
-        lr=ns.lr,
         weight_decay=ns.weight_decay,
         clip=ns.clip,
         window=ns.window,
@@ -104,7 +133,7 @@ def args_from_namespace(ns: argparse.Namespace) -> TrainArgs:
         resume=ns.resume,
         jobs=ns.jobs,
         threads=ns.threads,
-        edlkf=_parse_set(ns.set),
+        edlkf=(*switches, *_parse_set(ns.set)),
         cob_iterations=ns.cob_iterations,
         cob_per=ns.cob_per,
         ship=ns.ship,
@@ -152,11 +181,62 @@ def add_cli(subparsers: Any) -> None:
         "--roles",
         type=role_list,
         default=",".join(d.roles),
-        help=f"comma-separated from {', '.join(ALL_ROLES)}, or all",
+        help=f"comma-separated from {', '.join(KNOWN_ROLES)}, or all (the paper's: {', '.join(ALL_ROLES)})",
     )
-    t.add_argument("--iterations", type=positive_int, default=d.iterations, help="optimiser steps per EDLKF")
+    t.add_argument(
+        "--recipe",
+        default=d.recipe,
+        choices=tuple(RECIPES),
+        help="paper (default: the paper's settings) or improved (issue #11's fixes); the options "
+        "below override single switches",
+    )
+    t.add_argument(
+        "--iterations",
+        type=positive_int,
+        default=None,
+        help=f"optimiser steps per EDLKF; default: the recipe's (paper {d.iterations})",
+    )
     t.add_argument("--batch-size", type=positive_int, default=d.batch_size, help="windows per step")
-    t.add_argument("--lr", type=positive_float, default=d.lr, help="Adam learning rate")
+    t.add_argument(
+        "--lr", type=positive_float, default=None, help=f"Adam learning rate; default: the recipe's ({d.lr})"
+    )
+    t.add_argument("--loss", default=None, choices=LOSSES, help="training loss: paper (L1 + 1 - cos) or mse")
+    t.add_argument(
+        "--lr-schedule",
+        default=None,
+        choices=LR_SCHEDULES,
+        help="constant (paper) or cosine (linear warm-up, then cosine decay to --lr-final x lr)",
+    )
+    t.add_argument("--warmup", type=non_negative_int, default=None, help="warm-up iterations (cosine)")
+    t.add_argument(
+        "--lr-final", type=unit_fraction, default=None, help="final lr of the cosine, a fraction of --lr"
+    )
+    t.add_argument(
+        "--fresh-data",
+        type=non_negative_int,
+        default=None,
+        help="0 (paper): one draw of the training windows; N: a new draw every N epochs",
+    )
+    t.add_argument(
+        "--select",
+        default=None,
+        choices=SELECTIONS,
+        help="model selection: val-loss (paper), val-mse (held-out MSE) or last (final weights)",
+    )
+    t.add_argument("--init", default=None, choices=INITS, help="EDLKF x_0: zero (paper) or first measurement")
+    t.add_argument("--gain", default=None, choices=GAINS, help="EDLKF gain: full 4x4 (paper) or diagonal")
+    t.add_argument(
+        "--gain-bound",
+        type=non_negative_float,
+        default=None,
+        help="EDLKF gain bound b (0: unbounded, paper; > 0.5: diagonal in (0, b), off-diagonal in (-b, b))",
+    )
+    t.add_argument(
+        "--missed",
+        default=None,
+        choices=MISSED,
+        help="EDLKF missed frames: mean (paper substitution) or skip (predict only, mask to the gain)",
+    )
     t.add_argument(
         "--weight-decay", type=non_negative_float, default=d.weight_decay, help="Adam weight decay"
     )

@@ -15,6 +15,9 @@ single-branch agents, one checkpoint):
 ``edlkf-forward``           forward EDLKF (window context: the STFEM sees the whole window)
 ``edlkf-backward``          backward EDLKF; :meth:`EDLKFAgent.estimate` defaults to reversed input
 ``edlkf-online``            forward EDLKF with causal context (past frames only): the online mode
+``edlkf-online-v2``         the same network trained with the improved recipe (``kalpose train
+                            --recipe improved --roles online-v2``: first-measurement init, per-axis
+                            bounded gain, fresh data, warm-up + cosine lr, MSE loss and selection)
 ``deepkalpose``             forward + backward + the paper's empirical COB
 ``deepkalpose-learned-cob`` forward + backward + the learned confidence network
 ``*-no-stfem``              the ablation without the STFEM (``edlkf-forward-no-stfem``,

@@ -19,13 +19,13 @@ from agents.edlkf.network import EDLKF
 
 def check_role(role: str, model: EDLKF, meta: dict[str, Any], path: Path) -> None:
     """Refuse a checkpoint that is not a network of ``role``: its recorded ``direction``, its
-    STFEM switch and its context must be the role's (``online``: forward, causal; ``*-no-stfem``:
+    STFEM switch and its context must be the role's (``online``, ``online-v2``: forward, causal; ``*-no-stfem``:
     without STFEM; the rest: with STFEM, window context). A fine-tuned ``forward-rl`` network is
     a ``forward`` one, so the two may stand in for each other."""
     want = {
         "direction": "backward" if role.startswith("backward") else "forward",
         "use_stfem": not role.endswith("-no-stfem"),
-        "context": "causal" if role == "online" else "window",
+        "context": "causal" if role.startswith("online") else "window",
     }
     have = {
         "direction": meta.get("direction", want["direction"]),
@@ -86,6 +86,8 @@ AGENTS: Final[dict[str, Any]] = {
     "edlkf-forward": _single("forward", "forward"),
     "edlkf-backward": _single("backward", "backward"),
     "edlkf-online": _single("online", "forward"),
+    # the online network trained with the improved recipe (kalpose train --recipe improved)
+    "edlkf-online-v2": _single("online-v2", "forward"),
     "edlkf-forward-no-stfem": _single("forward-no-stfem", "forward"),
     "edlkf-backward-no-stfem": _single("backward-no-stfem", "backward"),
     "deepkalpose": _pair("", learned=False),

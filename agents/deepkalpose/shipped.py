@@ -21,6 +21,7 @@ ROLES: Final[tuple[str, ...]] = (
     "forward",
     "backward",
     "online",
+    "online-v2",
     "forward-no-stfem",
     "backward-no-stfem",
     "cob",

@@ -20,9 +20,11 @@ from kalpose_env.serial import config_from_dict, config_to_dict
 Context = Literal["window", "causal"]
 Missed = Literal["mean", "skip"]
 Init = Literal["zero", "first"]
+Gain = Literal["full", "diagonal"]
 CONTEXTS: Final[tuple[str, ...]] = ("window", "causal")
 MISSED: Final[tuple[str, ...]] = ("mean", "skip")
 INITS: Final[tuple[str, ...]] = ("zero", "first")
+GAINS: Final[tuple[str, ...]] = ("full", "diagonal")
 #: Features per pose difference: [Δx, Δy, Δz, sin Δθ, cos Δθ - 1].
 FEAT_DIM: Final[int] = 5
 #: Channels of the STFEM input: [x̃, ỹ, z̃, cos θ, sin θ] · mask, mask.
@@ -55,17 +57,29 @@ class EDLKFConfig:
     """``mean`` (paper's mean substitution) or ``skip`` (mask-aware: no update when missed)."""
     init: str = "zero"
     """``zero`` (paper: physical zero) or ``first`` (the first valid measurement)."""
+    gain: str = "full"
+    """``full`` (paper: a 4×4 gain, every innovation reaches every axis) or ``diagonal`` (per-axis:
+    axis i is updated from its own innovation only, so position innovations cannot leak into yaw)."""
+    gain_bound: float = 0.0
+    """0 (paper: the gain head's output is the gain, unbounded) or b > 0.5: bounded gains,
+    ``K_ii = b·σ(z_ii)`` ∈ (0, b) on the diagonal and ``K_ij = b·tanh(z_ij)`` ∈ (−b, b) off it."""
 
     def __post_init__(self) -> None:
         for name, value, valid in (
             ("context", self.context, CONTEXTS),
             ("missed", self.missed, MISSED),
             ("init", self.init, INITS),
+            ("gain", self.gain, GAINS),
         ):
             if value not in valid:
                 raise ValueError(f"unknown EDLKF {name} {value!r}; valid: {', '.join(valid)}")
         if min(self.hidden, self.sfem_hidden, self.stfem_channels, self.sem_hidden) < 1:
             raise ValueError("EDLKF widths must be positive")
+        if not (self.gain_bound == 0.0 or self.gain_bound > 0.5):
+            raise ValueError(
+                f"EDLKF gain_bound must be 0 (unbounded) or > 0.5 (the initial gain is 0.5), "
+                f"got {self.gain_bound}"
+            )
 
     def to_dict(self) -> dict[str, Any]:
         return config_to_dict(self)

@@ -19,7 +19,9 @@ One step k = 1 … T (KalmanNet's predict → gain → update cycle, with every 
         F4 = x̂_{k-1} ⊖ x̂⁻_{k-1}   forward update
     h^a_k = GRU_a([F3, F4], h^a_{k-1})            (B, H)   the state-side ("Q") memory
     h^b_k = GRU_b([F1, F2, h^a_k], h^b_{k-1})     (B, H)   the observation-side ("S") memory
-    K_k   = Linear([h^a_k, h^b_k])                (B, 4, 4)
+    z_k   = Linear([h^a_k, h^b_k])                (B, 16), or (B, 4) with gain="diagonal"
+    K_k   = z_k as (4, 4) (paper), or diag(z_k) (per-axis gain); with gain_bound b > 0 the
+            diagonal is b·σ(z_ii) ∈ (0, b) and the off-diagonal b·tanh(z_ij) ∈ (−b, b)
     x̂_k   = x̂⁻_k + K_k · wrap(r_k ⊖ x̂⁻_k)         yaw innovation wrapped to [-π, π)
 
 ``⊖`` is the difference with the yaw component wrapped, ``⊕`` adds and wraps the yaw. The two GRUs
@@ -50,6 +52,7 @@ recurrent :class:`Carry`, from the (possibly partially revealed) window of an ob
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from typing import NamedTuple
 
@@ -97,6 +100,7 @@ class EDLKF(nn.Module):
     feat_gain: Tensor
     yaw_2pi: Tensor
     sem_mask: Tensor
+    gain_diag: Tensor
 
     def __init__(self, config: EDLKFConfig | None = None, norm: Normalisation | None = None) -> None:
         super().__init__()
@@ -132,7 +136,9 @@ class EDLKF(nn.Module):
         # Gain networks
         self.gru_a = SplitGRUCell(0, 2 * FEAT_DIM, cfg.hidden)
         self.gru_b = SplitGRUCell(FEAT_DIM + (1 if self.skip else 0), FEAT_DIM + cfg.hidden, cfg.hidden)
-        self.gain = nn.Linear(2 * cfg.hidden, POSE_DIM * POSE_DIM)
+        self.diagonal = cfg.gain == "diagonal"
+        self.gain = nn.Linear(2 * cfg.hidden, POSE_DIM if self.diagonal else POSE_DIM * POSE_DIM)
+        self.register_buffer("gain_diag", torch.eye(POSE_DIM).reshape(-1), persistent=False)
         self.reset_parameters(torch.Generator().manual_seed(0))
 
     @torch.no_grad()
@@ -140,13 +146,27 @@ class EDLKF(nn.Module):
         """Initialise every weight from ``generator`` (never the global RNG).
 
         PyTorch's default scale ``U(-1/√fan_in, 1/√fan_in)`` for weights and biases, then the SEM
-        output and the gain start small: the prior ≈ x̂_{k-1} and ``K ≈ 0.5 I`` at step 0.
+        output and the gain start small: the prior ≈ x̂_{k-1} and ``K ≈ 0.5 I`` at step 0 (with a
+        bounded gain the bias is the pre-activation of 0.5: ``logit(0.5 / b)`` on the diagonal).
         """
         init_uniform(self, generator)
         self.sem2.weight.mul_(0.1)
         self.sem2.bias.zero_()
         self.gain.weight.mul_(0.1)
-        self.gain.bias.copy_(0.5 * torch.eye(POSE_DIM).reshape(-1))
+        b = self.config.gain_bound
+        diag = 0.5 if b == 0.0 else math.log(0.5 / (b - 0.5))  # σ(diag) · b = 0.5
+        eye = torch.ones(POSE_DIM) if self.diagonal else torch.eye(POSE_DIM).reshape(-1)
+        self.gain.bias.copy_(diag * eye)
+
+    def gain_matrix(self, z: Tensor) -> Tensor:
+        """The gain from the gain head's output ``z``: (B, 4, 4), or its diagonal (B, 4) when
+        ``gain="diagonal"``; bounded by ``gain_bound`` when it is > 0 (see the module docstring)."""
+        b = self.config.gain_bound
+        if self.diagonal:
+            return z if b == 0.0 else b * torch.sigmoid(z)
+        if b > 0.0:
+            z = b * torch.where(self.gain_diag > 0, torch.sigmoid(z), torch.tanh(z))
+        return z.view(-1, POSE_DIM, POSE_DIM)
 
     # ------------------------------------------------------------------ normalisation
     def normalise(self, meas: Tensor) -> Tensor:
@@ -251,10 +271,13 @@ class EDLKF(nn.Module):
             innov = innov * det
         h_a = self.gru_a(c.f34, c.h_a)
         h_b = self.gru_b(torch.cat([self.features(innov), h_a], dim=-1), c.h_b, gb_pre)
-        k = self.gain(torch.cat([h_a, h_b], dim=-1)).view(-1, POSE_DIM, POSE_DIM)
-        x = prior + (k * innov.unsqueeze(1)).sum(dim=-1)
+        k = self.gain_matrix(self.gain(torch.cat([h_a, h_b], dim=-1)))
+        if self.diagonal:
+            x = prior + k * innov
+        else:
+            x = prior + (k * innov.unsqueeze(1)).sum(dim=-1)
         if self._trace is not None:
-            self._trace.append((prior, innov, k))
+            self._trace.append((prior, innov, torch.diag_embed(k) if self.diagonal else k))
         f34 = self.features(torch.stack([x - x_prev, x - prior], dim=1)).flatten(1)
         return x, Carry(x, f34, h_a, h_b)
 

@@ -9,6 +9,7 @@ they would get one after another.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Final
@@ -30,12 +31,48 @@ ROLE_SPECS: Final[dict[str, RoleSpec]] = {
     "online": RoleSpec("forward", (("context", "causal"),)),
     "forward-no-stfem": RoleSpec("forward", (("use_stfem", False),)),
     "backward-no-stfem": RoleSpec("backward", (("use_stfem", False),)),
+    # the online network trained with the improved recipe (``--recipe improved``): agent edlkf-online-v2
+    "online-v2": RoleSpec("forward", (("context", "causal"),)),
 }
 COB_ROLE: Final[str] = "cob"
-ALL_ROLES: Final[tuple[str, ...]] = (*ROLE_SPECS, COB_ROLE)
+#: The paper's networks: what ``--roles all`` trains (their order fixes :func:`role_seed`).
+ALL_ROLES: Final[tuple[str, ...]] = (
+    "forward",
+    "backward",
+    "online",
+    "forward-no-stfem",
+    "backward-no-stfem",
+    COB_ROLE,
+)
+#: Roles added since the paper (trained when named): after :data:`ALL_ROLES`, so those keep their seeds.
+EXTRA_ROLES: Final[tuple[str, ...]] = tuple(r for r in ROLE_SPECS if r not in ALL_ROLES)
+#: Every role ``--roles`` accepts.
+KNOWN_ROLES: Final[tuple[str, ...]] = (*ALL_ROLES, *EXTRA_ROLES)
 DEFAULT_ROLES: Final[tuple[str, ...]] = ("forward", "backward", COB_ROLE)
 #: What the training loss averages over (:attr:`TrainArgs.loss_frames`).
 LOSS_FRAMES: Final[tuple[str, ...]] = ("all", "detected")
+#: Training losses (:attr:`TrainArgs.loss`), learning-rate schedules and model selections.
+LOSSES: Final[tuple[str, ...]] = ("paper", "mse")
+LR_SCHEDULES: Final[tuple[str, ...]] = ("constant", "cosine")
+SELECTIONS: Final[tuple[str, ...]] = ("val-loss", "val-mse", "last")
+
+#: The recipes of ``kalpose train --recipe``: the TrainArgs fields each sets (``edlkf``: EDLKF config
+#: overrides, under any ``--set``). ``paper`` is the dataclass defaults; ``improved`` the fixes of
+#: issue #11 that measurably help (benchmarks/edlkf_recipe_ablation.py: each one switched off alone).
+RECIPES: Final[dict[str, dict[str, Any]]] = {
+    "paper": {},
+    "improved": {
+        "iterations": 5000,
+        "lr": 2e-3,
+        "lr_schedule": "cosine",
+        "warmup": 200,
+        "lr_final": 0.01,
+        "fresh_data": 8,
+        "select": "val-mse",
+        "loss": "mse",
+        "edlkf": (("init", "first"), ("gain", "diagonal"), ("gain_bound", 1.0)),
+    },
+}
 
 
 @dataclass(frozen=True)
@@ -107,11 +144,43 @@ class TrainArgs:
     loss_frames: str = "all"
     """Frames the loss averages over: ``all`` (paper: every frame of the window, missed ones
     included) or ``detected`` (the frames the detector saw: what the paper's protocol scores)."""
+    recipe: str = "paper"
+    """Which recipe the other fields were taken from (:data:`RECIPES`, :meth:`from_recipe`); a label
+    recorded in the checkpoints: the fields themselves say what is done."""
+    loss: str = "paper"
+    """``paper`` (``|Δx| + |Δy| + |Δz| + 1 − cos Δθ``) or ``mse`` (squared error of the 4 pose
+    components, yaw wrapped: the MSE the linear-gaussian optimality check scores)."""
+    lr_schedule: str = "constant"
+    """``constant`` (paper) or ``cosine``: linear warm-up over ``warmup`` steps, then a cosine decay
+    from ``lr`` to ``lr_final · lr`` at the last iteration (:func:`lr_at`)."""
+    warmup: int = 0
+    """Warm-up iterations of the cosine schedule."""
+    lr_final: float = 0.0
+    """Final learning rate of the cosine schedule, as a fraction of ``lr``."""
+    fresh_data: int = 0
+    """0 (paper: one fixed draw of the training windows) or N: a new draw every N epochs —
+    linear-gaussian: new tracks (the windows seed); the simulated detectors: the same tracks measured
+    afresh (``detector_seed``); validation tracks stay held out of every draw."""
+    select: str = "val-loss"
+    """Model selection: ``val-loss`` (paper: the lowest training loss on the held-out tracks),
+    ``val-mse`` (the lowest MSE of the estimates on them) or ``last`` (the final weights)."""
     extra: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         if self.loss_frames not in LOSS_FRAMES:
             raise ValueError(f"unknown loss_frames {self.loss_frames!r}; valid: {', '.join(LOSS_FRAMES)}")
+        for name, value, valid in (
+            ("recipe", self.recipe, tuple(RECIPES)),
+            ("loss", self.loss, LOSSES),
+            ("lr_schedule", self.lr_schedule, LR_SCHEDULES),
+            ("select", self.select, SELECTIONS),
+        ):
+            if value not in valid:
+                raise ValueError(f"unknown {name} {value!r}; valid: {', '.join(valid)}")
+        if self.warmup < 0 or self.fresh_data < 0:
+            raise ValueError(f"warmup and fresh_data must be >= 0, got {self.warmup}, {self.fresh_data}")
+        if not 0.0 <= self.lr_final <= 1.0:
+            raise ValueError(f"lr_final is a fraction of lr in [0, 1], got {self.lr_final}")
         if self.val_sequences is not None and self.sequences is not None:
             both = sorted(set(self.val_sequences) & set(self.sequences))
             if both:
@@ -119,13 +188,38 @@ class TrainArgs:
                     f"sequence(s) {', '.join(map(str, both))} are both training and validation sequences"
                 )
 
+    @classmethod
+    def from_recipe(cls, recipe: str = "paper", **fields: Any) -> TrainArgs:
+        """The arguments of ``recipe`` (:data:`RECIPES`), then ``fields`` on top (``edlkf``
+        overrides are appended to the recipe's, so a later one wins)."""
+        if recipe not in RECIPES:
+            raise ValueError(f"unknown recipe {recipe!r}; valid: {', '.join(RECIPES)}")
+        kw = dict(RECIPES[recipe])
+        if "edlkf" in fields:
+            fields = {**fields, "edlkf": (*kw.get("edlkf", ()), *fields["edlkf"])}
+        kw.update(fields)
+        return cls(recipe=recipe, **kw)
+
+    def lr_at(self, it: int) -> float:
+        """The learning rate of optimiser step ``it`` (0-based): ``lr`` (constant), or for ``cosine``
+        ``lr · (it + 1) / warmup`` during the warm-up, then
+        ``lr · (f + (1 − f) · (1 + cos(π · s)) / 2)``, ``s = (it − warmup) / (iterations − 1 − warmup)``
+        ∈ [0, 1], ``f = lr_final`` (so the last step runs at ``f · lr``)."""
+        if self.lr_schedule == "constant":
+            return self.lr
+        if it < self.warmup:
+            return self.lr * (it + 1) / self.warmup
+        span = max(self.iterations - 1 - self.warmup, 1)
+        s = min(max((it - self.warmup) / span, 0.0), 1.0)
+        return self.lr * (self.lr_final + (1.0 - self.lr_final) * 0.5 * (1.0 + math.cos(math.pi * s)))
+
     def run_dir(self) -> Path:
         return Path(self.out) if self.out else Path("runs") / "train" / self.scenario
 
 
 def role_seed(seed: int, role: str) -> int:
     """The seed of ``role``'s weight init and batch order: ``1009·seed + index of the role + 1``."""
-    return int(seed) * 1009 + ALL_ROLES.index(role) + 1
+    return int(seed) * 1009 + KNOWN_ROLES.index(role) + 1
 
 
 def edlkf_config(args: TrainArgs, role: str) -> EDLKFConfig:

@@ -5,6 +5,8 @@
   validation windows (held-out sequences, or held-out tracks).
 * :func:`split_by_track` — hold out whole (sequence, track) pairs for validation: stride-1 windows
   of one track overlap in T − 1 frames, so a split by window would validate on training frames.
+* :func:`fresh_training_windows` — a fresh draw of the training windows (``--fresh-data``).
+* :func:`training_loss` / :func:`mse_loss` — the paper loss and the squared-error loss.
 * :class:`Batchable` — the tensors of one direction (``backward`` = the windows reversed in time).
 * :class:`BatchOrder` — which windows step ``it`` of a rank reads. The order is a pure function of
   the seed and the epoch (``DistributedSampler`` with ``set_epoch``), which is what lets a resumed
@@ -22,7 +24,7 @@ import torch
 from torch import Tensor
 from torch.utils.data import DistributedSampler
 
-from agents.edlkf import paper_loss
+from agents.edlkf import paper_loss, pose_diff
 from kalpose_env.windows import WindowsDataset, scenario_sequences, scenario_windows
 from train.supervised.config import TrainArgs
 
@@ -40,10 +42,19 @@ def _options(args: TrainArgs, sequences: Sequence[int] | None) -> dict[str, Any]
     return options
 
 
-def training_windows(args: TrainArgs) -> WindowsDataset:
+def draw_seed(data_seed: int, draw: int) -> int:
+    """The seed of fresh draw ``draw`` ≥ 1 of the training windows (``--fresh-data``): distinct
+    from ``data_seed`` and from every other draw of it."""
+    return (int(data_seed) + 1) * 1_000_003 + int(draw)
+
+
+def training_windows(args: TrainArgs, draw: int = 0) -> WindowsDataset:
     """The scenario's ``subtrain`` windows (``args.sequences`` when given, without the
     ``args.val_sequences``; optionally the first ``max_windows``), from ``args.detections`` for a
     file-detector scenario.
+
+    ``draw`` > 0 is a fresh draw (:func:`draw_seed`): new tracks for the linear-gaussian source
+    (a new windows seed), the same tracks measured afresh (``detector_seed``) for the others.
 
     Raises:
         FileNotFoundError: a detections directory without the file of a training sequence.
@@ -58,9 +69,14 @@ def training_windows(args: TrainArgs) -> WindowsDataset:
         seqs = [s for s in every if s not in set(args.val_sequences)]
         if not seqs:
             raise ValueError(f"no training sequence left: every one of {every} is a validation sequence")
-    ds = scenario_windows(
-        args.scenario, "subtrain", window=args.window, seed=args.data_seed, **_options(args, seqs)
-    )
+    options = _options(args, seqs)
+    seed = args.data_seed
+    if draw > 0:
+        if args.scenario == "linear-gaussian":
+            seed = draw_seed(args.data_seed, draw)
+        else:
+            options["detector_seed"] = draw_seed(args.data_seed, draw)
+    ds = scenario_windows(args.scenario, "subtrain", window=args.window, seed=seed, **options)
     if args.max_windows is not None and args.max_windows < ds.n_windows:
         ds = ds.subset(np.arange(args.max_windows))
     return ds
@@ -87,7 +103,7 @@ def split_by_track(ds: WindowsDataset, fraction: float, seed: int) -> tuple[Wind
     """Hold out ``fraction`` of the (sequence, track) pairs: ``(train, val)``, disjoint tracks."""
     if not 0.0 < fraction < 1.0:
         raise ValueError(f"val_fraction must be in (0, 1), got {fraction}")
-    keys = ds.sequence.astype(np.int64) * 1_000_003 + ds.track.astype(np.int64)
+    keys = _track_keys(ds)
     uniq = np.unique(keys)
     if len(uniq) < 2:
         raise ValueError("need at least two tracks to hold some out for validation")
@@ -96,6 +112,25 @@ def split_by_track(ds: WindowsDataset, fraction: float, seed: int) -> tuple[Wind
     val_keys = rng.permutation(uniq)[:n_val]
     is_val = np.isin(keys, val_keys)
     return ds.subset(np.flatnonzero(~is_val)), ds.subset(np.flatnonzero(is_val))
+
+
+def fresh_training_windows(args: TrainArgs, draw: int, train_ds: WindowsDataset) -> WindowsDataset:
+    """Fresh draw ``draw`` of the training windows, restricted to the (sequence, track) pairs of
+    ``train_ds`` (the validation tracks stay held out) and checked to hold as many windows, so the
+    batch order (:class:`BatchOrder`) stays a function of the seed and the iteration."""
+    ds = training_windows(args, draw)
+    keep = np.isin(_track_keys(ds), _track_keys(train_ds))
+    ds = ds.subset(np.flatnonzero(keep))
+    if ds.n_windows != train_ds.n_windows:
+        raise ValueError(
+            f"fresh draw {draw} of {args.scenario!r} has {ds.n_windows} training windows, the first "
+            f"{train_ds.n_windows}: --fresh-data needs the same windows every draw"
+        )
+    return ds
+
+
+def _track_keys(ds: WindowsDataset) -> np.ndarray:
+    return ds.sequence.astype(np.int64) * 1_000_003 + ds.track.astype(np.int64)
 
 
 @dataclass(frozen=True)
@@ -151,6 +186,27 @@ class BatchOrder:
             self.sampler.set_epoch(epoch)
             self._order, self._epoch = torch.as_tensor(list(self.sampler), dtype=torch.int64), epoch
         return self._order[pos * self.per_rank : (pos + 1) * self.per_rank]
+
+
+def mse_loss(est: Tensor, gt: Tensor, det: Tensor, frames: str = "all") -> Tensor:
+    """Mean squared error of the 4 pose components (yaw difference wrapped to [-π, π)) of
+    ``est`` (B, T, 4) against ``gt``, over every frame or the ``detected`` ones (as
+    :func:`training_loss`): the quantity the linear-gaussian MSE (dB) scores."""
+    d = pose_diff(est, gt)
+    per = (d * d).mean(dim=-1)
+    if frames == "all":
+        return per.mean()
+    w = det.to(per.dtype)
+    return (per * w).sum() / w.sum().clamp(min=1.0)
+
+
+def recipe_loss(loss: str, est: Tensor, gt: Tensor, det: Tensor, frames: str = "all") -> Tensor:
+    """The training loss ``loss`` (``paper``: :func:`training_loss`; ``mse``: :func:`mse_loss`)."""
+    if loss == "mse":
+        return mse_loss(est, gt, det, frames)
+    if loss != "paper":
+        raise ValueError(f"unknown loss {loss!r}; valid: paper, mse")
+    return training_loss(est, gt, det, frames)
 
 
 def training_loss(est: Tensor, gt: Tensor, det: Tensor, frames: str = "all") -> Tensor:

@@ -10,7 +10,14 @@ with ℓ the paper loss :func:`agents.edlkf.paper_loss` (mean over steps and bat
 ``|Δx| + |Δy| + |Δz| + 1 − cos Δθ``). Every ``val_every`` iterations (and at the last one) the
 mean training loss since the previous validation and the loss on the held-out tracks
 (:func:`mean_loss`) join the log; a validation loss below the best so far saves the *best
-checkpoint* — the weights a run ships. Every ``save_every`` iterations the full state is saved, and
+checkpoint* — the weights a run ships.
+
+The switches of the improved recipe (:data:`~train.supervised.config.RECIPES`; each off in the
+paper's): ``loss="mse"`` (ℓ = squared error, yaw wrapped), ``lr_schedule="cosine"`` (the step's
+lr is :meth:`TrainArgs.lr_at`: warm-up, then cosine decay), ``fresh_data=N`` (every N epochs the
+training windows are a new draw: :func:`~train.supervised.data.fresh_training_windows`) and
+``select`` (``val-mse``: the log's ``val_loss`` column and the selection use the held-out MSE;
+``last``: the final weights are the checkpoint). Every ``save_every`` iterations the full state is saved, and
 ``--resume`` restarts from it (:mod:`train.supervised.run_dir`). Under DDP the model is wrapped in
 ``DistributedDataParallel`` (gradients averaged over ranks), the logged training loss is averaged
 over the ranks, and rank 0 alone writes files.
@@ -32,15 +39,17 @@ from agents.checkpoint import exists, save_tensors
 from agents.edlkf import EDLKF, Normalisation, save_edlkf
 from kalpose_env.windows import WindowsDataset
 from train.supervised.config import ROLE_SPECS, TrainArgs, edlkf_config, role_seed
-from train.supervised.data import Batchable, BatchOrder, training_loss
+from train.supervised.data import Batchable, BatchOrder, fresh_training_windows, recipe_loss
 from train.supervised.ddp import distributed, mean_over_ranks
 from train.supervised.run_dir import RunDir, load_state, save_state
 
 
 @torch.no_grad()
-def mean_loss(model: EDLKF, data: Batchable, chunk: int = 2048, frames: str = "all") -> float:
-    """The paper loss of ``model`` over all of ``data`` (``frames``: every frame, or the detected
-    ones: :func:`~train.supervised.data.training_loss`)."""
+def mean_loss(
+    model: EDLKF, data: Batchable, chunk: int = 2048, frames: str = "all", loss: str = "paper"
+) -> float:
+    """The loss ``loss`` (the paper loss, or ``mse``: :func:`~train.supervised.data.recipe_loss`)
+    of ``model`` over all of ``data`` (``frames``: every frame, or the detected ones)."""
     was = model.training
     model.eval()
     total, weight = 0.0, 0.0
@@ -48,10 +57,19 @@ def mean_loss(model: EDLKF, data: Batchable, chunk: int = 2048, frames: str = "a
         sl = slice(i, i + chunk)
         est = model(data.meas[sl], data.det[sl])
         w = float(len(est)) if frames == "all" else float(data.det[sl].sum())
-        total += float(training_loss(est, data.gt[sl], data.det[sl], frames)) * w
+        total += float(recipe_loss(loss, est, data.gt[sl], data.det[sl], frames)) * w
         weight += w
     model.train(was)
     return total / max(weight, 1.0)
+
+
+def recipe_meta(args: TrainArgs) -> dict[str, Any]:
+    """What a checkpoint records of the recipe: the fields that differ from the paper's (none for
+    the paper recipe, so its checkpoints read as before)."""
+    paper = TrainArgs()
+    keys = ("recipe", "loss", "lr", "lr_schedule", "warmup", "lr_final", "fresh_data", "select", "iterations")
+    out = {k: getattr(args, k) for k in keys if getattr(args, k) != getattr(paper, k)}
+    return out if set(out) - {"lr", "iterations"} else {}
 
 
 def train_edlkf(
@@ -105,12 +123,22 @@ def train_edlkf(
             "window": args.window,
             "seed": args.seed,
             **({} if args.loss_frames == "all" else {"loss_frames": args.loss_frames}),
+            **recipe_meta(args),
         },
     }
+    val_loss = "mse" if args.select == "val-mse" else args.loss
+    draw, steps = 0, batches.steps_per_epoch
     t0 = time.perf_counter() - elapsed
     for it in range(start, args.iterations):
+        if args.fresh_data and (it // steps) // args.fresh_data != draw:
+            draw = (it // steps) // args.fresh_data  # a new draw every fresh_data epochs
+            tr = Batchable.of(fresh_training_windows(args, draw, train_ds), spec.direction)
+        if args.lr_schedule != "constant":
+            for group in opt.param_groups:
+                group["lr"] = args.lr_at(it)
         idx = batches(it)
-        loss = training_loss(net(tr.meas[idx], tr.det[idx]), tr.gt[idx], tr.det[idx], args.loss_frames)
+        est = net(tr.meas[idx], tr.det[idx])
+        loss = recipe_loss(args.loss, est, tr.gt[idx], tr.det[idx], args.loss_frames)
         if not torch.isfinite(loss):
             raise FloatingPointError(f"{role}: non-finite training loss at iteration {it}")
         opt.zero_grad(set_to_none=True)
@@ -125,8 +153,8 @@ def train_edlkf(
             if world > 1:
                 train_loss = mean_over_ranks(train_loss, world)
             running = []
-            val = mean_loss(model, va, frames=args.loss_frames)
-            if val < best_val:
+            val = mean_loss(model, va, frames=args.loss_frames, loss=val_loss)
+            if val < best_val or args.select == "last":
                 best_val, best_it = val, done
                 if rank == 0:
                     save_edlkf(best_path, model, **meta_common, iteration=done, val_loss=val)

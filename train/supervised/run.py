@@ -22,7 +22,7 @@ import torch.distributed as dist
 
 from kalpose_env.atomic import atomic_write_json
 from train.supervised.cob import train_cob
-from train.supervised.config import ALL_ROLES, COB_ROLE, TrainArgs
+from train.supervised.config import COB_ROLE, KNOWN_ROLES, TrainArgs
 from train.supervised.data import train_val_windows
 from train.supervised.ddp import distributed, join_torchrun_group, leave_group
 from train.supervised.loop import train_edlkf
@@ -65,9 +65,9 @@ def _interrupted(flag: StopFlag, out: Path, roles: list[str]) -> TrainingInterru
 
 
 def _run_training(args: TrainArgs, flag: StopFlag) -> dict[str, Any]:
-    unknown = [r for r in args.roles if r not in ALL_ROLES]
+    unknown = [r for r in args.roles if r not in KNOWN_ROLES]
     if unknown:
-        raise ValueError(f"unknown role(s) {', '.join(unknown)}; valid: {', '.join(ALL_ROLES)}, all")
+        raise ValueError(f"unknown role(s) {', '.join(unknown)}; valid: {', '.join(KNOWN_ROLES)}, all")
     rank, world = distributed()
     torch.set_num_threads(max(1, min(2, args.threads)))
     out = args.run_dir()
