@@ -14,6 +14,7 @@ Commands ('kalpose COMMAND --help' lists each one's options with their choices a
              fit-kf       fit the model-based KF / RTS noise on subtrain
              tune-rl      train an RL noise tuner for the Kalman filter (SB3 PPO, RecurrentPPO, torchrl)
              finetune-rl  fine-tune a supervised EDLKF branch with torchrl PPO on the env's reward
+             finetune-rl-hybrid  hybrid-rts fine-tuned by PPO on a hit-or-miss reward (3D IoU > 0.7)
   files      detect       write the simulated mono detector's KITTI tracking result files
              smooth       smooth KITTI tracking result files with any agent (no ground truth)
              ap           KITTI AP (Car, 2D / BEV / 3D) of a folder of detection files
@@ -401,6 +402,9 @@ def build_parser() -> argparse.ArgumentParser:
     add_fused_cli(sub)
     add_tune_cli(sub)
     add_finetune_cli(sub)
+    from train.rl_hybrid_cli import add_rl_hybrid_cli
+
+    add_rl_hybrid_cli(sub)
     from train.ap_cli import add_ap_parser
     from train.detect_cli import add_detect_parser
     from train.smooth import add_smooth_parser

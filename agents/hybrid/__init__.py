@@ -2,7 +2,8 @@
 
 :mod:`agents.hybrid.network` is the network and its features (the equations are there),
 :mod:`agents.hybrid.agent` the agent, its checkpoints and its registration; the trainer is
-:mod:`train.hybrid` (``kalpose train-hybrid``).
+:mod:`train.hybrid` (``kalpose train-hybrid``). :mod:`agents.hybrid.rl` registers the RL fine-tuned
+weight sets (``hybrid-rts-rl-iou3d``, trained by :mod:`train.rl_hybrid`).
 """
 
 from agents.hybrid.agent import (
@@ -14,10 +15,12 @@ from agents.hybrid.agent import (
     zero_hybrid,
 )
 from agents.hybrid.network import HybridConfig, HybridNet, apply_correction, hybrid_features
+from agents.hybrid.rl import RL_REWARDS, rl_role
 
 __all__ = [
     "HYBRID_KIND",
     "HYBRID_ROLE",
+    "RL_REWARDS",
     "HybridAgent",
     "HybridConfig",
     "HybridNet",
@@ -25,5 +28,6 @@ __all__ = [
     "hybrid_features",
     "load_hybrid_net",
     "make_hybrid",
+    "rl_role",
     "zero_hybrid",
 ]

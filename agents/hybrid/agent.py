@@ -125,22 +125,24 @@ def make_hybrid(
     scenario: str | None = None,
     checkpoint: str | Path | None = None,
     train_seed: int = 0,
+    role: str = HYBRID_ROLE,
     **_: Any,
 ) -> HybridAgent:
-    """``hybrid-rts`` from shipped weights (``scenario``, ``train_seed``) or ``checkpoint``.
+    """``hybrid-rts`` from shipped weights (``scenario``, ``train_seed``) or ``checkpoint``; ``role``
+    names another weight set of the same network (``hybrid-rts-rl-iou3d``: :mod:`agents.hybrid.rl`).
 
     The base smoother is fitted on the subtrain windows of the scenario the network was trained on
     (its checkpoint's ``scenario``, and ``detections`` directory for a file-detector scenario),
     whatever scenario it is then scored on: base and network are one model, trained together.
     """
-    path = role_path(HYBRID_ROLE, scenario, checkpoint, train_seed)
+    path = role_path(role, scenario, checkpoint, train_seed)
     net, meta = load_hybrid_net(path)
     trained_on = str(meta.get("scenario") or scenario)
     det = meta.get("detections")
     fit_on = scenario_windows(trained_on, "subtrain", detections=det) if det else None
     agent = HybridAgent(net, make_robust(smoother=True, scenario=trained_on, train=fit_on), meta, str(path))
     agent.train_seed = int(meta.get("train_seed", train_seed))
-    agent.train_seeds = [] if checkpoint is not None else shipped_seeds(scenario, [HYBRID_ROLE])
+    agent.train_seeds = [] if checkpoint is not None else shipped_seeds(scenario, [role])
     return agent
 
 
