@@ -293,3 +293,18 @@ def test_fresh_data_changes_training_and_same_seed_repeats(tmp_path: Path) -> No
     a, b, c = weights("a", 1), weights("b", 1), weights("c", 0)
     assert all(torch.equal(a[k], b[k]) for k in a)
     assert any(not torch.equal(a[k], c[k]) for k in a if a[k].is_floating_point())
+
+
+def test_shipped_online_v2_is_within_a_tenth_of_a_db_of_kf_true() -> None:
+    """The issue's target on linear-gaussian subval: edlkf-online-v2 (every shipped training seed)
+    within 0.1 dB of kf-true's MSE (the MMSE optimum)."""
+    ds = scenario_windows("linear-gaussian", "subval", window=20, seed=0)
+    kf = make_agent("kf-true", scenario="linear-gaussian", model=ds.model)
+    kf_db = summarize(kf.estimate(ds), ds.gt, ds.detected)["mse_db"]
+    agent = make_agent("edlkf-online-v2", scenario="linear-gaussian")
+    seeds = agent.train_seeds
+    assert 0 in seeds
+    for s in seeds:
+        a = make_agent("edlkf-online-v2", scenario="linear-gaussian", train_seed=s)
+        mse = summarize(a.estimate(ds), ds.gt, ds.detected)["mse_db"]
+        assert kf_db <= mse <= kf_db + 0.1, (s, mse, kf_db)
