@@ -4,7 +4,8 @@ Recipe (each choice is a :class:`FusedTrainConfig` field):
 
 1. **Motion model.** F and H are known: on linear-gaussian the source's true ones
    (:func:`agents.fused.network.motion_from_model` reads Δt and the velocity axes from ``ds.model``);
-   elsewhere constant velocity on all four axes with the scenario's Δt. Only the gains are learned.
+   elsewhere constant velocity on all four axes with the scenario's Δt, yaw wrapped, and the depth
+   context of :class:`~agents.fused.network.FusedConfig` on. Only the gains are learned.
 2. **Held-out selection.** The training windows are split: linear-gaussian holds out every fifth
    track, a KITTI/synthetic scenario every fourth subtrain sequence (as :mod:`train.hybrid`).
    The held-out windows are measured once with a fixed detector seed; after every epoch the
@@ -162,7 +163,8 @@ def make_config(cfg: FusedTrainConfig, ds: WindowsDataset) -> FusedConfig:
     """The network config: motion from the data's model (or constant velocity), scales from ``ds``.
 
     Scales: per axis the robust spread (1.4826 · median |·|) of the frame-to-frame measurement
-    differences over consecutive detected frames.
+    differences over consecutive detected frames; on the mono scenarios (``depth_context``) the
+    position differences are first brought to the median window depth (× ref_depth / d).
     """
     if cfg.linear_gaussian and ds.model is not None:
         dt, cv = motion_from_model(ds.model)
@@ -172,6 +174,13 @@ def make_config(cfg: FusedTrainConfig, ds: WindowsDataset) -> FusedConfig:
     both = valid[:, 1:] & valid[:, :-1]
     diff = z[:, 1:] - z[:, :-1]
     diff[..., YAW] = np.remainder(diff[..., YAW] + np.pi, 2 * np.pi) - np.pi
+    depth_context = not cfg.linear_gaussian
+    ref_depth = 20.0
+    if depth_context:  # monocular errors grow with depth: scales at the median window depth
+        _, first = relative_to_first(z, valid)
+        d = np.clip(first[:, 2], 1.0, None)
+        ref_depth = float(np.median(d[valid.any(axis=1)]))
+        diff[..., :YAW] *= (ref_depth / d)[:, None, None]
     spread = 1.4826 * np.median(np.abs(diff[both]), axis=0)
     scales = tuple(float(max(s, 1e-3)) for s in spread)
     return FusedConfig(
@@ -181,6 +190,8 @@ def make_config(cfg: FusedTrainConfig, ds: WindowsDataset) -> FusedConfig:
         hidden=cfg.hidden,
         gain_bound=cfg.gain_bound,
         wrap_output=not cfg.linear_gaussian,
+        depth_context=depth_context,
+        ref_depth=ref_depth,
     )
 
 

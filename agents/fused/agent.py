@@ -4,6 +4,7 @@ It filters each window forward with learned Kalman gains and smooths it backward
 RTS gain applied to the forward posteriors and priors (RTSNet), so every frame fuses both
 directions — unlike ``deepkalpose``, whose COB keeps one branch per window.
 
+Shipped for ``linear-gaussian`` and ``kitti-mono``, training seeds 0, 1, 2.
 Weights: ``agents/weights/SCENARIO_fused.{json,safetensors}`` (training seed 0),
 ``agents/weights/seedK/…`` (seed K), or a training run (``checkpoint=RUN`` / ``--weights RUN``,
 ``kalpose train-fused --out RUN``). The checkpoint records the motion model (Δt and which axes have

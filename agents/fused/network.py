@@ -33,6 +33,10 @@ both masks, ``k / (T − 1)`` and the forward GRU's state at k (it carries what 
 covariance would). Differences are divided by per-axis scales (:attr:`FusedConfig.scales`) and
 squashed with ``3 tanh(·/3)``. A missed frame gets no update (``e_k = 0``).
 
+With ``depth_context`` (the mono scenarios, whose detector errors grow with depth) the position
+scales are multiplied by ``d / ref_depth``, d the depth of the window's first detection, and both
+GRUs also get ``log(d / ref_depth)``.
+
 Everything runs relative to the window's first detected measurement (translation-equivariant
 and float32-safe). :func:`fused_recursion` is the bare recursion with any :class:`GainSource`:
 given the true Kalman / RTS gains it is the Kalman filter and the RTS smoother.

@@ -213,3 +213,16 @@ def test_depth_context_scales_with_depth(lg) -> None:  # type: ignore[no-untyped
     est = agent.estimate_arrays(lg.meas, lg.detected)
     assert est.shape == lg.meas.shape and np.all(np.isfinite(est))
     assert np.all((est[..., 3] >= -np.pi) & (est[..., 3] < np.pi))  # wrap_output defaults to True
+
+
+def test_shipped_kitti_mono_weights_beat_raw() -> None:
+    ds = scenario_windows("kitti-mono", "subval").spread(400)
+    raw = summarize(make_agent("raw").estimate(ds), ds.gt, mask=ds.detected)
+    for seed in (0, 1, 2):
+        agent = make_agent("deepkalpose-fused", scenario="kitti-mono", train_seed=seed)
+        assert agent.config.depth_context and list(agent.train_seeds) == [0, 1, 2]  # type: ignore[attr-defined]
+        got = summarize(agent.estimate(ds), ds.gt, mask=ds.detected)
+        assert got["ared_pct"] < 0.8 * raw["ared_pct"] and got["acc_pi6_pct"] > raw["acc_pi6_pct"], (
+            seed,
+            got,
+        )

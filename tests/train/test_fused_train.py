@@ -90,3 +90,23 @@ def test_config_refuses_bad_values() -> None:
         FusedTrainConfig(scenario="kitti-pointrcnn")
     with pytest.raises(ValueError, match="axis_weights"):
         FusedTrainConfig(axis_weights=(1.0, 1.0, -1.0, 1.0))
+
+
+def test_mono_config_and_ared_loss_are_what_they_claim() -> None:
+    cfg = FusedTrainConfig(scenario="kitti-mono", loss="ared", filter_weight=0.0, missed_weight=0.25)
+    ds = load_windows(cfg, split_windows(cfg)[1], 99_999).spread(120)
+    net_cfg = make_config(cfg, ds)
+    assert net_cfg.depth_context and net_cfg.wrap_output and net_cfg.cv_axes == (True, True, True, True)
+    first = np.array([w[np.argmax(m)] for w, m in zip(ds.meas, ds.detected, strict=True)])[:, 2]
+    assert net_cfg.ref_depth == pytest.approx(np.median(first), rel=1e-6)
+    from agents.fused import FusedAgent, FusedNet
+
+    net = FusedNet(net_cfg)
+    with torch.no_grad():
+        total, ls, _ = losses(net, to_batch(ds), cfg)
+    est = FusedAgent(net).estimate(ds)
+    rel = np.linalg.norm(est[..., :3] - ds.gt[..., :3], axis=-1) / np.linalg.norm(ds.gt[..., :3], axis=-1)
+    dyaw = np.abs(np.remainder(est[..., 3] - ds.gt[..., 3] + np.pi, 2 * np.pi) - np.pi)
+    w = np.where(ds.detected, 1.0, 0.25)
+    want = float(((rel + dyaw) * w).sum() / w.sum())
+    assert float(total) == pytest.approx(want, rel=1e-4) and float(ls) == pytest.approx(want, rel=1e-4)
