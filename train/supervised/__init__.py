@@ -31,6 +31,13 @@ batched tensors straight from the windows dataset (never steps the env).
   each batch of 128 over the ranks with a ``DistributedSampler``; gradients are averaged, so every
   rank holds the same weights; rank 0 logs and saves.
 
+``--recipe improved`` (:data:`~train.supervised.config.RECIPES`) turns on the fixes of issue #11,
+each also its own option (``--init first``, ``--gain diagonal``, ``--gain-bound``, ``--lr-schedule
+cosine``, ``--warmup``, ``--lr-final``, ``--fresh-data N``, ``--loss mse``, ``--select val-mse``);
+the online network it ships is the role ``online-v2`` (agent ``edlkf-online-v2``)::
+
+    kalpose train --scenario linear-gaussian --roles online-v2 --recipe improved --ship
+
 Ship the weights (the documented commands, one per scenario)::
 
     kalpose train --scenario kitti-mono --roles all --jobs 2 --ship

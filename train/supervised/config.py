@@ -58,7 +58,12 @@ SELECTIONS: Final[tuple[str, ...]] = ("val-loss", "val-mse", "last")
 
 #: The recipes of ``kalpose train --recipe``: the TrainArgs fields each sets (``edlkf``: EDLKF config
 #: overrides, under any ``--set``). ``paper`` is the dataclass defaults; ``improved`` the fixes of
-#: issue #11 that measurably help (benchmarks/edlkf_recipe_ablation.py: each one switched off alone).
+#: issue #11 (benchmarks/edlkf_recipe_ablation.py switches each off alone). Measured there on
+#: linear-gaussian subval (online-v2, 1000 iterations, seed 0; gap to kf-true: improved +0.18 dB,
+#: paper +0.39): off alone, the lr schedule +0.46, first-measurement init +0.45, fresh data +0.48 and
+#: the MSE loss/selection +0.21 cost; the gain bound was neutral (+0.18) and the diagonal gain did
+#: not help there (full bounded gain +0.11) — kept for the leak of position innovations into yaw
+#: on the mono detectors (issue #11, finding 2), not confirmed on linear-gaussian.
 RECIPES: Final[dict[str, dict[str, Any]]] = {
     "paper": {},
     "improved": {
