@@ -20,6 +20,7 @@ from typing import Any
 import numpy as np
 
 from agents import make_agent
+from agents.checkpoint import CheckpointError
 from kalpose_env.atomic import atomic_write_json
 from kalpose_env.metrics import evaluate
 from kalpose_env.windows import scenario_windows
@@ -79,11 +80,17 @@ def main() -> None:
     for name in names:
         for train in SCENARIOS if name != "raw" else SCENARIOS[:1]:
             for test in SCENARIOS:
-                res.setdefault(name, {})[f"{train}->{test}"] = score(name, train, test, args.windows)
+                try:
+                    res.setdefault(name, {})[f"{train}->{test}"] = score(name, train, test, args.windows)
+                except CheckpointError as exc:  # nothing shipped for this training scenario
+                    logging.info("skipping %s trained on %s: %s", name, train, exc)
+                    break
     head = "| agent | trained on | scored on kitti-mono | scored on synthetic-mono |"
     lines = [head, "|---|---|---|---|"]
     for name in names:
         for train in SCENARIOS if name != "raw" else SCENARIOS[:1]:
+            if f"{train}->{SCENARIOS[0]}" not in res.get(name, {}):
+                continue
             row = [cell(res[name][f"{train}->{test}"]) for test in SCENARIOS]
             lines.append(f"| {name} | {'—' if name == 'raw' else train} | {row[0]} | {row[1]} |")
     print("\n".join(lines))

@@ -8,6 +8,7 @@ the README differs: the numbers in the README are what the command prints.
 
     python benchmarks/readme_results.py            # rewrite the tables
     python benchmarks/readme_results.py --check    # exit 1 if any table is stale
+    python benchmarks/readme_results.py --only hybrid-rts   # only the tables whose agents match
 """
 
 from __future__ import annotations
@@ -59,6 +60,11 @@ def main() -> int:
     p = argparse.ArgumentParser(description=__doc__)
     p.add_argument("--check", action="store_true")
     p.add_argument("--readme", default=str(ROOT / "README.md"))
+    p.add_argument(
+        "--only",
+        default=None,
+        help="regex: only tables whose 'scenario agents' match",
+    )
     ns = p.parse_args()
     path = Path(ns.readme)
     readme = path.read_text()
@@ -67,6 +73,8 @@ def main() -> int:
     stale = []
     for m in blocks(readme):
         agents = tuple(m["agents"].split(","))
+        if ns.only and not re.search(ns.only, f"{m['scenario']} {m['agents']}"):
+            continue
         body = render(m["scenario"], agents)
         if body != m["body"]:
             stale.append(m["scenario"])
