@@ -6,7 +6,8 @@ by the hit metrics of :mod:`kalpose_env.metrics` (3D-IoU>0.7 rate: the estimated
 box size; ``acc`` rate: yaw error < π/18 and translation error < 5 %), mean ± std over the shipped
 training seeds, with the training cost (RL env steps, wall time). RL agents are also compared with
 their starting point *per seed* (Δ = RL − start on the same windows; the fine-tuned branch of seed s
-started from the supervised branch of seed s, the tuners from ``kf-cv-tuned``, their action 0).
+started from the supervised branch of seed s, ``hybrid-rts-rl-iou3d`` of seed s from ``hybrid-rts`` of
+seed s, the tuners from ``kf-cv-tuned``, their action 0).
 
 The learning curves (``--figure``) read the shipped files only: the tuners' ``*-curve.csv`` (eval
 miss rate on fixed subtrain windows, and the base filter's) and the fine-tuned branches'
@@ -44,6 +45,7 @@ RL_BASES = (
     "edlkf-forward-rl",
     "edlkf-backward-rl",
     "deepkalpose-rl",
+    "hybrid-rts-rl",
 )
 KEYS = ("ared_pct", "acc_pi6_pct", "acc_pi18_pct", "mederr_deg", "iou3d_hit_pct", "acc_hit_pct")
 TITLES = ("ARED %", "Acc(π/6) %", "Acc(π/18) %", "Mederr °", "3D-IoU>0.7 %", "acc %")
@@ -64,6 +66,9 @@ def shipped_agents(scenario: str) -> list[str]:
             except (FileNotFoundError, OSError, ValueError, RuntimeError):
                 continue
             names.append(name)
+            start = report.start_of(name)
+            if start is not None and start not in names:
+                names.append(start)  # the paired Δ needs the start (hybrid-rts for hybrid-rts-rl-iou3d)
     return names
 
 

@@ -16,8 +16,14 @@ poses ``b`` of ``rts-robust-tuned`` precomputed once per data draw), the action 
     r_k(a)    = 1[IoU3D(box(x̂_k, dims_k), box(gt_k, dims_k)) > 0.7]   on detected frames k
 
 μ starts at the supervised network (same training seed), so the deterministic policy at iteration 0
-*is* ``hybrid-rts``; σ starts small (``init_std`` in δ units: a position unit is ``s_p d`` metres,
-0.05·20 m = 1 m at 20 m, so σ = 0.1 moves a box by ~0.1 m there; a yaw unit is s_ψ = 0.2 rad).
+*is* ``hybrid-rts``; σ is small and fixed by default (``init_std`` in δ units: a position unit is
+``s_p d`` metres, 0.05·20 m = 1 m at 20 m, so the default σ_x = 0.03 moves a box by ~3 cm there, σ_z
+= 0.05 by ~5 cm; a yaw unit is s_ψ = 0.2 rad, σ_ψ = 0.05 is 0.01 rad). Why small and fixed (kitti-mono,
+seed 0, 8 iterations each): PPO maximises the *smoothed* objective E_ε[Σ r_k(μ + σε)], whose
+maximiser moves away from the deterministic one as σ grows — with σ = (0.1, 0.05, 0.15, 0.15) the
+held-out deterministic hit rate fell from 44.71 % to 44.36 %, and a learned σ (``learn_std``) only
+shrinks (σ_x 0.06 → 0.03 in 9 iterations: less noise is the cheapest way to more hits), while σ =
+(0.03, 0.015, 0.05, 0.05) fixed rose to 44.81 %.
 
 Frame k's reward depends on its own action a_k only (``x̂_k`` is ``b_k`` plus ``a_k``'s correction),
 so the window's return ``Σ_k r_k`` has the per-frame policy gradient::
@@ -225,15 +231,15 @@ class RLHybridConfig:
     scenario: str = "kitti-mono"
     train_seed: int = 0
     reward: str = "iou3d"
-    iterations: int = 40
-    windows_per_iter: int = 2048
+    iterations: int = 20
+    windows_per_iter: int = 4096
     samples: int = 4
     ppo_epochs: int = 4
-    minibatch: int = 256
-    lr: float = 1e-4
-    std_lr: float = 1e-2
-    learn_std: bool = True
-    init_std: tuple[float, float, float, float] = (0.1, 0.05, 0.15, 0.15)
+    minibatch: int = 512
+    lr: float = 3e-4
+    std_lr: float = 3e-3
+    learn_std: bool = False
+    init_std: tuple[float, float, float, float] = (0.03, 0.015, 0.05, 0.05)
     clip: float = 0.2
     draws: int = 6
     max_grad_norm: float = 1.0

@@ -31,7 +31,7 @@ def _cmd(ns: argparse.Namespace) -> int:
         minibatch=ns.minibatch,
         lr=ns.lr,
         std_lr=ns.std_lr,
-        learn_std=not ns.fixed_std,
+        learn_std=ns.learn_std,
         init_std=tuple(ns.init_std),  # type: ignore[arg-type]
         clip=ns.clip,
         draws=ns.draws,
@@ -89,7 +89,7 @@ def add_rl_hybrid_cli(subparsers: Any) -> None:
     p.add_argument("--minibatch", type=positive_int, default=d.minibatch, help="windows per PPO step")
     p.add_argument("--lr", type=positive_float, default=d.lr, help="Adam learning rate of the network")
     p.add_argument("--std-lr", type=positive_float, default=d.std_lr, help="Adam learning rate of log σ")
-    p.add_argument("--fixed-std", action="store_true", help="keep σ at --init-std")
+    p.add_argument("--learn-std", action="store_true", help="learn σ too (default: fixed at --init-std)")
     p.add_argument(
         "--init-std",
         type=positive_float,
