@@ -96,6 +96,8 @@ DEFAULT_FRAMES: Final[dict[str, str]] = {
     "rts-robust-tuned": "world",
     "rts-oracle": "world",
     "hybrid-rts": "world",
+    "hybrid-rts-rl-iou3d": "world",  # the same network and base (agents.hybrid.rl), RL-tuned weights
+    "hybrid-rts-rl-acc": "world",
 }
 
 

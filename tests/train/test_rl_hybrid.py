@@ -16,6 +16,7 @@ import torch
 from agents import agent_names, make_agent
 from agents.checkpoint import CheckpointError
 from agents.deepkalpose.shipped import role_path
+from agents.frame import default_frame
 from agents.hybrid import HYBRID_ROLE, HybridAgent, HybridConfig, HybridNet, load_hybrid_net, rl_role
 from agents.hybrid.network import apply_correction, hybrid_features
 from kalpose_env.boxes import iou3d_pairs, make_boxes
@@ -151,6 +152,13 @@ def test_short_run_writes_a_loadable_checkpoint_and_curve(tmp_path: Path) -> Non
 
 def test_agent_names_and_config_errors() -> None:
     assert {rl_role("iou3d"), rl_role("acc")} <= set(agent_names())
+    # the RL weights correct the world-frame base, as hybrid-rts does (the camera frame costs 3 points)
+    assert (
+        default_frame(rl_role("iou3d"))
+        == default_frame(rl_role("acc"))
+        == default_frame(HYBRID_ROLE)
+        == "world"
+    )
     with pytest.raises(ValueError, match="reward"):
         rl_role("paper")
     with pytest.raises(ValueError, match="linear-gaussian"):
