@@ -64,6 +64,10 @@ loader reads) and ``hybrid-rts-rl-REWARD.log.csv`` (the curve); ``ship`` copies 
 The IoU of a pose and the true pose with the *same* box size is computed here by
 :func:`same_size_iou3d`, a vectorised exact rectangle intersection (tested equal to
 :func:`kalpose_env.boxes.iou3d_pairs`, ~50× faster): the reward is evaluated on millions of frames.
+
+Why this file is long: it holds one trainer whose parts only make sense together — the same-size
+IoU reward, the Gaussian policy and its log-density, the leave-one-out advantages, the PPO update
+and the selection loop (about 600 lines, a third of them docstrings of the equations).
 """
 
 from __future__ import annotations
