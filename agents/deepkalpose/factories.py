@@ -19,9 +19,9 @@ from agents.edlkf.network import EDLKF
 
 def check_role(role: str, model: EDLKF, meta: dict[str, Any], path: Path) -> None:
     """Refuse a checkpoint that is not a network of ``role``: its recorded ``direction``, its
-    STFEM switch and its context must be the role's (``online``, ``online-v2``: forward, causal; ``*-no-stfem``:
-    without STFEM; the rest: with STFEM, window context). A fine-tuned ``forward-rl`` network is
-    a ``forward`` one, so the two may stand in for each other."""
+    STFEM switch and its context must be the role's (``online``, ``online-v2``: forward, causal;
+    ``*-no-stfem``: without STFEM; the rest: with STFEM, window context). A fine-tuned
+    ``forward-rl`` network is a ``forward`` one, so the two may stand in for each other."""
     want = {
         "direction": "backward" if role.startswith("backward") else "forward",
         "use_stfem": not role.endswith("-no-stfem"),
