@@ -291,12 +291,17 @@ def _fmt(ev: dict[str, float]) -> str:
     return f"score {ev['score']:.5f}, ARED {ev['ared_pct']:.3f} %, Mederr {ev['mederr_deg']:.3f}°"
 
 
-def ship(path: Path, scenario: str, train_seed: int) -> Path:
-    """Copy a trained checkpoint to ``agents/weights/[seedK/]SCENARIO_hybrid-rts``."""
+def ship(path: Path, scenario: str, train_seed: int, role: str = HYBRID_ROLE) -> Path:
+    """Copy a trained checkpoint (and its ``ROLE.log.csv`` curve, if written) to
+    ``agents/weights/[seedK/]SCENARIO_ROLE.*``, each file atomically."""
     dest_dir = seed_dir(train_seed)
     dest_dir.mkdir(parents=True, exist_ok=True)
-    dest = dest_dir / f"{scenario}_{HYBRID_ROLE}"
-    for src, dst in zip(checkpoint_paths(path), checkpoint_paths(dest), strict=True):
+    dest = dest_dir / f"{scenario}_{role}"
+    pairs = list(zip(checkpoint_paths(path), checkpoint_paths(dest), strict=True))
+    curve = Path(path).with_name(f"{role}.log.csv")
+    if curve.is_file():
+        pairs.append((curve, dest_dir / f"{scenario}_{role}.log.csv"))
+    for src, dst in pairs:
         tmp = dst.with_name(dst.name + ".tmp")
         shutil.copyfile(src, tmp)
         tmp.replace(dst)

@@ -62,42 +62,37 @@ loader reads) and ``hybrid-rts-rl-REWARD.log.csv`` (the curve); ``ship`` copies 
 ``agents/weights/[seedK/]SCENARIO_hybrid-rts-rl-REWARD.*`` (agent ``hybrid-rts-rl-iou3d``).
 
 The IoU of a pose and the true pose with the *same* box size is computed here by
-:func:`same_size_iou3d`, a vectorised exact rectangle intersection (tested equal to
+:func:`kalpose_env.boxes.same_size_iou3d`, a vectorised exact rectangle intersection (tested equal to
 :func:`kalpose_env.boxes.iou3d_pairs`, ~50× faster): the reward is evaluated on millions of frames.
-
-Why this file is long: it holds one trainer whose parts only make sense together — the same-size
-IoU reward, the Gaussian policy and its log-density, the leave-one-out advantages, the PPO update
-and the selection loop (about 600 lines, a third of them docstrings of the equations).
 """
 
 from __future__ import annotations
 
 import logging
 import math
-import shutil
 import time
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, Final
 
 import numpy as np
-import numpy.typing as npt
 import torch
 from torch import nn
 
-from agents.checkpoint import checkpoint_paths, save_tensors
-from agents.deepkalpose.shipped import role_path, seed_dir
+from agents.checkpoint import save_tensors
+from agents.deepkalpose.shipped import role_path
 from agents.hybrid.agent import HYBRID_KIND, HYBRID_ROLE, load_hybrid_net, model_fingerprint
 from agents.hybrid.network import HybridNet, base_depth
 from agents.hybrid.rl import RL_REWARDS, rl_role
 from agents.inputs import check_windows
 from agents.kalman.robust_agent import make_robust
 from kalpose_env.atomic import atomic_write_csv
+from kalpose_env.boxes import same_size_iou3d
 from kalpose_env.geometry import YAW
 from kalpose_env.metrics import IOU3D_THRESHOLD, acc_hit
 from kalpose_env.serial import config_to_dict
 from kalpose_env.windows import SCENARIOS, WindowsDataset, scenario_windows
-from train.hybrid import VAL_DETECTOR_SEED, HybridTrainConfig, base_poses, draw_options, split_sequences
+from train.hybrid import VAL_DETECTOR_SEED, HybridTrainConfig, base_poses, draw_options, ship, split_sequences
 
 log = logging.getLogger(__name__)
 
@@ -118,102 +113,9 @@ CURVE_FIELDS: Final[tuple[str, ...]] = (
     "sigma_z",
     "sigma_yaw",
 )
-_CHUNK: Final[int] = 1 << 16
 
 
 # --------------------------------------------------------------------------------------------- reward
-
-
-def _rect_corners(
-    x: np.ndarray, z: np.ndarray, ry: np.ndarray, l: np.ndarray, w: np.ndarray
-) -> tuple[np.ndarray, np.ndarray]:
-    """(N, 4) x and z of the bird's-eye corners, in order around the rectangle, as kalpose_env.boxes:
-    the length axis along (cos ry, −sin ry), the width axis along (sin ry, cos ry)."""
-    c, s = np.cos(ry)[:, None], np.sin(ry)[:, None]
-    hu = (l / 2)[:, None] * np.array([1.0, 1.0, -1.0, -1.0])
-    hv = (w / 2)[:, None] * np.array([1.0, -1.0, -1.0, 1.0])
-    return x[:, None] + c * hu + s * hv, z[:, None] - s * hu + c * hv
-
-
-def _inside(
-    px: np.ndarray, pz: np.ndarray, x: np.ndarray, z: np.ndarray, ry: np.ndarray, l: np.ndarray, w: np.ndarray
-) -> np.ndarray:
-    """(N, M) whether the points ``(px, pz)`` (N, M) lie in the rectangles (boundary included)."""
-    c, s = np.cos(ry)[:, None], np.sin(ry)[:, None]
-    dx, dz = px - x[:, None], pz - z[:, None]
-    tol = 1e-9 * (1.0 + l)[:, None]
-    inside: np.ndarray = (np.abs(dx * c - dz * s) <= (l / 2)[:, None] + tol) & (
-        np.abs(dx * s + dz * c) <= (w / 2)[:, None] + tol
-    )
-    return inside
-
-
-def _bev_intersection(a: np.ndarray, b: np.ndarray, dims: np.ndarray) -> np.ndarray:
-    """(N,) area of the intersection of the bird's-eye rectangles of poses ``a``, ``b`` (N, 4), both of
-    size ``dims`` (N, 3) ``[h, w, l]``: the convex polygon whose vertices are the corners of each
-    rectangle inside the other and the crossings of their edges, ordered by angle around their
-    centroid, shoelace area (unused candidate slots repeat the first vertex and add nothing)."""
-    n = len(a)
-    w, l = dims[:, 1], dims[:, 2]
-    ax, az = _rect_corners(a[:, 0], a[:, 2], a[:, 3], l, w)
-    bx, bz = _rect_corners(b[:, 0], b[:, 2], b[:, 3], l, w)
-    in_b = _inside(ax, az, b[:, 0], b[:, 2], b[:, 3], l, w)
-    in_a = _inside(bx, bz, a[:, 0], a[:, 2], a[:, 3], l, w)
-    # edge i of a: p + t r, edge j of b: q + u s, as (N, 4, 1) against (N, 1, 4)
-    px, pz = ax[:, :, None], az[:, :, None]
-    rx, rz = (np.roll(ax, -1, axis=1) - ax)[:, :, None], (np.roll(az, -1, axis=1) - az)[:, :, None]
-    qx, qz = bx[:, None, :], bz[:, None, :]
-    sx, sz = (np.roll(bx, -1, axis=1) - bx)[:, None, :], (np.roll(bz, -1, axis=1) - bz)[:, None, :]
-    cross = rx * sz - rz * sx
-    dx, dz = qx - px, qz - pz
-    ok = np.abs(cross) > 1e-12
-    safe = np.where(ok, cross, 1.0)
-    t = (dx * sz - dz * sx) / safe
-    u = (dx * rz - dz * rx) / safe
-    eps = 1e-12
-    hit = ok & (t >= -eps) & (t <= 1 + eps) & (u >= -eps) & (u <= 1 + eps)
-    cx, cz = (px + t * rx).reshape(n, 16), (pz + t * rz).reshape(n, 16)
-    xs = np.concatenate([ax, bx, cx], axis=1)  # (N, 24) candidate vertices
-    zs = np.concatenate([az, bz, cz], axis=1)
-    valid = np.concatenate([in_b, in_a, hit.reshape(n, 16)], axis=1)
-    cnt = valid.sum(axis=1)
-    den = np.maximum(cnt, 1)
-    mx = np.where(valid, xs, 0.0).sum(axis=1) / den
-    mz = np.where(valid, zs, 0.0).sum(axis=1) / den
-    ang = np.where(valid, np.arctan2(zs - mz[:, None], xs - mx[:, None]), np.inf)
-    order = np.argsort(ang, axis=1)
-    vs = np.take_along_axis(valid, order, axis=1)
-    xs = np.take_along_axis(xs, order, axis=1)
-    zs = np.take_along_axis(zs, order, axis=1)
-    xs = np.where(vs, xs, xs[:, :1])
-    zs = np.where(vs, zs, zs[:, :1])
-    nx, nz = np.roll(xs, -1, axis=1), np.roll(zs, -1, axis=1)
-    area = 0.5 * np.abs((xs * nz - nx * zs).sum(axis=1))
-    res: np.ndarray = np.where(cnt >= 3, area, 0.0)
-    return res
-
-
-def same_size_iou3d(est: npt.ArrayLike, gt: npt.ArrayLike, dims: npt.ArrayLike) -> np.ndarray:
-    """3D IoU of ``box(est, dims)`` and ``box(gt, dims)``, shape ``est.shape[:-1]``, exactly as
-    :func:`kalpose_env.boxes.iou3d_pairs` (the devkit's boxes) for two boxes of one size:
-    ``V = A∩ · max(0, h − |y_e − y_g|)``, ``IoU = V / (2 h w l − V)``."""
-    e = np.asarray(est, dtype=np.float64)
-    g = np.asarray(gt, dtype=np.float64)
-    d = np.asarray(dims, dtype=np.float64)
-    if e.shape != g.shape or e.shape[-1:] != (4,) or d.shape != (*e.shape[:-1], 3):
-        raise ValueError(
-            f"same_size_iou3d needs est, gt (..., 4), dims (..., 3); got {e.shape}, {g.shape}, {d.shape}"
-        )
-    lead = e.shape[:-1]
-    e, g, d = e.reshape(-1, 4), g.reshape(-1, 4), d.reshape(-1, 3)
-    out = np.empty(len(e))
-    for lo in range(0, len(e), _CHUNK):
-        sl = slice(lo, lo + _CHUNK)
-        h, w, l = d[sl, 0], d[sl, 1], d[sl, 2]
-        inter = _bev_intersection(e[sl], g[sl], d[sl]) * np.maximum(0.0, h - np.abs(e[sl, 1] - g[sl, 1]))
-        den = 2.0 * h * w * l - inter
-        out[sl] = np.where(den > 0, inter / np.where(den > 0, den, 1.0), 0.0)
-    return out.reshape(lead)
 
 
 def hit_reward(kind: str, est: np.ndarray, gt: np.ndarray, dims: np.ndarray) -> np.ndarray:
@@ -545,7 +447,7 @@ def finetune_hybrid(cfg: RLHybridConfig, out: Path) -> Path:
         "training": {
             "method": "ppo",
             "reward": cfg.reward,
-            "start": str(start_path),
+            "start": _repo_relative(start_path),
             "recipe": config_to_dict(cfg),
             "train_sequences": train_seqs,
             "select_sequences": val_seqs,
@@ -582,18 +484,12 @@ def finetune_hybrid(cfg: RLHybridConfig, out: Path) -> Path:
     return path
 
 
-def ship(path: Path, scenario: str, train_seed: int, role: str) -> Path:
-    """Copy a checkpoint and its curve to ``agents/weights/[seedK/]SCENARIO_ROLE.*``."""
-    dest_dir = seed_dir(train_seed)
-    dest_dir.mkdir(parents=True, exist_ok=True)
-    dest = dest_dir / f"{scenario}_{role}"
-    pairs = list(zip(checkpoint_paths(path), checkpoint_paths(dest), strict=True))
-    pairs.append((path.with_name(f"{role}.log.csv"), dest_dir / f"{scenario}_{role}.log.csv"))
-    for src, dst in pairs:
-        tmp = dst.with_name(dst.name + ".tmp")
-        shutil.copyfile(src, tmp)
-        tmp.replace(dst)
-    return dest
+def _repo_relative(path: Path) -> str:
+    """``path`` relative to the repository root when it lies inside it (no machine paths in
+    shipped metadata), else as given."""
+    root = Path(__file__).resolve().parent.parent
+    p = Path(path).resolve()
+    return str(p.relative_to(root)) if p.is_relative_to(root) else str(path)
 
 
 def finetune_seeds(cfg: RLHybridConfig, seeds: list[int], out: Path, do_ship: bool = False) -> list[Path]:

@@ -19,7 +19,7 @@ from agents.deepkalpose.shipped import role_path
 from agents.frame import default_frame
 from agents.hybrid import HYBRID_ROLE, HybridAgent, HybridConfig, HybridNet, load_hybrid_net, rl_role
 from agents.hybrid.network import apply_correction, hybrid_features
-from kalpose_env.boxes import iou3d_pairs, make_boxes
+from kalpose_env.boxes import iou3d_pairs, make_boxes, same_size_iou3d
 from kalpose_env.metrics import acc_hit, iou3d_hit
 from kalpose_env.windows import scenario_windows
 from train.cli import main
@@ -34,7 +34,6 @@ from train.rl_hybrid import (
     make_data,
     mean_actions,
     ppo_loss,
-    same_size_iou3d,
 )
 
 
