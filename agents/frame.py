@@ -98,6 +98,7 @@ DEFAULT_FRAMES: Final[dict[str, str]] = {
     "hybrid-rts": "world",
     "hybrid-rts-rl-iou3d": "world",  # the same network and base (agents.hybrid.rl), RL-tuned weights
     "hybrid-rts-rl-acc": "world",
+    "hybrid-rts-noise": "world",
 }
 
 

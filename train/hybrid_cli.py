@@ -38,7 +38,7 @@ def _train_hybrid_cmd(ns: argparse.Namespace) -> int:
 
 
 def add_hybrid_cli(subparsers: Any) -> None:
-    """Add ``train-hybrid`` to the ``kalpose`` command line."""
+    """Add ``train-hybrid`` and ``train-hybrid-noise`` to the ``kalpose`` command line."""
     from train.hybrid import HybridTrainConfig
 
     d = HybridTrainConfig()
@@ -73,3 +73,50 @@ def add_hybrid_cli(subparsers: Any) -> None:
     t.add_argument("--out", type=output_dir, default=None, help="run directory; default runs/hybrid/SCENARIO")
     t.add_argument("--ship", action="store_true", help="copy each seed's weights into agents/weights/")
     t.set_defaults(func=_train_hybrid_cmd)
+
+    from train.hybrid_noise import NoiseTrainConfig
+
+    dn = NoiseTrainConfig()
+    n = subparsers.add_parser(
+        "train-hybrid-noise",
+        help="train hybrid-rts-noise: a learned per-frame error scale for rts-robust-tuned",
+        description="Writes OUT/seedK/hybrid-rts-noise.{json,safetensors} per training seed "
+        "(score it with `kalpose compare --weights OUT/seedK --agents hybrid-rts-noise`).",
+    )
+    n.add_argument(
+        "--scenario", default=dn.scenario, choices=_scenarios(), help="scenario whose subtrain is used"
+    )
+    n.add_argument("--seeds", type=int_list, default=(0,), help="training seeds, comma-separated")
+    n.add_argument(
+        "--draws", type=positive_int, default=dn.draws, help="detector-noise draws (simulated detectors)"
+    )
+    n.add_argument("--epochs", type=positive_int, default=dn.epochs, help="epochs (one draw each)")
+    n.add_argument("--batch-size", type=positive_int, default=dn.batch_size, help="windows per step")
+    n.add_argument("--lr", type=positive_float, default=dn.lr, help="peak AdamW learning rate (cosine decay)")
+    n.add_argument("--hidden", type=positive_int, default=dn.hidden, help="GRU width")
+    n.add_argument("--detections", default=None, help="detections directory (file-detector scenarios)")
+    n.add_argument("--threads", type=positive_int, default=1, help="torch threads")
+    n.add_argument(
+        "--out", type=output_dir, default=None, help="run directory; default runs/hybrid-noise/SCENARIO"
+    )
+    n.add_argument("--ship", action="store_true", help="copy each seed's weights into agents/weights/")
+    n.set_defaults(func=_train_noise_cmd)
+
+
+def _train_noise_cmd(ns: argparse.Namespace) -> int:
+    from train.hybrid_noise import NoiseTrainConfig, train_seeds
+
+    torch.set_num_threads(ns.threads)
+    cfg = NoiseTrainConfig(
+        scenario=ns.scenario,
+        draws=ns.draws,
+        epochs=ns.epochs,
+        batch_size=ns.batch_size,
+        lr=ns.lr,
+        hidden=ns.hidden,
+        detections=ns.detections,
+    )
+    out = ns.out or output_dir(f"runs/hybrid-noise/{ns.scenario}")
+    for p in train_seeds(cfg, list(ns.seeds), out, do_ship=ns.ship):
+        print(f"wrote {p}")
+    return 0

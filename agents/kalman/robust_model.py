@@ -164,17 +164,29 @@ def estimate_robust(
     smoother: bool = True,
     known: KnownErrors | None = None,
     T_world_cam: npt.ArrayLike | None = None,
+    scale: npt.ArrayLike | None = None,
 ) -> FloatArray:
     """Poses (N, T, 4) of the robust smoother (``smoother=False``: the causal filter).
 
     ``T_world_cam`` (N, T, 4, 4): filter in the world frame of each window's first camera
     (:class:`WorldMap`: the ego motion removed from the motion prior); the error model — bias,
     stds, tail residuals — stays in the camera frame, where the detector errs, and the poses come
-    back in the camera frame."""
+    back in the camera frame.
+
+    ``scale`` (N, T): a per-frame multiplier of the fitted error stds (every axis), e.g. a learned
+    error model's (:mod:`agents.hybrid.scales`); the tail EM then works on errors normalised by
+    the scaled stds. Not with ``known`` (the oracle has its own scales) nor the plain model."""
     z, valid = check_windows(meas, detected)
+    ext: FloatArray | None = None
+    if scale is not None:
+        ext = np.asarray(scale, dtype=np.float64)
+        if ext.shape != valid.shape or not np.all(np.isfinite(ext)) or np.any(ext <= 0):
+            raise ValueError(f"scale must be positive and finite with shape {valid.shape}, got {ext.shape}")
     sw = model.switches
     if T_world_cam is not None and sw.plain and known is None:
         raise ValueError("the plain model (every switch off) runs in the camera frame only")
+    if ext is not None and (known is not None or sw.plain):
+        raise ValueError("scale needs a robust model (not the plain one) and no known errors")
     if sw.plain and known is None:
         assert model.plain is not None
         nz = model.plain
@@ -235,6 +247,8 @@ def estimate_robust(
             if sw.bias:
                 zz[..., Z] = z[..., Z] / (1.0 + model.bias_at(depth))
             sig = model.sigma_at(depth)
+            if ext is not None:
+                sig = sig * ext[..., None]
             if mult is not None:
                 sig = sig * mult[..., None]
             white = model.white if ar else 1.0
@@ -274,7 +288,8 @@ def estimate_robust(
             if sw.bias:
                 zr[..., Z] = z[..., Z] / (1.0 + model.bias_at(depth))
             resid = zr - est
-            post = tail_posterior(resid, model.sigma_at(depth), v4, model.rho, model.tail)
+            sd = model.sigma_at(depth) if ext is None else model.sigma_at(depth) * ext[..., None]
+            post = tail_posterior(resid, sd, v4, model.rho, model.tail)
             mult = 1.0 / np.sqrt((1.0 - post) + post / model.tail.scale**2)
     assert res is not None
     out = _poses(res.xs if smoother else res.x, res.started, smoother)

@@ -1,0 +1,276 @@
+r"""Training ``hybrid-rts-noise``: a per-frame error-scale network for ``rts-robust-tuned``.
+
+The network and the agent are :mod:`agents.hybrid.noise`.
+
+Recipe (each choice a :class:`NoiseTrainConfig` field; steps 1–3 and 5 are :mod:`train.hybrid`'s):
+
+1. **Base.** ``rts-robust-tuned`` fitted on the scenario's subtrain windows, as the agent fits it,
+   run in the world frame over every training window (its poses give depth and bearing).
+2. **Fresh detector noise.** ``draws`` new measurements of the training tracks (new synthetic
+   scenes too); epoch e trains on draw e mod ``draws``. Real detection files: one draw.
+3. **Held-out selection.** Every fourth subtrain sequence is held out; after every epoch the
+   smoother runs there with the network's scales and scores ``mean(ARED_k + min(|Δψ_k|, π/6))``
+   over detected frames (the score ``hybrid-rts`` selects on); the best epoch is kept, and epoch 0
+   is the base smoother itself, so the selected agent is never worse than its base there.
+4. **Loss.** The negative log-likelihood of the true errors under the robust model's tail
+   mixture with the predicted core scale (the equation in :mod:`agents.hybrid.noise`), on
+   detected frames, normalised errors clipped at ±30.
+5. **Optimiser.** AdamW, warm-up over the first epoch, cosine decay to zero, gradient norm ≤ 1.
+
+Output: ``OUT/seedK/hybrid-rts-noise.{json,safetensors}`` (``kalpose compare --weights OUT/seedK``),
+with ``ship`` also ``agents/weights/[seedK/]SCENARIO_hybrid-rts-noise``.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from agents.checkpoint import save_tensors
+from agents.hybrid.agent import model_fingerprint
+from agents.hybrid.noise import (
+    NOISE_KIND,
+    NOISE_ROLE,
+    NoiseConfig,
+    NoiseNet,
+    noise_features,
+    predict_log_scale,
+    scene_of,
+)
+from agents.inputs import check_windows
+from agents.kalman.robust_agent import make_robust
+from agents.kalman.robust_model import RobustModel, estimate_robust
+from kalpose_env.geometry import wrap_angle
+from kalpose_env.serial import config_to_dict
+from kalpose_env.windows import SCENARIOS, WindowsDataset, scenario_windows
+from train.hybrid import VAL_DETECTOR_SEED, YAW_CLIP, HybridTrainConfig, base_poses, draw_options, ship
+from train.hybrid import split_sequences as hybrid_split
+
+log = logging.getLogger(__name__)
+#: Normalised errors beyond this are clipped in the loss (a wrong association, not a scale).
+R_CLIP = 30.0
+
+
+@dataclass(frozen=True)
+class NoiseTrainConfig:
+    """Everything one training of ``hybrid-rts-noise`` depends on (module docstring)."""
+
+    scenario: str = "kitti-mono"
+    train_seed: int = 0
+    draws: int = 8
+    epochs: int = 16
+    batch_size: int = 256
+    lr: float = 2e-3
+    weight_decay: float = 1e-4
+    hidden: int = 64
+    layers: int = 2
+    detections: str | None = None
+    fresh_scenes: bool = True
+
+    def __post_init__(self) -> None:
+        if self.scenario not in SCENARIOS or SCENARIOS[self.scenario].source == "linear-gaussian":
+            raise ValueError(
+                f"hybrid-rts-noise trains on a KITTI or synthetic scenario, not {self.scenario!r}"
+            )
+        for name in ("draws", "epochs", "batch_size"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if not (self.lr > 0 and self.weight_decay >= 0):
+            raise ValueError("lr must be > 0 and weight_decay >= 0")
+
+    def as_hybrid(self) -> HybridTrainConfig:
+        """The :class:`~train.hybrid.HybridTrainConfig` whose noise draws this training shares."""
+        return HybridTrainConfig(
+            scenario=self.scenario,
+            train_seed=self.train_seed,
+            draws=self.draws,
+            detections=self.detections,
+            fresh_scenes=self.fresh_scenes,
+        )
+
+
+@dataclass
+class NoiseData:
+    """One dataset prepared for training: features, normalised true errors, mask, the windows."""
+
+    feats: torch.Tensor
+    r: torch.Tensor
+    detected: torch.Tensor
+    ds: WindowsDataset
+    base: np.ndarray
+
+
+def normalised_errors(model: RobustModel, ds: WindowsDataset) -> np.ndarray:
+    """(N, T, 3) true x, y, z errors over the fitted stds at the true depth, z's bias removed."""
+    z, valid = check_windows(ds.meas, ds.detected)
+    gt = np.asarray(ds.gt, dtype=np.float64)
+    d = np.clip(gt[..., 2], 1.0, None)
+    e = z[..., :3] - gt[..., :3]
+    if model.switches.bias:
+        e[..., 2] = z[..., 2] / (1.0 + model.bias_at(d)) - gt[..., 2]
+    r = e / model.sigma_at(d)[..., :3]
+    return np.clip(np.where(valid[..., None], r, 0.0), -R_CLIP, R_CLIP)
+
+
+def prepare(model: RobustModel, base_agent: Any, ds: WindowsDataset) -> NoiseData:
+    base = base_poses(base_agent, ds)
+    cover, trunc = scene_of(ds)
+    _, valid = check_windows(ds.meas, ds.detected)
+    feats = noise_features(valid, base, cover, trunc)
+    r = normalised_errors(model, ds).astype(np.float32)
+    return NoiseData(torch.from_numpy(feats), torch.from_numpy(r), torch.from_numpy(valid), ds, base)
+
+
+def mixture_nll(s: torch.Tensor, r: torch.Tensor, model: RobustModel) -> torch.Tensor:
+    """(N, T) −log p of normalised errors r (N, T, 3) with core scale e^s under the model's tail."""
+    q = (r**2).sum(-1)
+    core = -0.5 * q * torch.exp(-2.0 * s) - 3.0 * s
+    tail = model.tail if model.switches.heavy_tail else None
+    if tail is None or not 0.0 < tail.prob < 1.0:
+        return -core
+    c = float(tail.scale)
+    lt = math.log(tail.prob) - 0.5 * q * torch.exp(-2.0 * s) / c**2 - 3.0 * s - 3.0 * math.log(c)
+    return -torch.logaddexp(math.log(1.0 - tail.prob) + core, lt)
+
+
+def held_out_score(net: NoiseNet, model: RobustModel, v: NoiseData) -> dict[str, float]:
+    """Smooth the held-out windows with the network's scales: score, ARED %, Mederr ° (detected)."""
+    ds = v.ds
+    s = predict_log_scale(net, v.feats.numpy())
+    est = estimate_robust(model, ds.meas, ds.detected, T_world_cam=ds.T_world_cam, scale=np.exp(s))
+    m = np.asarray(ds.detected, dtype=bool)
+    gt = np.asarray(ds.gt, dtype=np.float64)
+    rel = np.linalg.norm(est[..., :3] - gt[..., :3], axis=-1) / np.maximum(
+        np.linalg.norm(gt[..., :3], axis=-1), 1e-3
+    )
+    yaw = np.abs(wrap_angle(est[..., 3] - gt[..., 3]))
+    return {
+        "score": float((rel + np.minimum(yaw, YAW_CLIP))[m].mean()),
+        "ared_pct": 100.0 * float(rel[m].mean()),
+        "mederr_deg": math.degrees(float(np.median(yaw[m]))),
+        "mean_log_scale": float(s[m].mean()),
+    }
+
+
+def _lr_at(cfg: NoiseTrainConfig, step: int, warm: int, total: int) -> float:
+    if step < warm:
+        return cfg.lr * (step + 1) / warm
+    return 0.5 * cfg.lr * (1.0 + math.cos(math.pi * min(step - warm, total - warm) / max(total - warm, 1)))
+
+
+def train_noise(cfg: NoiseTrainConfig, out: Path) -> Path:
+    """Train one seed; returns the checkpoint path ``out/hybrid-rts-noise.json`` (best epoch)."""
+    t0 = time.perf_counter()
+    torch.manual_seed(cfg.train_seed)
+    rng = np.random.default_rng(cfg.train_seed)
+    sc = cfg.scenario
+    extra: dict[str, Any] = {"detections": cfg.detections} if cfg.detections else {}
+    train_seqs, val_seqs = hybrid_split(sc)
+    base = make_robust(smoother=True, scenario=sc, train=scenario_windows(sc, "subtrain", **extra))
+    model = base.world_model
+    fp = model_fingerprint(model)
+    fit_s = time.perf_counter() - t0
+    hcfg = cfg.as_hybrid()
+    draws = 1 if hcfg.real_detections else cfg.draws
+    data = []
+    for d in range(draws):
+        ds = scenario_windows(sc, "subtrain", sequences=train_seqs, **draw_options(hcfg, d, extra))
+        data.append(prepare(model, base, ds))
+        log.info("  draw %d/%d: %d windows", d + 1, draws, ds.n_windows)
+    vopts = dict(extra) if hcfg.real_detections else {"detector_seed": VAL_DETECTOR_SEED}
+    val = prepare(model, base, scenario_windows(sc, "subtrain", sequences=val_seqs, **vopts))
+    data_s = time.perf_counter() - t0 - fit_s
+
+    net = NoiseNet(NoiseConfig(hidden=cfg.hidden, layers=cfg.layers))
+    opt = torch.optim.AdamW(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    epoch_steps = [math.ceil(len(data[e % draws].feats) / cfg.batch_size) for e in range(cfg.epochs)]
+    warm, total_steps = epoch_steps[0], sum(epoch_steps)
+    start = held_out_score(net, model, val)
+    history: list[dict[str, float]] = [{"epoch": 0, **start}]
+    best = (start["score"], 0, {k: v.clone() for k, v in net.state_dict().items()})
+    log.info("  epoch 0 (the base smoother): %s", _fmt(start))
+    step = frames = 0
+    for epoch in range(1, cfg.epochs + 1):
+        b = data[(epoch - 1) % draws]
+        order = torch.from_numpy(rng.permutation(len(b.feats)))
+        net.train()
+        for lo in range(0, len(order), cfg.batch_size):
+            idx = order[lo : lo + cfg.batch_size]
+            for g in opt.param_groups:
+                g["lr"] = _lr_at(cfg, step, warm, total_steps)
+            m = b.detected[idx].float()
+            loss = (mixture_nll(net(b.feats[idx]), b.r[idx], model) * m).sum() / m.sum().clamp_min(1.0)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(net.parameters(), 1.0)
+            opt.step()
+            step += 1
+            frames += int(idx.numel() * b.feats.shape[1])
+        ev = held_out_score(net, model, val)
+        history.append({"epoch": epoch, **ev})
+        if ev["score"] < best[0]:
+            best = (ev["score"], epoch, {k: v.clone() for k, v in net.state_dict().items()})
+        log.info("  epoch %d: %s", epoch, _fmt(ev))
+    net.load_state_dict(best[2])
+    wall = time.perf_counter() - t0
+    meta = {
+        "scenario": sc,
+        "detections": cfg.detections,
+        "train_seed": cfg.train_seed,
+        "config": net.config.to_dict(),
+        "base": {"agent": "rts-robust-tuned", "frame": "world", "fingerprint_world": fp},
+        "training": {
+            "recipe": config_to_dict(cfg),
+            "train_sequences": train_seqs,
+            "select_sequences": val_seqs,
+            "best_epoch": best[1],
+            "history": history,
+            "cost": {
+                "wall_s": round(wall, 1),
+                "base_fit_s": round(fit_s, 1),
+                "draws_s": round(data_s, 1),
+                "frames": frames,
+                "windows": len(data[0].feats),
+                "draws": draws,
+                "epochs": cfg.epochs,
+            },
+        },
+    }
+    out.mkdir(parents=True, exist_ok=True)
+    path = save_tensors(out / NOISE_ROLE, dict(net.state_dict()), NOISE_KIND, meta)
+    log.info(
+        "%s seed %d: best epoch %d of %d, %s; %.0f s; wrote %s",
+        sc,
+        cfg.train_seed,
+        best[1],
+        cfg.epochs,
+        _fmt(history[best[1]]),
+        wall,
+        path,
+    )
+    return path
+
+
+def _fmt(ev: dict[str, float]) -> str:
+    return (
+        f"score {ev['score']:.5f}, ARED {ev['ared_pct']:.3f} %, Mederr {ev['mederr_deg']:.3f}°, "
+        f"mean s {ev['mean_log_scale']:+.3f}"
+    )
+
+
+def train_seeds(cfg: NoiseTrainConfig, seeds: list[int], out: Path, do_ship: bool = False) -> list[Path]:
+    """Train every seed of ``seeds`` into ``out/seedK/`` (and ship each if asked)."""
+    paths = []
+    for s in seeds:
+        p = train_noise(replace(cfg, train_seed=s), out / f"seed{s}")
+        if do_ship:
+            log.info("shipped %s", ship(p, cfg.scenario, s, role=NOISE_ROLE))
+        paths.append(p)
+    return paths
