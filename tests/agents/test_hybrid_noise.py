@@ -64,7 +64,7 @@ def test_untrained_network_is_the_base_smoother_exactly(data) -> None:  # type: 
 
 
 def test_a_constant_scale_is_the_model_with_scaled_stds(data) -> None:  # type: ignore[no-untyped-def]
-    base, ds, model = data
+    _, ds, model = data
     small = ds.spread(60)
     c = 1.7
     scaled = replace(model, sigma=model.sigma * c)
