@@ -10,8 +10,14 @@ started from the supervised branch of seed s, ``hybrid-rts-rl-iou3d`` of seed s 
 seed s, the tuners from ``kf-cv-tuned``, their action 0).
 
 The learning curves (``--figure``) read the shipped files only: the tuners' ``*-curve.csv`` (eval
-miss rate on fixed subtrain windows, and the base filter's) and the fine-tuned branches'
-``*_ROLE-rl-REWARD.log.csv`` (held-out miss rate; step 0 is the supervised start).
+miss rate on fixed subtrain windows, and the base filter's; SB3 PPO, RecurrentPPO, torchrl PPO), the
+fine-tuned EDLKF branches' ``*_ROLE-rl-REWARD.log.csv`` (held-out miss rate; step 0 is the supervised
+start) and the fine-tuned hybrid's ``*_hybrid-rts-rl-REWARD.log.csv`` (held-out hit rate; iteration 0
+is ``hybrid-rts``).
+
+The paired table gives, for every RL agent and each of its references (its start; for a hit-reward
+tuner also the same algorithm on the paper reward), the Δ of the hit metric it targets per seed, mean
+± std over seeds, and the mean Δ of both hit rates, ARED and Mederr.
 
     python benchmarks/rl_hit_rewards.py --scenario kitti-mono --out runs/rl-hit/kitti-mono \\
         --figure docs/fig_rl_hit_curves.png
@@ -113,31 +119,68 @@ def tables(rows: dict[str, Any]) -> str:
             std = t.get("wall_s_std")
             cells.append(f"{wall:.0f}" + (f" ± {std:.0f}" if std is not None else ""))
         out.append(f"| {name} | " + " | ".join(cells) + " |")
-    lines = ["\n".join(out), ""]
-    pair_head = ["RL agent", "start", "Δ3D-IoU>0.7 per seed (pts)", "mean ± std", "Δacc mean", "ΔARED mean"]
-    pairs = ["| " + " | ".join(pair_head) + " |", "|---|---|---:|---:|---:|---:|"]
-    for name, r in rows.items():
-        start = f"{name}@0" if f"{name}@0" in rows else report.start_of(name)
-        if start is None or start not in rows:
-            continue
-        ref = rows[start]
-
-        def deltas(key: str, r: dict[str, Any] = r, ref: dict[str, Any] = ref) -> np.ndarray:
-            mine = np.asarray(r.get("per_seed", {}).get(key, [r[key]]), dtype=float)
-            theirs = np.asarray(ref.get("per_seed", {}).get(key, [ref[key]]), dtype=float)
-            if len(theirs) == 1:
-                theirs = np.repeat(theirs, len(mine))
-            n = min(len(mine), len(theirs))
-            return np.asarray(mine[:n] - theirs[:n])
-
-        d = deltas("iou3d_hit_pct")
-        spread = f" ± {d.std(ddof=1):.2f}" if len(d) > 1 else ""
-        pairs.append(
-            f"| {name} | {start} | {', '.join(f'{v:+.2f}' for v in d)} | {d.mean():+.2f}{spread} | "
-            f"{deltas('acc_hit_pct').mean():+.2f} | {deltas('ared_pct').mean():+.3f} |"
-        )
-    lines += ["\n".join(pairs), ""]
+    lines = ["\n".join(out), "", pair_table(rows), ""]
     return "\n".join(lines)
+
+
+def target_key(name: str) -> str:
+    """The hit metric an RL agent was trained for: ``acc_hit_pct`` for ``*-acc``, else ``iou3d_hit_pct``
+    (the paper-reward agents are read on the issue's headline metric, 3D-IoU>0.7)."""
+    return "acc_hit_pct" if name.endswith("-acc") else "iou3d_hit_pct"
+
+
+def references(name: str, rows: dict[str, Any]) -> list[str]:
+    """What an RL agent is paired with: its start (``NAME@0`` for a tuner: the base filter of each seed's
+    model; the supervised start for a fine-tuning) and, for a hit-reward tuner, the same algorithm on
+    the paper reward (``rl-recurrent-ppo`` for ``rl-recurrent-ppo-iou3d``)."""
+    start = f"{name}@0" if f"{name}@0" in rows else report.start_of(name)
+    refs = [start] if start is not None and start in rows else []
+    for reward in REWARDS:
+        if reward != "paper" and name.startswith("rl-") and name.endswith(f"-{reward}"):
+            paper = name[: -len(reward) - 1]
+            if paper in rows:
+                refs.append(paper)
+    return refs
+
+
+def paired_deltas(mine: dict[str, Any], ref: dict[str, Any], key: str) -> np.ndarray:
+    """Per-seed ``mine − ref`` of ``key`` (seed s against seed s; a single-run reference is repeated)."""
+    a = np.asarray(mine.get("per_seed", {}).get(key, [mine[key]]), dtype=float)
+    b = np.asarray(ref.get("per_seed", {}).get(key, [ref[key]]), dtype=float)
+    if len(b) == 1:
+        b = np.repeat(b, len(a))
+    n = min(len(a), len(b))
+    return np.asarray(a[:n] - b[:n])
+
+
+def pair_table(rows: dict[str, Any]) -> str:
+    """Each RL agent minus its references, paired by seed: the targeted hit metric per seed and
+    mean ± std (sample std over seeds), and the means of the other metrics' Δ."""
+    head = [
+        "RL agent",
+        "paired with",
+        "target",
+        "Δtarget per seed (pts)",
+        "mean ± std",
+        "Δ3D-IoU>0.7",
+        "Δacc",
+        "ΔARED",
+        "ΔMederr °",
+    ]
+    out = ["| " + " | ".join(head) + " |", "|---|---|---|" + "---:|" * (len(head) - 3)]
+    for name, r in rows.items():
+        for ref in references(name, rows):
+            key = target_key(name)
+            d = paired_deltas(r, rows[ref], key)
+            spread = f" ± {d.std(ddof=1):.2f}" if len(d) > 1 else ""
+            means = [paired_deltas(r, rows[ref], k).mean() for k in ("iou3d_hit_pct", "acc_hit_pct")]
+            out.append(
+                f"| {name} | {ref} | {TITLES[KEYS.index(key)]} | {', '.join(f'{v:+.2f}' for v in d)} | "
+                f"{d.mean():+.2f}{spread} | {means[0]:+.2f} | {means[1]:+.2f} | "
+                f"{paired_deltas(r, rows[ref], 'ared_pct').mean():+.3f} | "
+                f"{paired_deltas(r, rows[ref], 'mederr_deg').mean():+.3f} |"
+            )
+    return "\n".join(out)
 
 
 def _rows(path: Path) -> list[dict[str, str]]:
@@ -145,78 +188,141 @@ def _rows(path: Path) -> list[dict[str, str]]:
         return list(csv.DictReader(fh))
 
 
+TUNER_STYLES = {"ppo": "-", "recurrent-ppo": "--", "torchrl-ppo": ":"}
+BRANCH_STYLES = {"forward": "-o", "backward": "--s"}
+REWARD_COLORS = {"iou3d": "tab:red", "acc": "tab:blue", "paper": "tab:gray"}
+
+
+def _tuner_curves(ax: Any, scenario: str) -> bool:
+    """Every shipped hit-reward tuner: eval hit rate − its base filter's on fixed subtrain windows."""
+    from agents.rl_tuned.agent import seed_model_dir
+    from agents.rl_tuned.policies import model_stem
+
+    drawn = False
+    for algo, style in TUNER_STYLES.items():
+        for reward in REWARDS:
+            if reward == "paper":
+                continue
+            first = True
+            for s in (0, 1, 2):
+                stem = model_stem(algo, scenario, seed_model_dir(s), reward)
+                f = stem.with_name(f"{stem.name}-curve.csv")
+                if not f.is_file():
+                    continue
+                pts = [r for r in _rows(f) if r["eval_loss"] not in ("", "nan")]
+                xs = [float(r["env_steps"]) for r in pts]
+                ys = [100.0 * (float(r["base_eval_loss"]) - float(r["eval_loss"])) for r in pts]
+                label = f"rl-{algo}-{reward}" if first else None
+                ax.plot(xs, ys, style, color=REWARD_COLORS[reward], alpha=0.8, label=label)
+                first, drawn = False, True
+    return drawn
+
+
+def _edlkf_curves(ax: Any, scenario: str, variants: dict[str, Path]) -> bool:
+    """Every shipped hit-reward EDLKF fine-tuning (``SCENARIO_ROLE-rl-REWARD.log.csv``: held-out miss
+    rate per env step, step 0 the supervised start) and the unshipped ``variants``, dashed."""
+    from agents.deepkalpose import seed_dir
+
+    drawn = False
+    for role, style in BRANCH_STYLES.items():
+        for reward in REWARDS:
+            if reward == "paper":
+                continue
+            first = True
+            for s in (0, 1, 2):
+                g = seed_dir(s) / f"{scenario}_{role}-rl-{reward}.log.csv"
+                if not g.is_file():
+                    continue
+                pts = [r for r in _rows(g) if r["val_loss"] not in ("", "nan")]
+                base = float(pts[0]["val_loss"])
+                xs = [float(r["iteration"]) for r in pts]
+                ys = [100.0 * (base - float(r["val_loss"])) for r in pts]
+                label = f"edlkf-{role}-rl-{reward}" if first else None
+                ax.plot(xs, ys, style, ms=3, color=REWARD_COLORS[reward], alpha=0.8, label=label)
+                first, drawn = False, True
+    for (label, f), c in zip(variants.items(), ("tab:green", "tab:purple", "tab:orange"), strict=False):
+        pts = [r for r in _rows(f) if r["val_loss"] not in ("", "nan")]
+        base = float(pts[0]["val_loss"])
+        xs = [float(r["env_steps"]) for r in pts]
+        ax.plot(xs, [100.0 * (base - float(r["val_loss"])) for r in pts], ":^", ms=3, color=c, label=label)
+        drawn = True
+    return drawn
+
+
+def _hybrid_curves(ax: Any, scenario: str) -> bool:
+    """Every shipped ``hybrid-rts-rl-REWARD`` fine-tuning (``SCENARIO_hybrid-rts-rl-REWARD.log.csv``):
+    held-out deterministic hit rate on the trained reward − the supervised start's (iteration 0)."""
+    from agents.deepkalpose import seed_dir
+
+    drawn = False
+    for reward in REWARDS:
+        if reward == "paper":
+            continue
+        first = True
+        for s in (0, 1, 2):
+            g = seed_dir(s) / f"{scenario}_hybrid-rts-rl-{reward}.log.csv"
+            if not g.is_file():
+                continue
+            pts = _rows(g)
+            base = float(pts[0]["val_hit_pct"])
+            xs = [float(r["env_steps"]) / 1e6 for r in pts]
+            ys = [float(r["val_hit_pct"]) - base for r in pts]
+            label = f"hybrid-rts-rl-{reward}" if first else None
+            ax.plot(xs, ys, "-o", ms=3, color=REWARD_COLORS[reward], alpha=0.8, label=label)
+            first, drawn = False, True
+    return drawn
+
+
 def curves_figure(scenario: str, path: Path, variants: dict[str, Path] | None = None) -> Path | None:
-    """Held-out / eval hit rate against env steps, minus the start's, one line per seed and reward;
-    ``variants``: label → a ``kalpose finetune-rl --out`` curve (``ROLE-rl-REWARD.log.csv``) of a run
-    that was not shipped, drawn dashed in the fine-tuning panel."""
+    """Held-out / eval hit rate on the trained reward against env steps, minus the start's, one line per
+    seed, colour by reward, line style by algorithm or branch: the RL noise tuners (SB3 PPO, RecurrentPPO,
+    torchrl PPO), the EDLKF branches' fine-tuning (``variants``: label → a ``kalpose finetune-rl --out``
+    curve ``ROLE-rl-REWARD.log.csv`` of a run that was not shipped) and the hybrid-rts fine-tuning.
+    Returns None when no curve is shipped."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from agents.deepkalpose import seed_dir
-    from agents.rl_tuned.agent import seed_model_dir
-    from agents.rl_tuned.policies import model_stem
-
-    fig, axes = plt.subplots(1, 2, figsize=(12.0, 4.2))
-    colors = {"iou3d": "tab:red", "acc": "tab:blue", "paper": "tab:gray"}
-    drawn = False
-    for reward in REWARDS:
-        if reward == "paper":
-            continue
-        for s in (0, 1, 2):
-            stem = model_stem("ppo", scenario, seed_model_dir(s), reward)
-            f = stem.with_name(f"{stem.name}-curve.csv")
-            if f.is_file():
-                pts = [r for r in _rows(f) if r["eval_loss"] not in ("", "nan")]
-                xs = [float(r["env_steps"]) for r in pts]
-                ys = [100.0 * (float(r["base_eval_loss"]) - float(r["eval_loss"])) for r in pts]
-                axes[0].plot(
-                    xs, ys, "-", color=colors[reward], alpha=0.8, label=f"rl-ppo-{reward}" if s == 0 else None
-                )
-                drawn = True
-            g = seed_dir(s) / f"{scenario}_forward-rl-{reward}.log.csv"
-            if g.is_file():
-                pts = [r for r in _rows(g) if r["val_loss"] not in ("", "nan")]
-                base = float(pts[0]["val_loss"])
-                xs = [float(r["iteration"]) for r in pts]
-                ys = [100.0 * (base - float(r["val_loss"])) for r in pts]
-                label = f"edlkf-forward-rl-{reward}" if s == 0 else None
-                axes[1].plot(xs, ys, "-o", ms=3, color=colors[reward], alpha=0.8, label=label)
-                drawn = True
-    for (label, f), c in zip(
-        (variants or {}).items(), ("tab:green", "tab:purple", "tab:orange"), strict=False
-    ):
-        pts = [r for r in _rows(f) if r["val_loss"] not in ("", "nan")]
-        base = float(pts[0]["val_loss"])
-        xs = [float(r["env_steps"]) for r in pts]
-        axes[1].plot(
-            xs, [100.0 * (base - float(r["val_loss"])) for r in pts], "--s", ms=3, color=c, label=label
-        )
-        drawn = True
-    if not drawn:
+    fig, axes = plt.subplots(1, 3, figsize=(17.0, 4.8))
+    drawn = [
+        _tuner_curves(axes[0], scenario),
+        _edlkf_curves(axes[1], scenario, variants or {}),
+        _hybrid_curves(axes[2], scenario),
+    ]
+    if not any(drawn):
         plt.close(fig)
         return None
-    for ax, title, ylab in (
+    for ax, title, xlab, ylab in (
         (
             axes[0],
-            "RL noise tuner, SB3 PPO (one line per seed)",
-            "hit rate − base filter's (action 0), points (subtrain eval)",
+            "RL noise tuners (one line per seed)",
+            "environment steps",
+            "hit rate − base filter's (action 0), points\n(1024 subtrain windows)",
         ),
         (
             axes[1],
-            "EDLKF forward RL fine-tuning (per seed)",
-            "hit rate − supervised start's, points (held-out)",
+            "EDLKF RL fine-tuning (per seed)",
+            "environment steps",
+            "hit rate − supervised start's, points\n(held-out tracks)",
+        ),
+        (
+            axes[2],
+            "hybrid-rts RL fine-tuning (per seed)",
+            "rewarded frames (millions)",
+            "hit rate − supervised start's, points\n(held-out sequences)",
         ),
     ):
         ax.axhline(0.0, color="k", lw=0.8)
-        ax.set_xlabel("environment steps")
+        ax.set_xlabel(xlab)
         ax.set_ylabel(ylab)
         ax.set_title(title)
         ax.grid(alpha=0.3)
-        if ax.lines:
+        if ax.get_legend_handles_labels()[0]:
             ax.legend(fontsize=8)
-    fig.suptitle(f"{scenario}: learning curves on the hit-or-miss reward the agent is trained on")
+    fig.suptitle(
+        f"{scenario}: learning curves on the hit-or-miss reward each agent is trained on (higher is better)"
+    )
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(".tmp.png")
