@@ -2,7 +2,7 @@ r"""Training ``hybrid-rts-noise``: a per-frame error-scale network for ``rts-rob
 
 The network and the agent are :mod:`agents.hybrid.noise`.
 
-Recipe (each choice a :class:`NoiseTrainConfig` field; steps 1–3 and 5 are :mod:`train.hybrid`'s):
+Recipe (each choice a :class:`NoiseTrainConfig` field; steps 1–3 and 6 are :mod:`train.hybrid`'s):
 
 1. **Base.** ``rts-robust-tuned`` fitted on the scenario's subtrain windows, as the agent fits it,
    run in the world frame over every training window (its poses give depth and bearing).
@@ -12,10 +12,16 @@ Recipe (each choice a :class:`NoiseTrainConfig` field; steps 1–3 and 5 are :mo
    smoother runs there with the network's scales and scores ``mean(ARED_k + min(|Δψ_k|, π/6))``
    over detected frames (the score ``hybrid-rts`` selects on); the best epoch is kept, and epoch 0
    is the base smoother itself, so the selected agent is never worse than its base there.
-4. **Loss.** The negative log-likelihood of the true errors under the robust model's tail
+   (Tried: a refit of the selected epoch count on all nine sequences; subval ARED 2.502 % against
+   2.488 % for the selected network, seed 0, so the held-out third stays out.)
+4. **Level.** The scales' overall level shifts the balance between the measurements and the
+   motion prior the base was tuned with, and the likelihood's optimum is not the ARED optimum:
+   a constant ``b`` added to every ``s`` is chosen on the held-out score from
+   :data:`LEVEL_GRID` and stored in the network (its ``level`` buffer; 0 for the base itself).
+5. **Loss.** The negative log-likelihood of the true errors under the robust model's tail
    mixture with the predicted core scale (the equation in :mod:`agents.hybrid.noise`), on
    detected frames, normalised errors clipped at ±30.
-5. **Optimiser.** AdamW, warm-up over the first epoch, cosine decay to zero, gradient norm ≤ 1.
+6. **Optimiser.** AdamW, warm-up over the first epoch, cosine decay to zero, gradient norm ≤ 1.
 
 Output: ``OUT/seedK/hybrid-rts-noise.{json,safetensors}`` (``kalpose compare --weights OUT/seedK``),
 with ``ship`` also ``agents/weights/[seedK/]SCENARIO_hybrid-rts-noise``.
@@ -56,6 +62,8 @@ from train.hybrid import split_sequences as hybrid_split
 log = logging.getLogger(__name__)
 #: Normalised errors beyond this are clipped in the loss (a wrong association, not a scale).
 R_CLIP = 30.0
+#: Candidate levels b of the log scales (step 4 of the recipe).
+LEVEL_GRID: tuple[float, ...] = tuple(round(0.05 * k, 2) for k in range(-6, 7))
 
 
 @dataclass(frozen=True)
@@ -165,29 +173,22 @@ def _lr_at(cfg: NoiseTrainConfig, step: int, warm: int, total: int) -> float:
     return 0.5 * cfg.lr * (1.0 + math.cos(math.pi * min(step - warm, total - warm) / max(total - warm, 1)))
 
 
-def train_noise(cfg: NoiseTrainConfig, out: Path) -> Path:
-    """Train one seed; returns the checkpoint path ``out/hybrid-rts-noise.json`` (best epoch)."""
-    t0 = time.perf_counter()
+@dataclass
+class RunResult:
+    """One pass of the epoch loop: the net (its best epoch loaded), the history, the frames seen."""
+
+    net: NoiseNet
+    history: list[dict[str, float]]
+    best_epoch: int
+    frames: int
+
+
+def run_epochs(cfg: NoiseTrainConfig, model: RobustModel, data: list[NoiseData], val: NoiseData) -> RunResult:
+    """Train a fresh network on ``data`` (epoch e on draw e mod len) for ``cfg.epochs`` epochs,
+    score every epoch on ``val`` and keep the best (epoch 0: the base smoother)."""
     torch.manual_seed(cfg.train_seed)
     rng = np.random.default_rng(cfg.train_seed)
-    sc = cfg.scenario
-    extra: dict[str, Any] = {"detections": cfg.detections} if cfg.detections else {}
-    train_seqs, val_seqs = hybrid_split(sc)
-    base = make_robust(smoother=True, scenario=sc, train=scenario_windows(sc, "subtrain", **extra))
-    model = base.world_model
-    fp = model_fingerprint(model)
-    fit_s = time.perf_counter() - t0
-    hcfg = cfg.as_hybrid()
-    draws = 1 if hcfg.real_detections else cfg.draws
-    data = []
-    for d in range(draws):
-        ds = scenario_windows(sc, "subtrain", sequences=train_seqs, **draw_options(hcfg, d, extra))
-        data.append(prepare(model, base, ds))
-        log.info("  draw %d/%d: %d windows", d + 1, draws, ds.n_windows)
-    vopts = dict(extra) if hcfg.real_detections else {"detector_seed": VAL_DETECTOR_SEED}
-    val = prepare(model, base, scenario_windows(sc, "subtrain", sequences=val_seqs, **vopts))
-    data_s = time.perf_counter() - t0 - fit_s
-
+    draws = len(data)
     net = NoiseNet(NoiseConfig(hidden=cfg.hidden, layers=cfg.layers))
     opt = torch.optim.AdamW(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     epoch_steps = [math.ceil(len(data[e % draws].feats) / cfg.batch_size) for e in range(cfg.epochs)]
@@ -219,6 +220,58 @@ def train_noise(cfg: NoiseTrainConfig, out: Path) -> Path:
             best = (ev["score"], epoch, {k: v.clone() for k, v in net.state_dict().items()})
         log.info("  epoch %d: %s", epoch, _fmt(ev))
     net.load_state_dict(best[2])
+    return RunResult(net.eval(), history, best[1], frames)
+
+
+def make_draws(
+    cfg: NoiseTrainConfig, model: RobustModel, base: Any, sequences: list[int], extra: dict[str, Any]
+) -> list[NoiseData]:
+    """The training draws of ``sequences`` (one for real detection files)."""
+    hcfg = cfg.as_hybrid()
+    draws = 1 if hcfg.real_detections else cfg.draws
+    data = []
+    for d in range(draws):
+        ds = scenario_windows(cfg.scenario, "subtrain", sequences=sequences, **draw_options(hcfg, d, extra))
+        data.append(prepare(model, base, ds))
+        log.info("  draw %d/%d of sequences %s: %d windows", d + 1, draws, sequences, ds.n_windows)
+    return data
+
+
+def select_level(net: NoiseNet, model: RobustModel, val: NoiseData) -> tuple[float, list[dict[str, float]]]:
+    """The level b of :data:`LEVEL_GRID` with the best held-out score (ties: the smallest |b|)."""
+    rows = []
+    for b in sorted(LEVEL_GRID, key=abs):
+        with torch.no_grad():
+            net.level.fill_(b)
+        rows.append({"level": b, **held_out_score(net, model, val)})
+    best = min(rows, key=lambda r: r["score"])
+    with torch.no_grad():
+        net.level.fill_(best["level"])
+    return float(best["level"]), sorted(rows, key=lambda r: r["level"])
+
+
+def train_noise(cfg: NoiseTrainConfig, out: Path) -> Path:
+    """Train one seed; returns the checkpoint path ``out/hybrid-rts-noise.json`` (best epoch, best level).
+
+    A selected epoch 0 (no epoch beat the base smoother) ships the untrained network — the base
+    itself — with level 0."""
+    t0 = time.perf_counter()
+    sc = cfg.scenario
+    extra: dict[str, Any] = {"detections": cfg.detections} if cfg.detections else {}
+    train_seqs, val_seqs = hybrid_split(sc)
+    base = make_robust(smoother=True, scenario=sc, train=scenario_windows(sc, "subtrain", **extra))
+    model = base.world_model
+    fp = model_fingerprint(model)
+    fit_s = time.perf_counter() - t0
+    data = make_draws(cfg, model, base, train_seqs, extra)
+    vopts = dict(extra) if cfg.as_hybrid().real_detections else {"detector_seed": VAL_DETECTOR_SEED}
+    val = prepare(model, base, scenario_windows(sc, "subtrain", sequences=val_seqs, **vopts))
+    data_s = time.perf_counter() - t0 - fit_s
+    sel = run_epochs(cfg, model, data, val)
+    net, frames, history, best_epoch = sel.net, sel.frames, sel.history, sel.best_epoch
+    windows, draws = len(data[0].feats), len(data)
+    level, levels = (0.0, []) if best_epoch == 0 else select_level(net, model, val)
+    log.info("  level %+.2f: %s", level, _fmt(min(levels, key=lambda r: r["score"])) if levels else "base")
     wall = time.perf_counter() - t0
     meta = {
         "scenario": sc,
@@ -230,14 +283,16 @@ def train_noise(cfg: NoiseTrainConfig, out: Path) -> Path:
             "recipe": config_to_dict(cfg),
             "train_sequences": train_seqs,
             "select_sequences": val_seqs,
-            "best_epoch": best[1],
+            "best_epoch": best_epoch,
+            "level": level,
+            "levels": levels,
             "history": history,
             "cost": {
                 "wall_s": round(wall, 1),
                 "base_fit_s": round(fit_s, 1),
                 "draws_s": round(data_s, 1),
                 "frames": frames,
-                "windows": len(data[0].feats),
+                "windows": windows,
                 "draws": draws,
                 "epochs": cfg.epochs,
             },
@@ -249,9 +304,9 @@ def train_noise(cfg: NoiseTrainConfig, out: Path) -> Path:
         "%s seed %d: best epoch %d of %d, %s; %.0f s; wrote %s",
         sc,
         cfg.train_seed,
-        best[1],
+        best_epoch,
         cfg.epochs,
-        _fmt(history[best[1]]),
+        _fmt(history[best_epoch]),
         wall,
         path,
     )

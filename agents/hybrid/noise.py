@@ -5,7 +5,7 @@ how badly the detector measured each frame, and the robust smoother
 (:func:`~agents.kalman.robust_model.estimate_robust`) weighs the frame accordingly::
 
     φ_k   = noise_features(m, b, cover, trunc)_k        (table below; no measurement residual)
-    s_k   = clip(head(BiGRU(embed(φ)))_k, −1, 1.5)      the last layer zero: s = 0 at the start
+    s_k   = clip(head(BiGRU(embed(φ)))_k + b, −1, 1.5)  the last layer and the level b zero at the start
     R_k   = (e^{s_k} σ(d_k))²                           every axis's fitted std σ(d) scaled by e^{s_k}
 
 and the smoother runs as ``rts-robust-tuned`` does (AR(1) errors, heavy-tail EM on the errors
@@ -31,7 +31,9 @@ removed, ``r = e / σ(d)``)::
     −log p(r_k) = −log[(1 − p) N(r_k; 0, e^{2s_k} I₃) + p N(r_k; 0, (c e^{s_k})² I₃)]
 
 with the tail probability ``p`` and scale ``c`` of the fitted robust model, so the tail is left to
-the EM and the network learns the core scale only.
+the EM and the network learns the core scale only. The level ``b`` (a constant added to every
+``s``) is then chosen on held-out windows for the smoothed score: the likelihood's optimum is not
+the smoother's (the base's stds are fitted low, and a constant ×1.1–1.2 alone moves its ARED).
 
 Features per frame (missed frames: zeros and ``m = 0``):
 
@@ -136,7 +138,7 @@ def noise_features(
 
 
 class NoiseNet(nn.Module):
-    """``s = clip(head(BiGRU(embed(φ))), −1, 1.5)``, the output layer initialised to zero."""
+    """``s = clip(head(BiGRU(embed(φ))) + b, −1, 1.5)``, the output layer and the level ``b`` zero."""
 
     def __init__(self, config: NoiseConfig | None = None) -> None:
         super().__init__()
@@ -148,11 +150,14 @@ class NoiseNet(nn.Module):
         self.out = nn.Linear(h, 1)
         nn.init.zeros_(self.out.weight)
         nn.init.zeros_(self.out.bias)
+        #: the level b added to every log scale, chosen after training on held-out windows
+        self.level: torch.Tensor
+        self.register_buffer("level", torch.zeros(()))
 
     def forward(self, feats: torch.Tensor) -> torch.Tensor:
-        """(N, T, F) features -> (N, T) log error scales s."""
+        """(N, T, F) features -> (N, T) log error scales s (the level included)."""
         y, _ = self.gru(self.embed(feats))
-        s: torch.Tensor = self.out(self.mid(y))[..., 0]
+        s: torch.Tensor = self.out(self.mid(y))[..., 0] + self.level
         return s.clamp(*LOG_SCALE_RANGE)
 
 
