@@ -72,6 +72,8 @@ def hidden_windows(ds: WindowsDataset) -> HiddenWindows:
         )
     options = _thaw(cfg.options)
     tracks, model = make_tracks(cfg.source, cfg.split, cfg.seed, cfg.window, **options)
+    # the detector's own seed, as build_windows draws it (``detector_seed``: the same tracks measured afresh)
+    det_seed = cfg.seed if options.get("detector_seed") is None else int(options["detector_seed"])
     det = make_detector(cfg.detector, cfg.source, model, **options)
     if not isinstance(det, MonoDetector):  # pragma: no cover - make_detector("mono") is one
         raise ValueError(f"expected the mono detector, got {type(det).__name__}")
@@ -81,7 +83,7 @@ def hidden_windows(ds: WindowsDataset) -> HiddenWindows:
     for tr in tracks:
         if len(tr) < t:
             continue
-        meas, detected, hid = det.detect_track_with_states(tr, cfg.seed)
+        meas, detected, hid = det.detect_track_with_states(tr, det_seed)
         meas = np.where(detected[:, None], meas, 0.0)
         j = len(per_track)
         per_track.append((hid, meas))

@@ -12,7 +12,7 @@ import pytest
 from kalpose_env.detectors import YAW_CORE, YAW_FLIP, YAW_OUTLIER, MonoDetector
 from kalpose_env.geometry import YAW, wrap_angle
 from kalpose_env.hidden_states import hidden_windows
-from kalpose_env.windows import _PER_WINDOW, WindowsDataset, build_windows
+from kalpose_env.windows import _PER_WINDOW, WindowsDataset, build_windows, make_tracks
 
 #: sha256 over every window array (name, dtype, bytes) of these datasets, recorded with the
 #: detector as it was before it could return its hidden states (commit 06571b7).
@@ -116,6 +116,18 @@ def test_states_follow_subsets_and_reversal(kitti_ds: WindowsDataset) -> None:
     for name in ("tail", "error_scale", "yaw_mode", "yaw_offset", "fx"):
         np.testing.assert_array_equal(getattr(sub, name), getattr(full, name)[idx])
         np.testing.assert_array_equal(getattr(rev, name), getattr(full, name)[idx][:, ::-1])
+
+
+def test_states_of_a_fresh_detector_draw_are_its_own() -> None:
+    # detector_seed measures the same tracks afresh: the states must be those of that draw
+    a = build_windows("kitti", "mono", split="all", seed=0, sequences=[1], detector_seed=10_001)
+    b = build_windows("kitti", "mono", split="all", seed=0, sequences=[1])
+    ha, hb = hidden_windows(a), hidden_windows(b)
+    assert not np.array_equal(ha.error_scale, hb.error_scale)
+    det = MonoDetector()
+    tracks = [t for t in make_tracks("kitti", "all", 0, 20, sequences=[1])[0] if len(t) >= 20]
+    want = det.hidden_track(tracks[0], 10_001).error_scale[:20]
+    np.testing.assert_array_equal(ha.error_scale[0], want)
 
 
 def test_edited_or_foreign_windows_are_refused(kitti_ds: WindowsDataset) -> None:
