@@ -62,8 +62,8 @@ from train.hybrid import split_sequences as hybrid_split
 log = logging.getLogger(__name__)
 #: Normalised errors beyond this are clipped in the loss (a wrong association, not a scale).
 R_CLIP = 30.0
-#: Candidate levels b of the log scales (step 4 of the recipe).
-LEVEL_GRID: tuple[float, ...] = tuple(round(0.05 * k, 2) for k in range(-6, 7))
+#: Candidate levels b of the log scales (step 4 of the recipe): −0.3 … +0.6 (a scale ×0.74 … ×1.82).
+LEVEL_GRID: tuple[float, ...] = tuple(round(0.05 * k, 2) for k in range(-6, 13))
 
 
 @dataclass(frozen=True)
