@@ -9,6 +9,7 @@ Commands ('kalpose COMMAND --help' lists each one's options with their choices a
              demo         every agent on the embedded synthetic scenes with the shipped weights
   train      train        the EDLKF branches and the learned COB (DeepKalPose), supervised
              train-hybrid hybrid-rts: a learned correction of the robust smoother, on fresh noise
+             train-hybrid-noise  hybrid-rts-noise: a learned per-frame error scale for that smoother
              train-fused  deepkalpose-fused: a learned forward filter and RTS smoother, end to end
              ship-weights copy a training run's best weights into agents/weights/
              fit-kf       fit the model-based KF / RTS noise on subtrain
