@@ -16,7 +16,8 @@ only (no ground truth, no occlusion label):
        cover_k = |{sample points of box k inside a nearer box of frame k}| / 25     ∈ [0, 1]
 
 Missed frames get 0. On kitti-mono subval the cover of the simulated detector's measurements
-correlates with the true occlusion level at 0.6 (mean cover 0.01 / 0.08 / 0.41 for levels 0 / 1 / 2).
+correlates with the true occlusion level at 0.62 (mean cover 0.002 / 0.10 / 0.36 for levels
+0 / 1 / 2; synthetic-mono: 0.56, 0.008 / 0.27 / 0.29, its vans and trucks occluding undetected).
 
 "The frame's detections" are those in the dataset's windows: a track shorter than the window
 length, or a window left out by :meth:`~kalpose_env.windows.WindowsDataset.subset`, hides nothing.

@@ -16,8 +16,8 @@ Why it can know more than the smoother: a monocular detector errs more on occlud
 mono detector's error scale ×1.3 / ×1.8 at KITTI occlusion 1 / 2), the smoother has no notion of
 occlusion, and occlusion shows in the frame — in the nearer detections that cover the car's image
 box (:func:`kalpose_env.scene_context.window_cover`) and in the detector missing the car nearby in
-time. A smoother told the true occlusion scale reaches kitti-mono subval ARED 2.43 % against its
-2.49 %.
+time. A smoother told the true occlusion scale reaches kitti-mono subval ARED 2.42 % against its
+2.49 % (``benchmarks/noise_ablation.py``).
 
 Why the features hold no residual ``z − b``: the scale must be the frame's *prior* error scale.
 A network shown the residual learns the error's size after the fact, and a smoother given that as
