@@ -1,6 +1,7 @@
-"""The RL agents trained on a hit-or-miss reward (issue #18) are shipped for kitti-mono with training
-seeds 0, 1, 2: each loads by ``train_seed``, records the reward it was trained on and its RL cost, and
-(the EDLKF and hybrid fine-tunings) started from the supervised weights of the same seed."""
+"""The RL agents trained on a hit-or-miss reward (issue #18) are shipped for kitti-mono (and the
+synthetic-mono table's: ``rl-ppo-iou3d``, ``hybrid-rts-rl-iou3d``) with training seeds 0, 1, 2: each loads
+by ``train_seed``, records the reward it was trained on and its RL cost, and (the EDLKF and hybrid
+fine-tunings) started from the supervised weights of the same seed."""
 
 from __future__ import annotations
 
@@ -12,60 +13,69 @@ import pytest
 
 from agents import make_agent
 
-SCENARIO = "kitti-mono"
+KITTI = "kitti-mono"
+SYNTH = "synthetic-mono"
 ROOT = Path(__file__).resolve().parents[2]
 
 
 @pytest.mark.parametrize(
-    ("algo", "reward"),
-    [("ppo", "iou3d"), ("ppo", "acc"), ("recurrent-ppo", "iou3d"), ("torchrl-ppo", "iou3d")],
+    ("scenario", "algo", "reward"),
+    [
+        (KITTI, "ppo", "iou3d"),
+        (KITTI, "ppo", "acc"),
+        (KITTI, "recurrent-ppo", "iou3d"),
+        (KITTI, "torchrl-ppo", "iou3d"),
+        (SYNTH, "ppo", "iou3d"),
+    ],
 )
-def test_hit_reward_tuners_three_seeds(algo: str, reward: str) -> None:
+def test_hit_reward_tuners_three_seeds(scenario: str, algo: str, reward: str) -> None:
     from agents.rl_tuned.agent import seed_model_dir
     from agents.rl_tuned.policies import agent_name, model_stem
 
     name = agent_name(algo, reward)
     for s in (0, 1, 2):
         meta = json.loads(
-            model_stem(algo, SCENARIO, seed_model_dir(s), reward).with_suffix(".json").read_text()
+            model_stem(algo, scenario, seed_model_dir(s), reward).with_suffix(".json").read_text()
         )
         assert meta["reward"] == reward and meta["args"]["seed"] == s and meta["args"]["reward"] == reward
-        agent = make_agent(name, scenario=SCENARIO, train_seed=s)
+        agent = make_agent(name, scenario=scenario, train_seed=s)
         assert agent.train_seed == s
         cost = agent.training_cost()
         assert cost is not None and cost["env_steps"] == meta["train"]["env_steps"] > 0
 
 
-@pytest.mark.parametrize(("branch", "reward"), [("forward", "iou3d"), ("backward", "iou3d")])
-def test_hit_reward_edlkf_branches_three_seeds(branch: str, reward: str) -> None:
+@pytest.mark.parametrize(
+    ("scenario", "branch", "reward"), [(KITTI, "forward", "iou3d"), (KITTI, "backward", "iou3d")]
+)
+def test_hit_reward_edlkf_branches_three_seeds(scenario: str, branch: str, reward: str) -> None:
     from agents.deepkalpose import seed_dir
 
     m = np.zeros((2, 20, 4))
     m[..., 2] = 20.0
     for s in (0, 1, 2):
-        meta = json.loads((seed_dir(s) / f"{SCENARIO}_{branch}-rl-{reward}.json").read_text())
+        meta = json.loads((seed_dir(s) / f"{scenario}_{branch}-rl-{reward}.json").read_text())
         assert meta["training"] == {
             "kind": "rl-finetune",
-            "from": f"{SCENARIO}_{branch}",
+            "from": f"{scenario}_{branch}",
             "from_seed": s,
             "reward": reward,
         }
-        agent = make_agent(f"edlkf-{branch}-rl-{reward}", scenario=SCENARIO, train_seed=s)
+        agent = make_agent(f"edlkf-{branch}-rl-{reward}", scenario=scenario, train_seed=s)
         est = agent.estimate_arrays(m, np.ones((2, 20), bool))
         assert est.shape == (2, 20, 4) and np.isfinite(est).all()
 
 
-@pytest.mark.parametrize("reward", ["iou3d", "acc"])
-def test_hit_reward_hybrids_three_seeds(reward: str) -> None:
+@pytest.mark.parametrize(("scenario", "reward"), [(KITTI, "iou3d"), (KITTI, "acc"), (SYNTH, "iou3d")])
+def test_hit_reward_hybrids_three_seeds(scenario: str, reward: str) -> None:
     from agents.deepkalpose import seed_dir
     from agents.hybrid import load_hybrid_net
 
     for s in (0, 1, 2):
-        net, meta = load_hybrid_net(seed_dir(s) / f"{SCENARIO}_hybrid-rts-rl-{reward}.json")
-        start, start_meta = load_hybrid_net(seed_dir(s) / f"{SCENARIO}_hybrid-rts.json")
+        net, meta = load_hybrid_net(seed_dir(s) / f"{scenario}_hybrid-rts-rl-{reward}.json")
+        start, start_meta = load_hybrid_net(seed_dir(s) / f"{scenario}_hybrid-rts.json")
         t = meta["training"]
         assert t["reward"] == reward and meta["train_seed"] == s and t["recipe"]["reward"] == reward
-        assert t["start"] == str((seed_dir(s) / f"{SCENARIO}_hybrid-rts").relative_to(ROOT))
+        assert t["start"] == str((seed_dir(s) / f"{scenario}_hybrid-rts").relative_to(ROOT))
         assert t["cost"]["env_steps"] > 0 and t["select_hit_pct_best"] >= t["select_hit_pct_start"]
         same = all(
             np.array_equal(a.detach().numpy(), b.detach().numpy())
