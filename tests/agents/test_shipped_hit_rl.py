@@ -45,7 +45,8 @@ def test_hit_reward_tuners_three_seeds(scenario: str, algo: str, reward: str) ->
 
 
 @pytest.mark.parametrize(
-    ("scenario", "branch", "reward"), [(KITTI, "forward", "iou3d"), (KITTI, "backward", "iou3d")]
+    ("scenario", "branch", "reward"),
+    [(KITTI, "forward", "iou3d"), (KITTI, "backward", "iou3d"), (SYNTH, "forward", "iou3d")],
 )
 def test_hit_reward_edlkf_branches_three_seeds(scenario: str, branch: str, reward: str) -> None:
     from agents.deepkalpose import seed_dir
