@@ -183,11 +183,16 @@ def evaluate(net: HybridNet, b: Batch, yaw_weight: float) -> dict[str, float]:
     }
 
 
-def _lr_at(cfg: HybridTrainConfig, step: int, warm: int, total: int) -> float:
-    """Linear warm-up over ``warm`` steps, then a cosine from ``cfg.lr`` to 0 at step ``total``."""
+def warmup_cosine(peak: float, step: int, warm: int, total: int) -> float:
+    """Linear warm-up to ``peak`` over ``warm`` steps, then a cosine from ``peak`` to 0 at step ``total``."""
     if step < warm:
-        return cfg.lr * (step + 1) / warm
-    return 0.5 * cfg.lr * (1.0 + math.cos(math.pi * min(step - warm, total - warm) / max(total - warm, 1)))
+        return peak * (step + 1) / warm
+    return 0.5 * peak * (1.0 + math.cos(math.pi * min(step - warm, total - warm) / max(total - warm, 1)))
+
+
+def _lr_at(cfg: HybridTrainConfig, step: int, warm: int, total: int) -> float:
+    """:func:`warmup_cosine` at the recipe's peak learning rate."""
+    return warmup_cosine(cfg.lr, step, warm, total)
 
 
 def train_hybrid(cfg: HybridTrainConfig, out: Path) -> Path:

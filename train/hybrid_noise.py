@@ -56,7 +56,15 @@ from agents.kalman.robust_model import RobustModel, estimate_robust
 from kalpose_env.geometry import wrap_angle
 from kalpose_env.serial import config_to_dict
 from kalpose_env.windows import SCENARIOS, WindowsDataset, scenario_windows
-from train.hybrid import VAL_DETECTOR_SEED, YAW_CLIP, HybridTrainConfig, base_poses, draw_options, ship
+from train.hybrid import (
+    VAL_DETECTOR_SEED,
+    YAW_CLIP,
+    HybridTrainConfig,
+    base_poses,
+    draw_options,
+    ship,
+    warmup_cosine,
+)
 from train.hybrid import split_sequences as hybrid_split
 
 log = logging.getLogger(__name__)
@@ -167,12 +175,6 @@ def held_out_score(net: NoiseNet, model: RobustModel, v: NoiseData) -> dict[str,
     }
 
 
-def _lr_at(cfg: NoiseTrainConfig, step: int, warm: int, total: int) -> float:
-    if step < warm:
-        return cfg.lr * (step + 1) / warm
-    return 0.5 * cfg.lr * (1.0 + math.cos(math.pi * min(step - warm, total - warm) / max(total - warm, 1)))
-
-
 @dataclass
 class RunResult:
     """One pass of the epoch loop: the net (its best epoch loaded), the history, the frames seen."""
@@ -205,7 +207,7 @@ def run_epochs(cfg: NoiseTrainConfig, model: RobustModel, data: list[NoiseData],
         for lo in range(0, len(order), cfg.batch_size):
             idx = order[lo : lo + cfg.batch_size]
             for g in opt.param_groups:
-                g["lr"] = _lr_at(cfg, step, warm, total_steps)
+                g["lr"] = warmup_cosine(cfg.lr, step, warm, total_steps)
             m = b.detected[idx].float()
             loss = (mixture_nll(net(b.feats[idx]), b.r[idx], model) * m).sum() / m.sum().clamp_min(1.0)
             opt.zero_grad(set_to_none=True)
