@@ -14,7 +14,8 @@ the scenario's subval windows, detected frames, every row smoothed in the world 
   each frame's true occlusion × truncation multiplier of the simulated detector, normalised to a
   geometric mean of 1 over the detected frames, with the same level choice.
 
-Prints a Markdown table (ARED % / Mederr ° / Acc(π/6) %)::
+Prints a Markdown table (ARED % / Mederr ° / Acc(π/6) %) and logs the scene cover's mean per
+occlusion level and its correlation with the level (the numbers the README quotes)::
 
     .venv/bin/python benchmarks/noise_ablation.py [--scenarios kitti-mono,synthetic-mono] [--json F]
 """
@@ -36,9 +37,10 @@ from agents.kalman.robust_model import RobustModel, estimate_robust
 from kalpose_env.atomic import atomic_write_json
 from kalpose_env.hidden_states import hidden_windows
 from kalpose_env.metrics import summarize
+from kalpose_env.scene_context import window_cover
 from kalpose_env.windows import WindowsDataset, scenario_windows
 from train.hybrid import VAL_DETECTOR_SEED, split_sequences
-from train.hybrid_noise import LEVEL_GRID, NoiseData, prepare, select_level
+from train.hybrid_noise import NoiseData, prepare, scan_levels, select_level, smoothed_score
 
 KEYS = ("ared_pct", "mederr_deg", "acc_pi6_pct")
 
@@ -57,22 +59,18 @@ def occlusion_scale(ds: WindowsDataset) -> np.ndarray:
 
 
 def best_level_for(scale: np.ndarray, model: RobustModel, val: WindowsDataset) -> float:
-    """The level of :data:`LEVEL_GRID` that scores best on ``val`` for fixed per-frame scales."""
-    from train.hybrid_noise import YAW_CLIP
+    """The level of the training's grid that scores best on ``val`` for fixed per-frame scales."""
+    return scan_levels(lambda b: smoothed_score(model, val, scale * np.exp(b)))[0]
 
-    best, best_b = np.inf, 0.0
-    gt = np.asarray(val.gt)
-    m = np.asarray(val.detected, dtype=bool)
-    for b in sorted(LEVEL_GRID, key=abs):
-        est = estimate_robust(
-            model, val.meas, val.detected, T_world_cam=val.T_world_cam, scale=scale * np.exp(b)
-        )
-        rel = np.linalg.norm(est[..., :3] - gt[..., :3], axis=-1) / np.linalg.norm(gt[..., :3], axis=-1)
-        yaw = np.abs(np.angle(np.exp(1j * (est[..., 3] - gt[..., 3]))))
-        sc = float((rel + np.minimum(yaw, YAW_CLIP))[m].mean())
-        if sc < best:
-            best, best_b = sc, b
-    return best_b
+
+def cover_stats(ds: WindowsDataset) -> dict[str, float]:
+    """The scene cover of the detected frames: its mean per occlusion level 0..2, its correlation."""
+    cover = window_cover(ds)
+    m = np.asarray(ds.detected, dtype=bool)
+    occ, c = np.asarray(ds.occlusion)[m], cover[m]
+    out = {f"cover_mean_occ{k}": float(c[occ == k].mean()) for k in (0, 1, 2)}
+    out["cover_corr_occlusion"] = float(np.corrcoef(c, occ)[0, 1])
+    return out
 
 
 def run(scenario: str) -> dict[str, Any]:
@@ -112,6 +110,7 @@ def run(scenario: str) -> dict[str, Any]:
     }
     for name, r in rows.items():
         logging.info("  %s: %s", name, r)
+    logging.info("  scene cover of the subval detections: %s", cover_stats(ds))
     logging.info("%s: %.0f s", scenario, time.perf_counter() - t0)
     return rows
 

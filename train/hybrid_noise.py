@@ -32,6 +32,7 @@ from __future__ import annotations
 import logging
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -53,7 +54,7 @@ from agents.hybrid.noise import (
 from agents.inputs import check_windows
 from agents.kalman.robust_agent import make_robust
 from agents.kalman.robust_model import RobustModel, estimate_robust
-from kalpose_env.geometry import wrap_angle
+from kalpose_env.metrics import relative_translation_error, yaw_error
 from kalpose_env.serial import config_to_dict
 from kalpose_env.windows import SCENARIOS, WindowsDataset, scenario_windows
 from train.hybrid import (
@@ -156,23 +157,33 @@ def mixture_nll(s: torch.Tensor, r: torch.Tensor, model: RobustModel) -> torch.T
     return -torch.logaddexp(math.log(1.0 - tail.prob) + core, lt)
 
 
-def held_out_score(net: NoiseNet, model: RobustModel, v: NoiseData) -> dict[str, float]:
-    """Smooth the held-out windows with the network's scales: score, ARED %, Mederr ° (detected)."""
-    ds = v.ds
-    s = predict_log_scale(net, v.feats.numpy())
-    est = estimate_robust(model, ds.meas, ds.detected, T_world_cam=ds.T_world_cam, scale=np.exp(s))
+def smoothed_score(model: RobustModel, ds: WindowsDataset, scale: np.ndarray) -> dict[str, float]:
+    """Smooth ``ds`` with per-frame std multipliers ``scale`` (N, T) in the world frame; on detected
+    frames: the selection score ``mean(ARED_k + min(|Δψ_k|, π/6))``, ARED % and Mederr °."""
+    est = estimate_robust(model, ds.meas, ds.detected, T_world_cam=ds.T_world_cam, scale=scale)
     m = np.asarray(ds.detected, dtype=bool)
-    gt = np.asarray(ds.gt, dtype=np.float64)
-    rel = np.linalg.norm(est[..., :3] - gt[..., :3], axis=-1) / np.maximum(
-        np.linalg.norm(gt[..., :3], axis=-1), 1e-3
-    )
-    yaw = np.abs(wrap_angle(est[..., 3] - gt[..., 3]))
+    rel = relative_translation_error(est, ds.gt)
+    yaw = yaw_error(est, ds.gt)
     return {
         "score": float((rel + np.minimum(yaw, YAW_CLIP))[m].mean()),
         "ared_pct": 100.0 * float(rel[m].mean()),
         "mederr_deg": math.degrees(float(np.median(yaw[m]))),
-        "mean_log_scale": float(s[m].mean()),
     }
+
+
+def held_out_score(net: NoiseNet, model: RobustModel, v: NoiseData) -> dict[str, float]:
+    """:func:`smoothed_score` of the held-out windows with the network's scales, and their mean log."""
+    s = predict_log_scale(net, v.feats.numpy())
+    m = np.asarray(v.ds.detected, dtype=bool)
+    return {**smoothed_score(model, v.ds, np.exp(s)), "mean_log_scale": float(s[m].mean())}
+
+
+def scan_levels(score_at: Callable[[float], dict[str, float]]) -> tuple[float, list[dict[str, float]]]:
+    """``(best level, rows by level)`` over :data:`LEVEL_GRID`: ``score_at(b)["score"]``, lowest
+    wins (ties: the smallest |b|)."""
+    rows = [{"level": b, **score_at(b)} for b in sorted(LEVEL_GRID, key=abs)]
+    best = min(rows, key=lambda r: r["score"])
+    return float(best["level"]), sorted(rows, key=lambda r: r["level"])
 
 
 @dataclass
@@ -240,16 +251,17 @@ def make_draws(
 
 
 def select_level(net: NoiseNet, model: RobustModel, val: NoiseData) -> tuple[float, list[dict[str, float]]]:
-    """The level b of :data:`LEVEL_GRID` with the best held-out score (ties: the smallest |b|)."""
-    rows = []
-    for b in sorted(LEVEL_GRID, key=abs):
+    """Step 4: :func:`scan_levels` of the network's held-out score; the best level is left in ``net``."""
+
+    def at(b: float) -> dict[str, float]:
         with torch.no_grad():
             net.level.fill_(b)
-        rows.append({"level": b, **held_out_score(net, model, val)})
-    best = min(rows, key=lambda r: r["score"])
+        return held_out_score(net, model, val)
+
+    level, rows = scan_levels(at)
     with torch.no_grad():
-        net.level.fill_(best["level"])
-    return float(best["level"]), sorted(rows, key=lambda r: r["level"])
+        net.level.fill_(level)
+    return level, rows
 
 
 def train_noise(cfg: NoiseTrainConfig, out: Path) -> Path:

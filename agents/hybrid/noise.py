@@ -22,7 +22,8 @@ time. A smoother told the true occlusion scale reaches kitti-mono subval ARED 2.
 Why the features hold no residual ``z − b``: the scale must be the frame's *prior* error scale.
 A network shown the residual learns the error's size after the fact, and a smoother given that as
 R down-weights every frame whose measurement disagrees — counting the same evidence twice, on top
-of the tail EM that already reads the residuals (tried: kitti-mono subval ARED 2.62 %).
+of the tail EM that already reads the residuals (an exploratory run, not shipped: kitti-mono
+subval ARED 2.62 %).
 
 Training (:mod:`train.hybrid_noise`) maximises the likelihood of the true errors under the robust
 model's own tail mixture with the predicted core scale (``e = z − gt`` on x, y, z, the depth bias

@@ -174,7 +174,7 @@ def estimate_robust(
     back in the camera frame.
 
     ``scale`` (N, T): a per-frame multiplier of the fitted error stds (every axis), e.g. a learned
-    error model's (:mod:`agents.hybrid.scales`); the tail EM then works on errors normalised by
+    error model's (:mod:`agents.hybrid.noise`); the tail EM then works on errors normalised by
     the scaled stds. Not with ``known`` (the oracle has its own scales) nor the plain model."""
     z, valid = check_windows(meas, detected)
     ext: FloatArray | None = None

@@ -137,9 +137,8 @@ def test_features_have_no_residual_and_are_zero_where_missed(data) -> None:  # t
     assert f.dtype == np.float32 and np.all(np.isfinite(f))
     missed = ~np.asarray(small.detected)
     np.testing.assert_array_equal(f[missed][:, [3, 5, 6]], 0.0)
-    # the same features whatever the measurements were, given base, mask and scene
-    f2 = noise_features(np.asarray(small.detected), b, cover, np.zeros(cover.shape))
-    np.testing.assert_array_equal(f, f2)
+    # the scene features are the cover and truncation given, on detected frames only
+    np.testing.assert_array_equal(f[..., 5], np.where(small.detected, cover, 0.0).astype(np.float32))
 
 
 def test_mixture_nll_closed_form(data) -> None:  # type: ignore[no-untyped-def]
