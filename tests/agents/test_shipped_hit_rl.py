@@ -1,5 +1,5 @@
 """The RL agents trained on a hit-or-miss reward (issue #18) are shipped for kitti-mono (and the
-synthetic-mono table's: ``rl-ppo-iou3d``, ``hybrid-rts-rl-iou3d``) with training seeds 0, 1, 2: each loads
+synthetic-mono table's: ``rl-ppo-iou3d``, ``rl-ppo-acc``, ``hybrid-rts-rl-iou3d``) with training seeds 0, 1, 2: each loads
 by ``train_seed``, records the reward it was trained on and its RL cost, and (the EDLKF and hybrid
 fine-tunings) started from the supervised weights of the same seed."""
 
@@ -26,6 +26,7 @@ ROOT = Path(__file__).resolve().parents[2]
         (KITTI, "recurrent-ppo", "iou3d"),
         (KITTI, "torchrl-ppo", "iou3d"),
         (SYNTH, "ppo", "iou3d"),
+        (SYNTH, "ppo", "acc"),
     ],
 )
 def test_hit_reward_tuners_three_seeds(scenario: str, algo: str, reward: str) -> None:
