@@ -1,7 +1,7 @@
-"""The RL agents trained on a hit-or-miss reward (issue #18) are shipped for kitti-mono (and the
-synthetic-mono table's: ``rl-ppo-iou3d``, ``rl-ppo-acc``, ``hybrid-rts-rl-iou3d``) with training seeds 0, 1, 2: each loads
-by ``train_seed``, records the reward it was trained on and its RL cost, and (the EDLKF and hybrid
-fine-tunings) started from the supervised weights of the same seed."""
+"""The RL agents trained on a hit-or-miss reward (issue #18) are shipped for kitti-mono and
+synthetic-mono (the tables' tuners, EDLKF branches and hybrid fine-tunings) with training seeds 0, 1, 2:
+each loads by ``train_seed``, records the reward it was trained on and its RL cost, and (the EDLKF and
+hybrid fine-tunings) started from the supervised weights of the same seed."""
 
 from __future__ import annotations
 
