@@ -349,9 +349,12 @@ class FileDetector:
         self.gate_rel = float(gate_rel)
         self.types = tuple(types)
         self.stats = AssociationStats()
+        #: After :meth:`detect`: the score of the row matched to every frame (0 where missed).
+        self.scores: list[FloatArray] = []
 
     def detect(self, tracks: Sequence[Track], seed: int) -> list[tuple[FloatArray, BoolArray]]:
-        """Associate detections to ``tracks`` frame by frame; ``seed`` is unused (real data).
+        """Associate detections to ``tracks`` frame by frame; ``seed`` is unused (real data). The
+        matched rows' scores are left in :attr:`scores`.
 
         Raises:
             FileNotFoundError: the directory has no file for a sequence of ``tracks``, naming them
@@ -365,6 +368,7 @@ class FileDetector:
         out: list[tuple[FloatArray, BoolArray]] = [
             (np.zeros((len(t), POSE_DIM)), np.zeros(len(t), dtype=bool)) for t in tracks
         ]
+        self.scores = [np.zeros(len(t)) for t in tracks]
         by_seq: dict[int, list[int]] = defaultdict(list)
         for i, t in enumerate(tracks):
             by_seq[t.sequence].append(i)
@@ -384,20 +388,21 @@ class FileDetector:
                     "%s holds no %s detections: every frame of its tracks is missed", path, self.types
                 )
             keep = det.score >= self.score_threshold
-            det_frame, det_pose = det.frame[keep], det.pose[keep]
+            det_frame, det_pose, det_score = det.frame[keep], det.pose[keep], det.score[keep]
             self.stats.detections += int(keep.sum())
             gt_by_frame: dict[int, list[tuple[int, int]]] = defaultdict(list)
             for i in members:
                 for k, f in enumerate(tracks[i].frames):
                     gt_by_frame[int(f)].append((i, k))
             det_order = np.argsort(det_frame, kind="stable")
-            det_frame, det_pose = det_frame[det_order], det_pose[det_order]
+            det_frame, det_pose, det_score = det_frame[det_order], det_pose[det_order], det_score[det_order]
             bounds = np.searchsorted(det_frame, np.arange(det_frame.max() + 2 if len(det_frame) else 1))
             for f, gts in gt_by_frame.items():
                 self.stats.gt_frames += len(gts)
                 if f + 1 >= len(bounds):
                     continue
                 d = det_pose[bounds[f] : bounds[f + 1]]
+                d_score = det_score[bounds[f] : bounds[f + 1]]
                 if len(d) == 0:
                     continue
                 g = np.stack([tracks[i].gt[k] for i, k in gts])
@@ -411,6 +416,7 @@ class FileDetector:
                     i, k = gts[r]
                     out[i][0][k] = d[c]
                     out[i][1][k] = True
+                    self.scores[i][k] = d_score[c]
                     self.stats.matched += 1
                     self.stats.sum_dist += float(dist[r, c])
             self.stats.unmatched_detections = self.stats.detections - self.stats.matched

@@ -45,7 +45,8 @@ information about its localisation quality)::
                − score_error · ‖t̂_t − t_t‖ / ‖t_t‖ + score_noise · n_t),   n_t ~ N(0, 1)
 
 (``z, o, τ`` of the ground truth; at the defaults a visible car scores ≈ 0.88 at 10 m, ≈ 0.64 at
-40 m, ≈ 0.40 at 30 m when largely occluded).
+40 m, ≈ 0.40 at 30 m when largely occluded). :func:`track_scores` draws it; the windows dataset
+carries the same score per frame (``score``), as a detector user has it.
 
 **False positives** (assumed: the stats file gives recall but no precision) — per frame of every
 sequence (frame count from ``splits/training.seqmap``, else the last label frame + 1) a Poisson
@@ -171,6 +172,34 @@ def sequence_frames(root: Path, sequence: int) -> int:
     return int(lab.frame.max(initial=-1)) + 1
 
 
+def track_scores(
+    track: Track,
+    meas: FloatArray,
+    detected: npt.NDArray[np.bool_],
+    seed: int,
+    model: MonoFileModel | None = None,
+) -> FloatArray:
+    """(L,) the confidence of every frame of one measured track (the module docstring's score; 0
+    where the detector missed it): the score its result line has, which the windows carry too
+    (:func:`kalpose_env.windows.build_windows`, array ``score``)."""
+    mdl = model or MonoFileModel()
+    n = len(track)
+    rng = track_rng(seed, track, mdl.DIMS_TAG)
+    rng.standard_normal((n, 3))  # the size errors come first (see _track_rows)
+    noise = rng.standard_normal(n)  # score logit noise
+    t, t_hat = track.gt[:, TRANSLATION], np.asarray(meas, dtype=np.float64)[:, TRANSLATION]
+    rel_err = np.linalg.norm(t_hat - t, axis=1) / np.maximum(np.linalg.norm(t, axis=1), 1e-6)
+    logit = (
+        mdl.score_bias
+        - mdl.score_depth * track.gt[:, Z]
+        - mdl.score_occlusion * np.clip(track.occlusion, 0, 3)
+        - mdl.score_truncation * np.clip(track.truncation, 0.0, 1.0)
+        - mdl.score_error * rel_err
+        + mdl.score_noise * noise
+    )
+    return np.where(np.asarray(detected, dtype=bool), _sigmoid(logit), 0.0)
+
+
 def _track_rows(
     track: Track,
     meas: FloatArray,
@@ -182,21 +211,11 @@ def _track_rows(
     """The result rows of the detected frames of one track."""
     n = len(track)
     rng = track_rng(seed, track, model.DIMS_TAG)
-    w = rng.standard_normal((n, 3))  # size errors (h, w, l)
-    noise = rng.standard_normal(n)  # score logit noise
+    w = rng.standard_normal((n, 3))  # size errors (h, w, l); the score noise follows (track_scores)
     k = detector.error_scale(track.occlusion, track.truncation)
     e = ar1_unit(w, model.dims_correlation)
     dims = track.dims * np.exp(np.asarray(model.dims_rel_std) * k[:, None] * e)
-    t, t_hat = track.gt[:, TRANSLATION], meas[:, TRANSLATION]
-    rel_err = np.linalg.norm(t_hat - t, axis=1) / np.maximum(np.linalg.norm(t, axis=1), 1e-6)
-    logit = (
-        model.score_bias
-        - model.score_depth * track.gt[:, Z]
-        - model.score_occlusion * np.clip(track.occlusion, 0, 3)
-        - model.score_truncation * np.clip(track.truncation, 0.0, 1.0)
-        - model.score_error * rel_err
-        + model.score_noise * noise
-    )
+    score = track_scores(track, meas, det, seed, model)
     sel = np.flatnonzero(det & (meas[:, Z] > 0))
     pose = meas[sel]
     tid = track.track_id if model.write_track_ids else -1
@@ -208,7 +227,7 @@ def _track_rows(
         occluded=np.full(m, -1, dtype=np.int64),
         dims=dims[sel],
         pose=pose,
-        score=_sigmoid(logit[sel]),
+        score=score[sel],
         type_name=np.full(m, CAR),
         alpha=observation_angle(pose),
         bbox=image_boxes(pose, dims[sel], track.fx),

@@ -15,6 +15,10 @@ Arrays (N windows, T frames):
 ``occlusion``   (N, T)       KITTI occlusion level 0 visible … 3 fully occluded / unknown
 ``truncation``  (N, T)       truncated fraction 0..1
 ``dims``        (N, T, 3)    box [h, w, l], metres
+``score``       (N, T)       the detector's confidence of the detection, 0 where missed: the
+                             simulated mono detector's score (the one its result files have,
+                             :func:`kalpose_env.simulated_detections.track_scores`), a result
+                             file's score column, 1 for a detector without one (``gaussian``)
 ``T_world_cam`` (N, T, 4, 4) camera pose in the sequence's world frame (float64; identity
                              for a source without ego motion; :mod:`kalpose_env.ego`)
 ``sequence``    (N,)         sequence index;  ``track`` (N,) track id;  ``first_frame`` (N,)
@@ -257,9 +261,17 @@ class WindowsDataset:
     notes: dict[str, str] = field(default_factory=dict)
     #: (N, T, 4, 4) camera poses in the world frame; not given: the identity (no ego motion).
     T_world_cam: FloatArray = field(default_factory=lambda: identity_poses(0, 0))
+    #: (N, T) detection confidence, 0 where missed; not given: 1 on every detected frame.
+    score: npt.NDArray[np.float32] = field(default_factory=lambda: np.zeros((0, 0), dtype=np.float32))
 
     def __post_init__(self) -> None:
         n, t = self.gt.shape[:2]
+        score = np.asarray(self.score, dtype=np.float32)
+        if score.shape == (0, 0):
+            score = np.asarray(self.detected, dtype=np.float32)
+        if score.shape != (n, t):
+            raise ValueError(f"score must have shape ({n}, {t}), got {score.shape}")
+        object.__setattr__(self, "score", score)
         poses = np.asarray(self.T_world_cam, dtype=np.float64)
         if poses.shape == (0, 0, 4, 4):
             poses = identity_poses(n, t)
@@ -322,7 +334,7 @@ class WindowsDataset:
         return mean_substitute(self.meas, self.detected)
 
 
-_PER_FRAME = ("gt", "meas", "detected", "depth", "occlusion", "truncation", "dims", "T_world_cam")
+_PER_FRAME = ("gt", "meas", "detected", "depth", "occlusion", "truncation", "dims", "T_world_cam", "score")
 _PER_WINDOW = (*_PER_FRAME, "sequence", "track", "first_frame")
 
 
@@ -352,14 +364,18 @@ def cut_windows(
     stride: int,
     config: WindowsConfig,
     model: LinearGaussianModel | None = None,
+    scores: Sequence[FloatArray] | None = None,
 ) -> WindowsDataset:
-    """Cut every track of at least ``window`` frames into windows (vectorised per track)."""
+    """Cut every track of at least ``window`` frames into windows (vectorised per track);
+    ``scores`` (one (L,) array per track): the detections' confidence (default 1 where detected)."""
     if window < 1:
         raise ValueError(f"window must be >= 1, got {window}")
     if stride < 1:
         raise ValueError(f"stride must be >= 1, got {stride}")
     parts: dict[str, list[np.ndarray]] = {name: [] for name in _PER_WINDOW}
-    for tr, (meas, det) in zip(tracks, detections, strict=True):
+    if scores is None:
+        scores = [np.asarray(det, dtype=np.float64) for _, det in detections]
+    for tr, (meas, det), sc in zip(tracks, detections, scores, strict=True):
         n = len(tr)
         if n < window:
             continue
@@ -374,6 +390,7 @@ def cut_windows(
         parts["truncation"].append(tr.truncation[idx])
         parts["dims"].append(tr.dims[idx])
         parts["T_world_cam"].append(tr.T_world_cam[idx])
+        parts["score"].append(np.where(det, sc, 0.0)[idx])
         parts["sequence"].append(np.full(len(starts), tr.sequence))
         parts["track"].append(np.full(len(starts), tr.track_id))
         parts["first_frame"].append(tr.frames[starts])
@@ -395,6 +412,7 @@ def cut_windows(
         track=cat["track"].astype(np.int64),
         first_frame=cat["first_frame"].astype(np.int64),
         T_world_cam=cat["T_world_cam"].astype(np.float64),
+        score=cat["score"].astype(np.float32),
         config=config,
         model=model,
     )
@@ -534,8 +552,11 @@ def build_windows(
     tracks, model = make_tracks(source, split, seed, window, **options)
     det = make_detector(detector, source, model, **options)
     det_seed = options.get("detector_seed")
-    detections = det.detect(tracks, seed if det_seed is None else int(det_seed))
-    ds = cut_windows(tracks, detections, window, stride, key, model)
+    draw = seed if det_seed is None else int(det_seed)
+    detections = det.detect(tracks, draw)
+    ds = cut_windows(
+        tracks, detections, window, stride, key, model, detection_scores(det, tracks, detections, draw)
+    )
     stats = getattr(det, "stats", None)
     if stats is not None and hasattr(stats, "summary"):
         ds.notes["association"] = str(stats.summary())
@@ -545,6 +566,22 @@ def build_windows(
         _CACHE.pop(next(iter(_CACHE)))
     _CACHE[key] = ds
     return ds
+
+
+def detection_scores(
+    det: Detector,
+    tracks: Sequence[Track],
+    detections: Sequence[tuple[FloatArray, npt.NDArray[np.bool_]]],
+    seed: int,
+) -> list[FloatArray] | None:
+    """The confidence of every detection (one (L,) array per track): the simulated mono detector's
+    (its result files' scores, same seed), a file detector's matched rows' scores, else None."""
+    if det.name == "mono":
+        from kalpose_env.simulated_detections import track_scores
+
+        return [track_scores(t, m, d, seed) for t, (m, d) in zip(tracks, detections, strict=True)]
+    scores = getattr(det, "scores", None)
+    return list(scores) if scores is not None else None
 
 
 def _freeze(options: dict[str, Any]) -> tuple[tuple[str, Any], ...]:

@@ -94,6 +94,9 @@ def add_hybrid_cli(subparsers: Any) -> None:
     n.add_argument("--batch-size", type=positive_int, default=dn.batch_size, help="windows per step")
     n.add_argument("--lr", type=positive_float, default=dn.lr, help="peak AdamW learning rate (cosine decay)")
     n.add_argument("--hidden", type=positive_int, default=dn.hidden, help="GRU width")
+    n.add_argument(
+        "--no-score", action="store_true", help="do not feed the detector's confidence to the network"
+    )
     n.add_argument("--detections", default=None, help="detections directory (file-detector scenarios)")
     n.add_argument("--threads", type=positive_int, default=1, help="torch threads")
     n.add_argument(
@@ -115,6 +118,7 @@ def _train_noise_cmd(ns: argparse.Namespace) -> int:
         lr=ns.lr,
         hidden=ns.hidden,
         detections=ns.detections,
+        score=not ns.no_score,
     )
     out = ns.out or output_dir(f"runs/hybrid-noise/{ns.scenario}")
     for p in train_seeds(cfg, list(ns.seeds), out, do_ship=ns.ship):

@@ -90,6 +90,8 @@ class NoiseTrainConfig:
     layers: int = 2
     detections: str | None = None
     fresh_scenes: bool = True
+    #: feed the detector's confidence to the network (:class:`~agents.hybrid.noise.NoiseConfig`)
+    score: bool = True
 
     def __post_init__(self) -> None:
         if self.scenario not in SCENARIOS or SCENARIOS[self.scenario].source == "linear-gaussian":
@@ -136,11 +138,14 @@ def normalised_errors(model: RobustModel, ds: WindowsDataset) -> np.ndarray:
     return np.clip(np.where(valid[..., None], r, 0.0), -R_CLIP, R_CLIP)
 
 
-def prepare(model: RobustModel, base_agent: Any, ds: WindowsDataset) -> NoiseData:
+def prepare(
+    model: RobustModel, base_agent: Any, ds: WindowsDataset, config: NoiseConfig | None = None
+) -> NoiseData:
+    """The features (for a network of ``config``), true errors and mask of ``ds``."""
     base = base_poses(base_agent, ds)
     cover, trunc = scene_of(ds)
     _, valid = check_windows(ds.meas, ds.detected)
-    feats = noise_features(valid, base, cover, trunc)
+    feats = noise_features(valid, base, cover, trunc, ds.score, config)
     r = normalised_errors(model, ds).astype(np.float32)
     return NoiseData(torch.from_numpy(feats), torch.from_numpy(r), torch.from_numpy(valid), ds, base)
 
@@ -196,13 +201,30 @@ class RunResult:
     frames: int
 
 
-def run_epochs(cfg: NoiseTrainConfig, model: RobustModel, data: list[NoiseData], val: NoiseData) -> RunResult:
-    """Train a fresh network on ``data`` (epoch e on draw e mod len) for ``cfg.epochs`` epochs,
-    score every epoch on ``val`` and keep the best (epoch 0: the base smoother)."""
+def net_config(cfg: NoiseTrainConfig, train: WindowsDataset) -> NoiseConfig:
+    """The network of ``cfg``; with the score, standardised by its mean and std over the detected
+    frames of ``train`` (the subtrain windows the base is fitted on)."""
+    if not cfg.score:
+        return NoiseConfig(hidden=cfg.hidden, layers=cfg.layers)
+    sc = np.asarray(train.score, dtype=np.float64)[np.asarray(train.detected, dtype=bool)]
+    std = float(sc.std()) if sc.size else 0.0
+    if not std > 0:
+        raise ValueError(
+            f"{cfg.scenario}: every detection has the same score ({sc[:1]}): nothing to learn from it; "
+            "train without the score (--no-score)"
+        )
+    return NoiseConfig(cfg.hidden, cfg.layers, score=True, score_mean=float(sc.mean()), score_std=std)
+
+
+def run_epochs(
+    cfg: NoiseTrainConfig, model: RobustModel, data: list[NoiseData], val: NoiseData, ncfg: NoiseConfig
+) -> RunResult:
+    """Train a fresh network of ``ncfg`` on ``data`` (epoch e on draw e mod len) for ``cfg.epochs``
+    epochs, score every epoch on ``val`` and keep the best (epoch 0: the base smoother)."""
     torch.manual_seed(cfg.train_seed)
     rng = np.random.default_rng(cfg.train_seed)
     draws = len(data)
-    net = NoiseNet(NoiseConfig(hidden=cfg.hidden, layers=cfg.layers))
+    net = NoiseNet(ncfg)
     opt = torch.optim.AdamW(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     epoch_steps = [math.ceil(len(data[e % draws].feats) / cfg.batch_size) for e in range(cfg.epochs)]
     warm, total_steps = epoch_steps[0], sum(epoch_steps)
@@ -237,7 +259,12 @@ def run_epochs(cfg: NoiseTrainConfig, model: RobustModel, data: list[NoiseData],
 
 
 def make_draws(
-    cfg: NoiseTrainConfig, model: RobustModel, base: Any, sequences: list[int], extra: dict[str, Any]
+    cfg: NoiseTrainConfig,
+    model: RobustModel,
+    base: Any,
+    sequences: list[int],
+    extra: dict[str, Any],
+    ncfg: NoiseConfig | None = None,
 ) -> list[NoiseData]:
     """The training draws of ``sequences`` (one for real detection files)."""
     hcfg = cfg.as_hybrid()
@@ -245,7 +272,7 @@ def make_draws(
     data = []
     for d in range(draws):
         ds = scenario_windows(cfg.scenario, "subtrain", sequences=sequences, **draw_options(hcfg, d, extra))
-        data.append(prepare(model, base, ds))
+        data.append(prepare(model, base, ds, ncfg))
         log.info("  draw %d/%d of sequences %s: %d windows", d + 1, draws, sequences, ds.n_windows)
     return data
 
@@ -273,15 +300,17 @@ def train_noise(cfg: NoiseTrainConfig, out: Path) -> Path:
     sc = cfg.scenario
     extra: dict[str, Any] = {"detections": cfg.detections} if cfg.detections else {}
     train_seqs, val_seqs = hybrid_split(sc)
-    base = make_robust(smoother=True, scenario=sc, train=scenario_windows(sc, "subtrain", **extra))
+    fit_on = scenario_windows(sc, "subtrain", **extra)
+    base = make_robust(smoother=True, scenario=sc, train=fit_on)
     model = base.world_model
     fp = model_fingerprint(model)
+    ncfg = net_config(cfg, fit_on)
     fit_s = time.perf_counter() - t0
-    data = make_draws(cfg, model, base, train_seqs, extra)
+    data = make_draws(cfg, model, base, train_seqs, extra, ncfg)
     vopts = dict(extra) if cfg.as_hybrid().real_detections else {"detector_seed": VAL_DETECTOR_SEED}
-    val = prepare(model, base, scenario_windows(sc, "subtrain", sequences=val_seqs, **vopts))
+    val = prepare(model, base, scenario_windows(sc, "subtrain", sequences=val_seqs, **vopts), ncfg)
     data_s = time.perf_counter() - t0 - fit_s
-    sel = run_epochs(cfg, model, data, val)
+    sel = run_epochs(cfg, model, data, val, ncfg)
     net, frames, history, best_epoch = sel.net, sel.frames, sel.history, sel.best_epoch
     windows, draws = len(data[0].feats), len(data)
     level, levels = (0.0, []) if best_epoch == 0 else select_level(net, model, val)

@@ -43,11 +43,23 @@ base depth, bearing ``log(d) − 3``, ``b_x / d``, ``b_y / d`` of the base smoot
 mask, place         ``m``, ``k / (T − 1)``
 scene               ``cover_k`` (covered fraction of the image box by nearer detections),
                     ``trunc_k`` (share of the box outside the image), both at the measured pose
+score (``score``    the detector's confidence of the detection (``ds.score``), standardised by
+config switch)      its training mean and std (:class:`NoiseConfig`)
 =================== ===================================================================
+
+Why the score: a detector's confidence is the one output that tells how sure the detector itself
+was. A real detector's falls for occluded, truncated and distant cars, and detectors that predict
+their own localisation quality (an IoU or depth-uncertainty branch) lower it for poorly localised
+boxes. The simulated mono detector's score (:func:`kalpose_env.simulated_detections.track_scores`,
+the one its result files carry) is built that way by assumption. Its logit falls by 0.7 per
+occlusion level and by 10 per unit of relative position error, with logit noise of 1σ = 0.5. So
+on the mono scenarios the score carries both occlusion, which the cover sees only partly, and the
+frame's own error. That second part is an assumption of the simulator, not a measured property of
+a monocular detector (``benchmarks/noise_ablation.py`` separates the two).
 
 Scene features need the frame's other detections, so they come from a windows dataset
 (``estimate(ds)``, ``kalpose compare``); bare measurements (``estimate_arrays``, env steps) have no
-scene and get ``cover = trunc = 0``.
+scene and get ``cover = 0``, and no score (its training mean).
 """
 
 from __future__ import annotations
@@ -89,10 +101,24 @@ class NoiseConfig:
 
     hidden: int = 64
     layers: int = 2
+    #: read the detector's confidence (``ds.score``) as an eighth feature
+    score: bool = False
+    #: mean and std of the score over the training detections (the feature is standardised by them)
+    score_mean: float = 0.0
+    score_std: float = 1.0
 
     def __post_init__(self) -> None:
         if self.hidden < 1 or self.layers < 1:
             raise ValueError(f"hidden and layers must be positive, got {self.hidden}, {self.layers}")
+        if not (np.isfinite(self.score_mean) and np.isfinite(self.score_std) and self.score_std > 0):
+            raise ValueError(
+                f"score_mean must be finite and score_std finite and > 0: {self.score_mean}, {self.score_std}"
+            )
+
+    @property
+    def n_features(self) -> int:
+        """Features per frame: :data:`N_NOISE_FEATURES`, one more with the score."""
+        return N_NOISE_FEATURES + int(self.score)
 
     def to_dict(self) -> dict[str, Any]:
         return config_to_dict(self)
@@ -121,13 +147,20 @@ def scene_of(ds: WindowsDataset) -> tuple[FloatArray, FloatArray]:
 
 
 def noise_features(
-    detected: BoolArray, base: FloatArray, cover: FloatArray, trunc: FloatArray
+    detected: BoolArray,
+    base: FloatArray,
+    cover: FloatArray,
+    trunc: FloatArray,
+    score: npt.ArrayLike | None = None,
+    config: NoiseConfig | None = None,
 ) -> npt.NDArray[np.float32]:
-    """(N, T, :data:`N_NOISE_FEATURES`) network inputs (the module docstring's table)."""
+    """(N, T, ``config.n_features``) network inputs (the module docstring's table); ``score``
+    (N, T) is read when ``config.score`` (not given: the training mean, a standardised 0)."""
+    cfg = config or NoiseConfig()
     n, t, _ = base.shape
     d = base_depth(base)
     m = detected.astype(np.float64)
-    out = np.empty((n, t, N_NOISE_FEATURES), dtype=np.float64)
+    out = np.empty((n, t, cfg.n_features), dtype=np.float64)
     out[..., 0] = np.log(d) - 3.0
     out[..., 1] = base[..., 0] / d
     out[..., 2] = base[..., 1] / d
@@ -135,6 +168,13 @@ def noise_features(
     out[..., 4] = np.arange(t) / max(t - 1, 1)
     out[..., 5] = m * cover
     out[..., 6] = m * trunc
+    if cfg.score:
+        sc = (
+            np.zeros((n, t))
+            if score is None
+            else (np.asarray(score, np.float64) - cfg.score_mean) / cfg.score_std
+        )
+        out[..., 7] = m * sc
     return np.nan_to_num(out, nan=0.0, posinf=0.0, neginf=0.0).astype(np.float32)
 
 
@@ -145,7 +185,7 @@ class NoiseNet(nn.Module):
         super().__init__()
         self.config = config or NoiseConfig()
         h = self.config.hidden
-        self.embed = nn.Sequential(nn.Linear(N_NOISE_FEATURES, h), nn.GELU())
+        self.embed = nn.Sequential(nn.Linear(self.config.n_features, h), nn.GELU())
         self.gru = nn.GRU(h, h, num_layers=self.config.layers, batch_first=True, bidirectional=True)
         self.mid = nn.Sequential(nn.Linear(2 * h, h), nn.GELU())
         self.out = nn.Linear(h, 1)
@@ -188,12 +228,14 @@ class NoiseAgent(Agent):
         cover: FloatArray,
         trunc: FloatArray,
         T_world_cam: FloatArray | None,
+        score: npt.ArrayLike | None = None,
     ) -> FloatArray:
         """Two passes: the base smoother's poses give the features, the scales a second smoothing."""
         z, valid = check_windows(meas, detected)
         model = self.base.world_model if T_world_cam is not None else self.base.model
         base = estimate_robust(model, z, valid, T_world_cam=T_world_cam)
-        s = predict_log_scale(self.net, noise_features(valid, base, cover, trunc))
+        feats = noise_features(valid, base, cover, trunc, score, self.net.config)
+        s = predict_log_scale(self.net, feats)
         return estimate_robust(model, z, valid, T_world_cam=T_world_cam, scale=np.exp(s))
 
     def estimate_arrays(self, meas: FloatArray, detected: BoolArray) -> FloatArray:
@@ -226,7 +268,7 @@ class NoiseAgent(Agent):
             raise ValueError(f"unknown direction {direction!r}; valid: forward, backward")
         cover, trunc = scene_of(ds)
         poses = np.asarray(ds.T_world_cam, dtype=np.float64) if world else None
-        return self.smooth(np.asarray(ds.meas), np.asarray(ds.detected), cover, trunc, poses)
+        return self.smooth(np.asarray(ds.meas), np.asarray(ds.detected), cover, trunc, poses, ds.score)
 
     def training_cost(self) -> dict[str, Any] | None:
         """Wall time and frames of the training (base fit and noise draws included)."""

@@ -141,6 +141,35 @@ def test_features_have_no_residual_and_are_zero_where_missed(data) -> None:  # t
     np.testing.assert_array_equal(f[..., 5], np.where(small.detected, cover, 0.0).astype(np.float32))
 
 
+def test_score_feature_is_the_standardised_score_and_optional(data) -> None:  # type: ignore[no-untyped-def]
+    base, ds, _ = data
+    small = ds.spread(80)
+    b = WorldFrameAgent(base).estimate(small)
+    cover = window_cover(small)
+    det = np.asarray(small.detected)
+    plain = noise_features(det, b, cover, np.zeros(cover.shape), small.score)
+    assert plain.shape[-1] == 7  # the default network does not read the score
+    cfg = NoiseConfig(hidden=8, layers=1, score=True, score_mean=0.5, score_std=0.2)
+    f = noise_features(det, b, cover, np.zeros(cover.shape), small.score, cfg)
+    assert f.shape[-1] == cfg.n_features == 8
+    np.testing.assert_array_equal(f[..., :7], plain)
+    np.testing.assert_allclose(f[..., 7], np.where(det, (small.score - 0.5) / 0.2, 0.0), rtol=1e-5, atol=1e-6)
+    # no score given (bare measurements): the training mean, a standardised 0
+    assert np.all(noise_features(det, b, cover, np.zeros(cover.shape), None, cfg)[..., 7] == 0.0)
+    # a network reading the score runs on datasets and on bare arrays
+    net = NoiseNet(cfg)
+    with torch.no_grad():
+        net.out.weight.normal_(0.0, 0.5)
+    agent = NoiseAgent(net, base, {}, "score")
+    assert np.all(np.isfinite(agent.estimate(small)))
+    assert np.all(np.isfinite(agent.estimate_arrays(np.asarray(small.meas), det)))
+    # a checkpoint config from before the score (no score keys) is a network without it
+    old = NoiseConfig.from_dict({"hidden": 8, "layers": 1})
+    assert not old.score and old.n_features == 7
+    with pytest.raises(ValueError, match="score_std"):
+        NoiseConfig(score=True, score_std=0.0)
+
+
 def test_mixture_nll_closed_form(data) -> None:  # type: ignore[no-untyped-def]
     _, ds, model = data
     p, c = model.tail.prob, model.tail.scale

@@ -22,9 +22,13 @@ HASHES = {
 }
 
 
+#: The window arrays the hashes were recorded over (``score`` came later and has its own tests).
+HASHED = tuple(name for name in _PER_WINDOW if name != "score")
+
+
 def windows_hash(ds: WindowsDataset) -> str:
     h = hashlib.sha256()
-    for name in _PER_WINDOW:
+    for name in HASHED:
         a = np.ascontiguousarray(getattr(ds, name))
         h.update(name.encode())
         h.update(str(a.dtype).encode())

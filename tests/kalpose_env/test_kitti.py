@@ -79,7 +79,8 @@ def test_file_detector_association(kitti_root: Path, tmp_path: Path) -> None:
             dropped = True
             continue  # a missed detection
         x, y, z = (float(v) + rng.normal(0, 0.1) for v in f[13:16])
-        lines.append(" ".join([*f[:1], "-1", *f[2:13], f"{x:.3f}", f"{y:.3f}", f"{z:.3f}", f[16], "0.9"]))
+        score = f"{0.55 + 0.01 * (int(f[0]) % 40):.2f}"  # a score that varies with the frame
+        lines.append(" ".join([*f[:1], "-1", *f[2:13], f"{x:.3f}", f"{y:.3f}", f"{z:.3f}", f[16], score]))
     lines.append("3 -1 Car 0 0 0 1 1 5 5 1.5 1.6 3.9 -30 1.6 70 0 0.8")  # false positive
     lines.append("4 -1 Car 0 0 0 1 1 5 5 1.5 1.6 3.9 0 1.6 30 0 0.1")  # below threshold
     det_dir = tmp_path / "dets"
@@ -93,14 +94,20 @@ def test_file_detector_association(kitti_root: Path, tmp_path: Path) -> None:
     assert fd.stats.matched == n_gt - 1
     assert fd.stats.unmatched_detections == 1
     assert "recall" in fd.stats.summary()
-    for t, (meas, det) in zip(tracks, out, strict=True):
+    for t, (meas, det), sc in zip(tracks, out, fd.scores, strict=True):
         np.testing.assert_allclose(meas[det, :3], t.gt[det, :3], atol=0.6)
+        # every matched frame has its row's score, a missed frame 0
+        np.testing.assert_allclose(sc[det], 0.55 + 0.01 * (t.frames[det] % 40), atol=1e-9)
+        assert np.all(sc[~det] == 0.0)
     # the whole path through build_windows
     shutil.copy(det_dir / f"{seq:04d}.txt", det_dir / "copy.txt")
     ds = build_windows(
         "kitti", "file", split="all", sequences=[seq], detections=det_dir, kitti_root=kitti_root
     )
     assert 0.95 < ds.detected.mean() <= 1.0
+    frames = ds.first_frame[:, None] + np.arange(ds.window)
+    want = np.where(ds.detected, 0.55 + 0.01 * (frames % 40), 0.0)
+    np.testing.assert_allclose(ds.score, want, atol=1e-6)  # the windows carry the scores
     bad = tmp_path / "bad"
     bad.mkdir()
     _write(bad, f"{seq:04d}.txt", "0 -1 Car 0 0 0 1 1 5 5 1.5 1.6 3.9 0 1.6 30 0\n")

@@ -49,6 +49,35 @@ def test_poses_are_the_windows_measurements(kitti_root: Path) -> None:
     assert sum(int(d.sum()) for _, d in dets) == sum(int((o.track_id >= 0).sum()) for o in rows.values())
 
 
+@pytest.mark.parametrize("detector_seed", [None, 7])
+def test_windows_carry_the_files_scores(kitti_root: Path, detector_seed: int | None) -> None:
+    """The windows' ``score`` of a detected frame is its result line's score (the same draw, also
+    for a fresh detector draw), 0 where missed; a detector without a score gives 1 per detection."""
+    draw = 3 if detector_seed is None else detector_seed
+    rows = simulate_mono_detections(kitti_root, SEQS, seed=draw, model=MonoFileModel(write_track_ids=True))
+    ds = build_windows("kitti", "mono", 20, 1, "all", 3, sequences=SEQS, detector_seed=detector_seed)
+    lookup = {}
+    for seq, obj in rows.items():
+        for i in np.flatnonzero(obj.track_id >= 0):
+            lookup[(seq, int(obj.track_id[i]), int(obj.frame[i]))] = obj.score[i]
+    w, t = np.nonzero(ds.detected)
+    got = ds.score[w, t]
+    want = [
+        lookup[(int(ds.sequence[i]), int(ds.track[i]), int(ds.first_frame[i]) + k)]
+        for i, k in zip(w, t, strict=True)
+    ]
+    np.testing.assert_allclose(got, want, rtol=1e-6)  # float32 in the windows
+    assert np.all(ds.score[~ds.detected] == 0.0) and 0.2 < float(got.mean()) < 0.9
+    # the score falls with occlusion, as its model says
+    occ = ds.occlusion[w, t]
+    assert got[occ == 0].mean() > got[occ == 1].mean() > got[occ == 2].mean()
+    g = build_windows("linear-gaussian", split="subval")
+    np.testing.assert_array_equal(g.score, g.detected.astype(np.float32))
+    # subsets and reversals carry it along
+    assert np.array_equal(ds.reversed().score, ds.score[:, ::-1])
+    assert np.array_equal(ds.subset([2, 0]).score, ds.score[[2, 0]])
+
+
 def test_files_are_deterministic_and_round_trip(kitti_root: Path, tmp_path: Path) -> None:
     a = write_mono_detections(tmp_path / "a", kitti_root, SEQS, seed=1)
     b = write_mono_detections(tmp_path / "b", kitti_root, SEQS, seed=1)
