@@ -69,6 +69,7 @@ BUILD_OPTIONS: Final[tuple[str, ...]] = (
     "n_tracks",
     "track_length",
     "detector_seed",
+    "score_model",
 )
 
 
@@ -534,10 +535,13 @@ def build_windows(
         seed: seeds the scenes and the detector noise.
         **options: ``detector_seed`` (seeds the detector noise alone: the same tracks measured
             afresh, as the learned smoothers train on new detector draws every epoch; default
-            ``seed``), ``kitti_root``, ``sequences``, ``detections`` (file detector directory),
-            ``score_threshold``, ``detector_kwargs`` (dict for the detector), ``n_tracks`` and
-            ``track_length`` (linear-gaussian). Any other keyword raises TypeError; ``sequences``
-            must be distinct indices the source has (:func:`check_sequences`).
+            ``seed``), ``score_model`` (dict of
+            :class:`~kalpose_env.simulated_detections.MonoFileModel` fields for the mono
+            detector's ``score``, e.g. ``{"score_error": 0.0}``), ``kitti_root``, ``sequences``,
+            ``detections`` (file detector directory), ``score_threshold``, ``detector_kwargs``
+            (dict for the detector), ``n_tracks`` and ``track_length`` (linear-gaussian). Any
+            other keyword raises TypeError; ``sequences`` must be distinct indices the source has
+            (:func:`check_sequences`).
     """
     check_options(options)
     _check_choice("source", source, SOURCES)
@@ -554,9 +558,8 @@ def build_windows(
     det_seed = options.get("detector_seed")
     draw = seed if det_seed is None else int(det_seed)
     detections = det.detect(tracks, draw)
-    ds = cut_windows(
-        tracks, detections, window, stride, key, model, detection_scores(det, tracks, detections, draw)
-    )
+    scores = detection_scores(det, tracks, detections, draw, options.get("score_model"))
+    ds = cut_windows(tracks, detections, window, stride, key, model, scores)
     stats = getattr(det, "stats", None)
     if stats is not None and hasattr(stats, "summary"):
         ds.notes["association"] = str(stats.summary())
@@ -573,13 +576,22 @@ def detection_scores(
     tracks: Sequence[Track],
     detections: Sequence[tuple[FloatArray, npt.NDArray[np.bool_]]],
     seed: int,
+    score_model: dict[str, Any] | None = None,
 ) -> list[FloatArray] | None:
     """The confidence of every detection (one (L,) array per track): the simulated mono detector's
-    (its result files' scores, same seed), a file detector's matched rows' scores, else None."""
+    (its result files' scores, same seed; ``score_model`` overrides fields of its
+    :class:`~kalpose_env.simulated_detections.MonoFileModel`), a file detector's matched rows'
+    scores, else None."""
+    if score_model is not None and det.name != "mono":
+        raise ValueError(f"score_model applies to the simulated mono detector only, not {det.name!r}")
     if det.name == "mono":
-        from kalpose_env.simulated_detections import track_scores
+        from kalpose_env.simulated_detections import MonoFileModel, track_scores
 
-        return [track_scores(t, m, d, seed) for t, (m, d) in zip(tracks, detections, strict=True)]
+        try:
+            mdl = MonoFileModel(**dict(score_model or {}))
+        except TypeError as exc:
+            raise ValueError(f"score_model: {exc}") from exc
+        return [track_scores(t, m, d, seed, mdl) for t, (m, d) in zip(tracks, detections, strict=True)]
     scores = getattr(det, "scores", None)
     return list(scores) if scores is not None else None
 

@@ -92,6 +92,9 @@ class NoiseTrainConfig:
     fresh_scenes: bool = True
     #: feed the detector's confidence to the network (:class:`~agents.hybrid.noise.NoiseConfig`)
     score: bool = True
+    #: windows option ``score_model`` of every window set the training reads (simulated mono
+    #: detector only; None: its default score, the one its result files carry)
+    score_model: dict[str, float] | None = None
 
     def __post_init__(self) -> None:
         if self.scenario not in SCENARIOS or SCENARIOS[self.scenario].source == "linear-gaussian":
@@ -271,7 +274,10 @@ def make_draws(
     draws = 1 if hcfg.real_detections else cfg.draws
     data = []
     for d in range(draws):
-        ds = scenario_windows(cfg.scenario, "subtrain", sequences=sequences, **draw_options(hcfg, d, extra))
+        opts = draw_options(hcfg, d, extra)
+        if "score_model" in extra:
+            opts["score_model"] = extra["score_model"]
+        ds = scenario_windows(cfg.scenario, "subtrain", sequences=sequences, **opts)
         data.append(prepare(model, base, ds, ncfg))
         log.info("  draw %d/%d of sequences %s: %d windows", d + 1, draws, sequences, ds.n_windows)
     return data
@@ -299,6 +305,8 @@ def train_noise(cfg: NoiseTrainConfig, out: Path) -> Path:
     t0 = time.perf_counter()
     sc = cfg.scenario
     extra: dict[str, Any] = {"detections": cfg.detections} if cfg.detections else {}
+    score_opts: dict[str, Any] = {"score_model": dict(cfg.score_model)} if cfg.score_model else {}
+    extra.update(score_opts)
     train_seqs, val_seqs = hybrid_split(sc)
     fit_on = scenario_windows(sc, "subtrain", **extra)
     base = make_robust(smoother=True, scenario=sc, train=fit_on)
@@ -307,7 +315,9 @@ def train_noise(cfg: NoiseTrainConfig, out: Path) -> Path:
     ncfg = net_config(cfg, fit_on)
     fit_s = time.perf_counter() - t0
     data = make_draws(cfg, model, base, train_seqs, extra, ncfg)
-    vopts = dict(extra) if cfg.as_hybrid().real_detections else {"detector_seed": VAL_DETECTOR_SEED}
+    vopts = (
+        dict(extra) if cfg.as_hybrid().real_detections else {"detector_seed": VAL_DETECTOR_SEED, **score_opts}
+    )
     val = prepare(model, base, scenario_windows(sc, "subtrain", sequences=val_seqs, **vopts), ncfg)
     data_s = time.perf_counter() - t0 - fit_s
     sel = run_epochs(cfg, model, data, val, ncfg)
