@@ -11,8 +11,9 @@ agent with weaker score models:
    pooled correlation would mostly measure depth), averaged over the bins; and with the KITTI
    occlusion level. Rows: the real PointRCNN detections (``kitti-pointrcnn``, a LiDAR detector:
    the one real detector with scores we have) and the mono scenarios at each score model.
-2. **Retraining** (``--train``). For each score model of ``--variants`` (``score_error`` values;
-   the default model is the shipped agent's), ``hybrid-rts-noise`` is trained as shipped
+2. **Retraining** (``--train``). For each score model of ``--variants`` (``score_error`` values,
+   or ``none``: the network without the score feature, ``--no-score``; the default model is the
+   shipped agent's), ``hybrid-rts-noise`` is trained as shipped
    (:func:`train.hybrid_noise.train_noise`, every window set with that score model) for
    ``--seeds`` and scored on subval windows with the same score model (detected frames, world
    frame): ARED % / Mederr ° / Acc(π/6) %.
@@ -63,20 +64,29 @@ def score_correlations(ds: WindowsDataset) -> dict[str, float]:
     }
 
 
-def score_model(error: float | None) -> dict[str, float] | None:
-    return None if error is None else {"score_error": float(error)}
+#: ``--variants`` entry for the network without the score feature.
+NO_SCORE = "none"
 
 
-def calibration(variants: list[float | None]) -> list[dict[str, Any]]:
+def score_model(error: float | str | None) -> dict[str, float] | None:
+    return None if error is None or error == NO_SCORE else {"score_error": float(error)}
+
+
+def label(error: float | str | None) -> str:
+    return "10 (default)" if error is None else error if isinstance(error, str) else f"{error:g}"
+
+
+def calibration(variants: list[float | str | None]) -> list[dict[str, Any]]:
     rows: list[dict[str, Any]] = [
         {"windows": "kitti-pointrcnn (real PointRCNN, subtrain)"}
         | score_correlations(scenario_windows("kitti-pointrcnn", "subtrain"))
     ]
     for sc in ("kitti-mono", "synthetic-mono"):
         for e in variants:
+            if e == NO_SCORE:
+                continue
             ds = scenario_windows(sc, "subtrain", score_model=score_model(e))
-            label = "10 (default)" if e is None else f"{e:g}"
-            rows.append({"windows": f"{sc}, score_error {label}"} | score_correlations(ds))
+            rows.append({"windows": f"{sc}, score_error {label(e)}"} | score_correlations(ds))
     return rows
 
 
@@ -86,7 +96,9 @@ def scores(agent: Any, ds: WindowsDataset) -> dict[str, float]:
     return {k: float(d[k]) for k in KEYS}
 
 
-def retrain(scenario: str, variants: list[float | None], seeds: list[int], out: Path) -> list[dict[str, Any]]:
+def retrain(
+    scenario: str, variants: list[float | str | None], seeds: list[int], out: Path
+) -> list[dict[str, Any]]:
     rows = []
     for e in variants:
         ds = scenario_windows(scenario, "subval", score_model=score_model(e))
@@ -96,14 +108,19 @@ def retrain(scenario: str, variants: list[float | None], seeds: list[int], out: 
             if e is None:  # the shipped agent
                 agent = make_agent("hybrid-rts-noise", scenario=scenario, train_seed=s)
             else:
-                cfg = replace(NoiseTrainConfig(scenario=scenario), train_seed=s, score_model=score_model(e))
-                path = train_noise(cfg, out / f"{scenario}-score_error{e:g}" / f"seed{s}")
+                cfg = replace(
+                    NoiseTrainConfig(scenario=scenario),
+                    train_seed=s,
+                    score=e != NO_SCORE,
+                    score_model=score_model(e),
+                )
+                path = train_noise(cfg, out / f"{scenario}-score_error-{label(e)}" / f"seed{s}")
                 agent = make_agent("hybrid-rts-noise", scenario=scenario, checkpoint=path.parent)
             per_seed.append(scores(agent, ds))
             logging.info(
                 "  score_error %s seed %d: %s (%.0f s)", e, s, per_seed[-1], time.perf_counter() - t0
             )
-        row: dict[str, Any] = {"score_error": 10.0 if e is None else e, "seeds": seeds}
+        row: dict[str, Any] = {"score_error": label(e), "seeds": seeds}
         row |= {k: float(np.mean([p[k] for p in per_seed])) for k in KEYS}
         row |= {f"{k}_std": float(np.std([p[k] for p in per_seed])) for k in KEYS}
         rows.append(row)
@@ -113,7 +130,9 @@ def retrain(scenario: str, variants: list[float | None], seeds: list[int], out: 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--scenario", default="synthetic-mono", help="scenario of the retraining")
-    p.add_argument("--variants", default="0,5", help="score_error values besides the default 10")
+    p.add_argument(
+        "--variants", default="0,5", help="score_error values besides the default 10, or none (no score)"
+    )
     p.add_argument("--seeds", default="0", help="training seeds of the retraining, comma-separated")
     p.add_argument("--train", action="store_true", help="also retrain and score (minutes per seed)")
     p.add_argument("--out", default="runs/score-sensitivity", help="run directory of the retraining")
@@ -121,7 +140,8 @@ def main() -> None:
     ns = p.parse_args()
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     torch.set_num_threads(1)
-    variants: list[float | None] = [None, *(float(v) for v in ns.variants.split(",") if v)]
+    variants: list[float | str | None] = [None]
+    variants += [v if v == NO_SCORE else float(v) for v in ns.variants.split(",") if v]
     result: dict[str, Any] = {"calibration": calibration(variants)}
     print("| windows | ρ(score, rel. error) within depth bins | ρ(score, occlusion) |\n|---|---:|---:|")
     for r in result["calibration"]:
@@ -134,7 +154,7 @@ def main() -> None:
         for r in result["retrain"]:
             std = f" ± {r['ared_pct_std']:.3f}" if len(r["seeds"]) > 1 else ""
             cells = f"{r['ared_pct']:.3f}{std} | {r['mederr_deg']:.3f} | {r['acc_pi6_pct']:.2f}"
-            print(f"| {r['score_error']:g} | {cells} |")
+            print(f"| {r['score_error']} | {cells} |")
     if ns.json:
         atomic_write_json(ns.json, result)
 

@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from scipy.special import logit
 from scipy.stats import spearmanr
 
 from kalpose_env.detectors import MonoDetector
@@ -76,6 +77,24 @@ def test_windows_carry_the_files_scores(kitti_root: Path, detector_seed: int | N
     # subsets and reversals carry it along
     assert np.array_equal(ds.reversed().score, ds.score[:, ::-1])
     assert np.array_equal(ds.subset([2, 0]).score, ds.score[[2, 0]])
+
+
+def test_score_model_option_changes_the_score_only(kitti_root: Path) -> None:
+    ds = build_windows("kitti", "mono", 20, 1, "all", 3, sequences=[4])
+    flat = build_windows("kitti", "mono", 20, 1, "all", 3, sequences=[4], score_model={"score_error": 0.0})
+    np.testing.assert_array_equal(flat.meas, ds.meas)  # the same detector draw
+    det = ds.detected
+    # without the error term the logit is higher by exactly score_error * relative error
+    rel = np.linalg.norm(ds.meas[..., :3] - ds.gt[..., :3], axis=-1) / np.linalg.norm(ds.gt[..., :3], axis=-1)
+    np.testing.assert_allclose(
+        logit(flat.score[det].astype(np.float64)) - logit(ds.score[det].astype(np.float64)),
+        MonoFileModel().score_error * rel[det],
+        atol=2e-3,  # float32 scores
+    )
+    with pytest.raises(ValueError, match="score_model"):
+        build_windows("kitti", "mono", 20, 1, "all", 3, sequences=[4], score_model={"score_eror": 0.0})
+    with pytest.raises(ValueError, match="mono detector only"):
+        build_windows("linear-gaussian", split="subval", score_model={"score_error": 0.0})
 
 
 def test_files_are_deterministic_and_round_trip(kitti_root: Path, tmp_path: Path) -> None:
