@@ -67,7 +67,9 @@ def test_hit_reward_edlkf_branches_three_seeds(scenario: str, branch: str, rewar
         assert est.shape == (2, 20, 4) and np.isfinite(est).all()
 
 
-@pytest.mark.parametrize(("scenario", "reward"), [(KITTI, "iou3d"), (KITTI, "acc"), (SYNTH, "iou3d")])
+@pytest.mark.parametrize(
+    ("scenario", "reward"), [(KITTI, "iou3d"), (KITTI, "acc"), (SYNTH, "iou3d"), (SYNTH, "acc")]
+)
 def test_hit_reward_hybrids_three_seeds(scenario: str, reward: str) -> None:
     from agents.deepkalpose import seed_dir
     from agents.hybrid import load_hybrid_net
@@ -86,3 +88,21 @@ def test_hit_reward_hybrids_three_seeds(scenario: str, reward: str) -> None:
         # best iteration 0 keeps the supervised weights exactly; any other iteration moved them
         assert same == (t["best_iteration"] == 0)
         assert meta["base"] == start_meta["base"]
+
+
+def test_deepkalpose_rl_iou3d_pairs_the_shipped_iou3d_branches() -> None:
+    """``deepkalpose-rl-iou3d`` on kitti-mono is the empirical-COB pair of the same seed's
+    ``edlkf-forward-rl-iou3d`` and ``edlkf-backward-rl-iou3d`` (the backward one run on reversed
+    windows), for every shipped seed."""
+    m = np.zeros((2, 20, 4))
+    m[..., 2] = np.linspace(15.0, 25.0, 20)
+    det = np.ones((2, 20), bool)
+    det[1, 5:8] = False
+    for s in (0, 1, 2):
+        pair = make_agent("deepkalpose-rl-iou3d", scenario=KITTI, train_seed=s)
+        assert pair.train_seeds == [0, 1, 2]
+        fwd, bwd = pair.branches(m, det)  # type: ignore[attr-defined]
+        f = make_agent("edlkf-forward-rl-iou3d", scenario=KITTI, train_seed=s).estimate_arrays(m, det)
+        b = make_agent("edlkf-backward-rl-iou3d", scenario=KITTI, train_seed=s)
+        np.testing.assert_allclose(fwd, f, atol=1e-6)
+        np.testing.assert_allclose(bwd, b.estimate_arrays(m[:, ::-1], det[:, ::-1])[:, ::-1], atol=1e-6)
