@@ -27,6 +27,7 @@ Prints Markdown tables::
 from __future__ import annotations
 
 import argparse
+import json
 import logging
 import time
 from dataclasses import replace
@@ -40,6 +41,7 @@ from scipy.stats import spearmanr
 from agents import make_agent
 from kalpose_env.atomic import atomic_write_json
 from kalpose_env.metrics import summarize
+from kalpose_env.serial import config_to_dict
 from kalpose_env.windows import WindowsDataset, scenario_windows
 from train.hybrid_noise import NoiseTrainConfig, train_noise
 
@@ -96,6 +98,18 @@ def scores(agent: Any, ds: WindowsDataset) -> dict[str, float]:
     return {k: float(d[k]) for k in KEYS}
 
 
+def trained(cfg: NoiseTrainConfig, out: Path) -> Path:
+    """The checkpoint of ``cfg`` in ``out``: an earlier run's when its recipe is exactly ``cfg``
+    (so an interrupted benchmark resumes), else a new training."""
+    path = out / "hybrid-rts-noise.json"
+    if path.is_file():
+        recipe = json.loads(path.read_text(encoding="utf-8")).get("training", {}).get("recipe")
+        if recipe == config_to_dict(cfg):
+            logging.info("  reusing %s (the same recipe)", path)
+            return path
+    return train_noise(cfg, out)
+
+
 def retrain(
     scenario: str, variants: list[float | str | None], seeds: list[int], out: Path
 ) -> list[dict[str, Any]]:
@@ -114,7 +128,7 @@ def retrain(
                     score=e != NO_SCORE,
                     score_model=score_model(e),
                 )
-                path = train_noise(cfg, out / f"{scenario}-score_error-{label(e)}" / f"seed{s}")
+                path = trained(cfg, out / f"{scenario}-score_error-{label(e)}" / f"seed{s}")
                 agent = make_agent("hybrid-rts-noise", scenario=scenario, checkpoint=path.parent)
             per_seed.append(scores(agent, ds))
             logging.info(
