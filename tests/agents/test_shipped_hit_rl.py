@@ -27,6 +27,7 @@ ROOT = Path(__file__).resolve().parents[2]
         (KITTI, "torchrl-ppo", "iou3d"),
         (SYNTH, "ppo", "iou3d"),
         (SYNTH, "ppo", "acc"),
+        (SYNTH, "torchrl-ppo", "iou3d"),
     ],
 )
 def test_hit_reward_tuners_three_seeds(scenario: str, algo: str, reward: str) -> None:
