@@ -233,9 +233,10 @@ def test_shipped_models_are_small():
 
     total = sum(p.stat().st_size for p in MODELS_DIR.rglob("*") if p.is_file())
     # 3 algorithms × 2 scenarios × 3 seeds on the paper reward (~2.4 MB) plus the hit-reward tuners
-    # (issue #18: rl-ppo-iou3d ~0.17 MB a seed with its curve; rl-recurrent-ppo-iou3d ~0.24 MB, 63 %
-    # of it the optimiser state SB3 saves; rl-torchrl-ppo-iou3d): 4.4 MB now
-    assert total < 6_000_000
+    # (issue #18: rl-ppo-iou3d / rl-ppo-acc ~0.17 MB a seed with its curve; rl-recurrent-ppo-iou3d
+    # ~0.24 MB, 63 % of it the optimiser state SB3 saves; rl-torchrl-ppo-iou3d ~0.04 MB), on kitti-mono
+    # and synthetic-mono: 6.3 MB now
+    assert total < 7_000_000
 
 
 def test_agent_factory_errors():

@@ -27,6 +27,7 @@ ROOT = Path(__file__).resolve().parents[2]
         (KITTI, "torchrl-ppo", "iou3d"),
         (SYNTH, "ppo", "iou3d"),
         (SYNTH, "ppo", "acc"),
+        (SYNTH, "recurrent-ppo", "iou3d"),
         (SYNTH, "torchrl-ppo", "iou3d"),
     ],
 )
