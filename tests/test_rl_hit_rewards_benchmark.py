@@ -97,7 +97,7 @@ def test_pair_table_numbers() -> None:
     assert "+0.10, +0.50" in vs_base
 
 
-@pytest.mark.parametrize("scenario", ["kitti-mono"])
+@pytest.mark.parametrize("scenario", ["kitti-mono", "synthetic-mono"])
 def test_curves_figure_draws_every_shipped_family(
     tmp_path: Path, scenario: str, monkeypatch: pytest.MonkeyPatch
 ) -> None:
@@ -114,9 +114,9 @@ def test_curves_figure_draws_every_shipped_family(
     assert path is not None and path.is_file() and path.stat().st_size > 10_000
     fig = captured[-1]
     labels = [set(ax.get_legend_handles_labels()[1]) for ax in fig.axes]
-    assert "rl-ppo-iou3d" in labels[0]
+    assert {"rl-ppo-iou3d", "rl-ppo-acc", "rl-recurrent-ppo-iou3d", "rl-torchrl-ppo-iou3d"} <= labels[0]
     assert "edlkf-forward-rl-iou3d" in labels[1]
-    assert "hybrid-rts-rl-iou3d" in labels[2]
+    assert {"hybrid-rts-rl-iou3d", "hybrid-rts-rl-acc"} <= labels[2]
     # every hybrid line starts at 0 (iteration 0 is the supervised start itself)
     for line in fig.axes[2].get_lines():
         assert line.get_ydata()[0] == 0.0
