@@ -166,10 +166,10 @@ def test_shipped_weights_load(scenario: str) -> None:
 
 
 def test_shipped_weights_are_small() -> None:
-    """A clone stays small: every shipped network together under 24 MiB (about 22 MiB now: the EDLKF
-    and COB sets and their RL fine-tunings, 3 seeds of hybrid-rts, hybrid-rts-noise and the hybrid's
-    RL fine-tunings at about 0.5 MB each, fused, v2). The next large set needs a new home or a
-    smaller format."""
+    """A clone stays small: every shipped network together under 24 MiB (23.96 MiB now: the EDLKF
+    and COB sets and their RL fine-tunings, the hit-reward ones of issue #18 at about 0.19 MB a
+    branch and seed, 3 seeds of hybrid-rts, hybrid-rts-noise and the hybrid's RL fine-tunings at
+    about 0.5 MB each, fused, v2). The next large set needs a new home or a smaller format."""
     files = [p for p in WEIGHTS_DIR.rglob("*") if p.suffix in (".json", ".safetensors", ".csv")]
     assert sum(p.stat().st_size for p in files) < 24 * 1024 * 1024
 

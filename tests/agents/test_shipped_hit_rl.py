@@ -49,7 +49,12 @@ def test_hit_reward_tuners_three_seeds(scenario: str, algo: str, reward: str) ->
 
 @pytest.mark.parametrize(
     ("scenario", "branch", "reward"),
-    [(KITTI, "forward", "iou3d"), (KITTI, "backward", "iou3d"), (SYNTH, "forward", "iou3d")],
+    [
+        (KITTI, "forward", "iou3d"),
+        (KITTI, "backward", "iou3d"),
+        (SYNTH, "forward", "iou3d"),
+        (SYNTH, "backward", "iou3d"),
+    ],
 )
 def test_hit_reward_edlkf_branches_three_seeds(scenario: str, branch: str, reward: str) -> None:
     from agents.deepkalpose import seed_dir
@@ -92,8 +97,9 @@ def test_hit_reward_hybrids_three_seeds(scenario: str, reward: str) -> None:
         assert meta["base"] == start_meta["base"]
 
 
-def test_deepkalpose_rl_iou3d_pairs_the_shipped_iou3d_branches() -> None:
-    """``deepkalpose-rl-iou3d`` on kitti-mono is the empirical-COB pair of the same seed's
+@pytest.mark.parametrize("scenario", [KITTI, SYNTH])
+def test_deepkalpose_rl_iou3d_pairs_the_shipped_iou3d_branches(scenario: str) -> None:
+    """``deepkalpose-rl-iou3d`` (kitti-mono, synthetic-mono) is the empirical-COB pair of the same seed's
     ``edlkf-forward-rl-iou3d`` and ``edlkf-backward-rl-iou3d`` (the backward one run on reversed
     windows), for every shipped seed."""
     m = np.zeros((2, 20, 4))
@@ -101,10 +107,10 @@ def test_deepkalpose_rl_iou3d_pairs_the_shipped_iou3d_branches() -> None:
     det = np.ones((2, 20), bool)
     det[1, 5:8] = False
     for s in (0, 1, 2):
-        pair = make_agent("deepkalpose-rl-iou3d", scenario=KITTI, train_seed=s)
+        pair = make_agent("deepkalpose-rl-iou3d", scenario=scenario, train_seed=s)
         assert pair.train_seeds == [0, 1, 2]
         fwd, bwd = pair.branches(m, det)  # type: ignore[attr-defined]
-        f = make_agent("edlkf-forward-rl-iou3d", scenario=KITTI, train_seed=s).estimate_arrays(m, det)
-        b = make_agent("edlkf-backward-rl-iou3d", scenario=KITTI, train_seed=s)
+        f = make_agent("edlkf-forward-rl-iou3d", scenario=scenario, train_seed=s).estimate_arrays(m, det)
+        b = make_agent("edlkf-backward-rl-iou3d", scenario=scenario, train_seed=s)
         np.testing.assert_allclose(fwd, f, atol=1e-6)
         np.testing.assert_allclose(bwd, b.estimate_arrays(m[:, ::-1], det[:, ::-1])[:, ::-1], atol=1e-6)
