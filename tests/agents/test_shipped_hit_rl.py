@@ -51,6 +51,7 @@ def test_hit_reward_tuners_three_seeds(scenario: str, algo: str, reward: str) ->
     ("scenario", "branch", "reward"),
     [
         (KITTI, "forward", "iou3d"),
+        (KITTI, "forward", "acc"),
         (KITTI, "backward", "iou3d"),
         (SYNTH, "forward", "iou3d"),
         (SYNTH, "backward", "iou3d"),
