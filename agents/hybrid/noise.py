@@ -55,7 +55,8 @@ the one its result files carry) is built that way by assumption. Its logit falls
 occlusion level and by 10 per unit of relative position error, with logit noise of 1σ = 0.5. So
 on the mono scenarios the score carries both occlusion, which the cover sees only partly, and the
 frame's own error. That second part is an assumption of the simulator, not a measured property of
-a monocular detector (``benchmarks/noise_ablation.py`` separates the two).
+a monocular detector: ``benchmarks/score_sensitivity.py`` compares the score's correlations with
+a real detector's and retrains the agent with weaker score models.
 
 Scene features need the frame's other detections, so they come from a windows dataset
 (``estimate(ds)``, ``kalpose compare``); bare measurements (``estimate_arrays``, env steps) have no
