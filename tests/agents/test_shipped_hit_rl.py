@@ -53,6 +53,7 @@ def test_hit_reward_tuners_three_seeds(scenario: str, algo: str, reward: str) ->
         (KITTI, "forward", "iou3d"),
         (KITTI, "forward", "acc"),
         (KITTI, "backward", "iou3d"),
+        (KITTI, "backward", "acc"),
         (SYNTH, "forward", "iou3d"),
         (SYNTH, "backward", "iou3d"),
     ],
@@ -98,20 +99,20 @@ def test_hit_reward_hybrids_three_seeds(scenario: str, reward: str) -> None:
         assert meta["base"] == start_meta["base"]
 
 
-@pytest.mark.parametrize("scenario", [KITTI, SYNTH])
-def test_deepkalpose_rl_iou3d_pairs_the_shipped_iou3d_branches(scenario: str) -> None:
-    """``deepkalpose-rl-iou3d`` (kitti-mono, synthetic-mono) is the empirical-COB pair of the same seed's
-    ``edlkf-forward-rl-iou3d`` and ``edlkf-backward-rl-iou3d`` (the backward one run on reversed
-    windows), for every shipped seed."""
+@pytest.mark.parametrize(("scenario", "reward"), [(KITTI, "iou3d"), (SYNTH, "iou3d"), (KITTI, "acc")])
+def test_deepkalpose_rl_hit_pairs_the_shipped_hit_branches(scenario: str, reward: str) -> None:
+    """``deepkalpose-rl-REWARD`` (iou3d: kitti-mono, synthetic-mono; acc: kitti-mono) is the
+    empirical-COB pair of the same seed's ``edlkf-forward-rl-REWARD`` and ``edlkf-backward-rl-REWARD``
+    (the backward one run on reversed windows), for every shipped seed."""
     m = np.zeros((2, 20, 4))
     m[..., 2] = np.linspace(15.0, 25.0, 20)
     det = np.ones((2, 20), bool)
     det[1, 5:8] = False
     for s in (0, 1, 2):
-        pair = make_agent("deepkalpose-rl-iou3d", scenario=scenario, train_seed=s)
+        pair = make_agent(f"deepkalpose-rl-{reward}", scenario=scenario, train_seed=s)
         assert pair.train_seeds == [0, 1, 2]
         fwd, bwd = pair.branches(m, det)  # type: ignore[attr-defined]
-        f = make_agent("edlkf-forward-rl-iou3d", scenario=scenario, train_seed=s).estimate_arrays(m, det)
-        b = make_agent("edlkf-backward-rl-iou3d", scenario=scenario, train_seed=s)
+        f = make_agent(f"edlkf-forward-rl-{reward}", scenario=scenario, train_seed=s).estimate_arrays(m, det)
+        b = make_agent(f"edlkf-backward-rl-{reward}", scenario=scenario, train_seed=s)
         np.testing.assert_allclose(fwd, f, atol=1e-6)
         np.testing.assert_allclose(bwd, b.estimate_arrays(m[:, ::-1], det[:, ::-1])[:, ::-1], atol=1e-6)
