@@ -115,9 +115,9 @@ def test_curves_figure_draws_every_shipped_family(
     fig = captured[-1]
     labels = [set(ax.get_legend_handles_labels()[1]) for ax in fig.axes]
     assert {"rl-ppo-iou3d", "rl-ppo-acc", "rl-recurrent-ppo-iou3d", "rl-torchrl-ppo-iou3d"} <= labels[0]
-    assert "edlkf-forward-rl-iou3d" in labels[1]
+    assert {"edlkf-forward-rl-iou3d", "edlkf-backward-rl-iou3d", "edlkf-forward-rl-acc"} <= labels[1]
     if scenario == "kitti-mono":
-        assert "edlkf-forward-rl-acc" in labels[1]
+        assert "edlkf-backward-rl-acc" in labels[1]
     assert {"hybrid-rts-rl-iou3d", "hybrid-rts-rl-acc"} <= labels[2]
     # every hybrid line starts at 0 (iteration 0 is the supervised start itself)
     for line in fig.axes[2].get_lines():

@@ -166,11 +166,12 @@ def test_shipped_weights_load(scenario: str) -> None:
 
 
 def test_shipped_weights_are_small() -> None:
-    """A clone stays small: every shipped network together under 26 MiB (about 25.1 MiB now: the
+    """A clone stays small: every shipped network together under 26 MiB (about 25.6 MiB now: the
     EDLKF and COB sets and their RL fine-tunings, the hit-reward ones of issue #18 at about 0.19 MB a
     branch and seed, 3 seeds of hybrid-rts, hybrid-rts-noise and the hybrid's RL fine-tunings at
     about 0.5 MB each, fused, v2). Raised from 24 MiB for kitti-mono's ``edlkf-forward-rl-acc`` and
-    ``edlkf-backward-rl-acc`` (3 seeds each, 0.56 MB a set), the last sets that fit; the next large
+    ``edlkf-backward-rl-acc`` and synthetic-mono's ``edlkf-forward-rl-acc`` (3 seeds each, 0.56 MB a
+    set), the last sets that fit; the next large
     set needs a new home or a smaller format."""
     files = [p for p in WEIGHTS_DIR.rglob("*") if p.suffix in (".json", ".safetensors", ".csv")]
     assert sum(p.stat().st_size for p in files) < 26 * 1024 * 1024

@@ -55,6 +55,7 @@ def test_hit_reward_tuners_three_seeds(scenario: str, algo: str, reward: str) ->
         (KITTI, "backward", "iou3d"),
         (KITTI, "backward", "acc"),
         (SYNTH, "forward", "iou3d"),
+        (SYNTH, "forward", "acc"),
         (SYNTH, "backward", "iou3d"),
     ],
 )
