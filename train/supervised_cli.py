@@ -27,7 +27,7 @@ from train.cli_args import (
     run_main,
 )
 from train.supervised import ALL_ROLES, TrainArgs, distributed, run_launched, ship_weights
-from train.supervised.config import KNOWN_ROLES, LOSSES, LR_SCHEDULES, RECIPES, SELECTIONS
+from train.supervised.config import COB_DATA, KNOWN_ROLES, LOSSES, LR_SCHEDULES, RECIPES, SELECTIONS
 
 
 def unit_fraction(text: str) -> float:
@@ -105,6 +105,7 @@ RECIPE_OPTIONS: Final[dict[str, str]] = {
     "lr_final": "lr_final",
     "fresh_data": "fresh_data",
     "select": "select",
+    "cob_data": "cob_data",
 }
 #: ``kalpose train`` options that are EDLKF config switches (added after the recipe's, before --set).
 EDLKF_OPTIONS: Final[tuple[str, ...]] = ("init", "gain", "gain_bound", "missed")
@@ -216,6 +217,13 @@ def add_cli(subparsers: Any) -> None:
         type=non_negative_int,
         default=None,
         help="0 (paper): one draw of the training windows; N: a new draw every N epochs",
+    )
+    t.add_argument(
+        "--cob-data",
+        default=None,
+        choices=COB_DATA,
+        help="learned COB trained on the branches' own training windows (train, paper) or on a fresh "
+        "draw of them no branch saw (fresh; simulated detectors and linear-gaussian)",
     )
     t.add_argument(
         "--select",

@@ -308,3 +308,50 @@ def test_shipped_online_v2_is_within_a_tenth_of_a_db_of_kf_true() -> None:
         a = make_agent("edlkf-online-v2", scenario="linear-gaussian", train_seed=s)
         mse = summarize(a.estimate(ds), ds.gt, ds.detected)["mse_db"]
         assert kf_db <= mse <= kf_db + 0.1, (s, mse, kf_db)
+
+
+# ----------------------------------------------------------------------------- out-of-sample COB
+def test_cob_learns_from_a_fresh_draw_no_branch_saw() -> None:
+    """``cob_data="fresh"`` (the improved recipe's): the COB's windows are the training tracks
+    measured afresh (same ground truth, new detector noise, none of the branches' draws);
+    ``"train"`` (the paper's) is the training windows themselves; a file detector has no fresh draw."""
+    from train.supervised.cob import COB_DRAW, cob_windows
+
+    assert TrainArgs().cob_data == "train" and RECIPES["improved"]["cob_data"] == "fresh"
+    a = TrainArgs(scenario="synthetic-mono", sequences=(0,))
+    train, _ = split_by_track(training_windows(a), 0.2, 0)
+    assert cob_windows(a, train) is train
+    fresh = cob_windows(replace(a, cob_data="fresh"), train)
+    np.testing.assert_array_equal(fresh.gt, train.gt)
+    assert not np.allclose(np.nan_to_num(fresh.meas), np.nan_to_num(train.meas))
+    # not any draw the branches' --fresh-data could have used (one per fresh_data epochs)
+    assert COB_DRAW > 10_000
+    np.testing.assert_array_equal(fresh.meas, fresh_training_windows(a, COB_DRAW, train).meas)
+    with pytest.raises(ValueError, match="no fresh draw"):
+        cob_windows(TrainArgs(scenario="kitti-pointrcnn", cob_data="fresh"), train)
+    with pytest.raises(ValueError, match="unknown cob_data"):
+        TrainArgs(cob_data="oof")
+
+
+def test_cob_data_fresh_trains_and_records_itself(tmp_path: Path) -> None:
+    from agents.deepkalpose import load_cob
+    from train.cli import build_parser
+    from train.supervised_cli import args_from_namespace
+
+    base = ["train", "--scenario", "linear-gaussian", "--roles", "forward,backward,cob"]
+    assert args_from_namespace(build_parser().parse_args(base)).cob_data == "train"
+    assert args_from_namespace(build_parser().parse_args([*base, "--cob-data", "fresh"])).cob_data == "fresh"
+    assert args_from_namespace(build_parser().parse_args([*base, "--recipe", "improved"])).cob_data == "fresh"
+    args = replace(
+        small(tmp_path, "paper", iterations=4),
+        roles=("forward", "backward", "cob"),
+        cob_iterations=8,
+        cob_data="fresh",
+    )
+    summary = run_training(args)
+    assert summary["roles"]["cob"]["cob_data"] == "fresh"
+    _, meta = load_cob(tmp_path / "cob")
+    assert meta["training"]["cob_data"] == "fresh"
+    agent = make_agent("deepkalpose-learned-cob", checkpoint=str(tmp_path))
+    ds = build_windows("linear-gaussian", split="subval", n_tracks=10)
+    assert np.isfinite(agent.estimate(ds)).all()

@@ -12,28 +12,58 @@ initial weights), validation every ``val_every`` iterations and the best checkpo
 loss kept as ``RUN/cob``. The summary sets it beside the two branches alone and the empirical COB
 (the paper's rule), all on the same validation windows. Single-process: under DDP every rank
 trains the same COB and rank 0 writes it.
+
+What it learns from (``TrainArgs.cob_data``): ``train`` (the paper) runs the branches over their own
+training windows. Those estimates are in-sample: the branches fitted that very detector noise, so
+the COB learns to trust them more than new data will warrant. ``fresh`` runs them over
+:data:`COB_DRAW`, a fresh draw of the same training tracks
+(:func:`~train.supervised.data.fresh_training_windows`: the simulated detector measures them
+afresh; linear-gaussian draws new tracks), which no branch was trained on, whatever its
+``fresh_data``. The validation windows are the same either way.
 """
 
 from __future__ import annotations
 
 import math
 import time
-from typing import Any
+from typing import Any, Final
 
 import torch
 from torch import Tensor
 
 from agents.deepkalpose import CobConfig, DeepKalPoseAgent, LearnedCOB, save_cob
 from agents.edlkf import load_edlkf
-from kalpose_env.windows import WindowsDataset
+from kalpose_env.windows import SCENARIOS, WindowsDataset
 from train.supervised.config import COB_ROLE, TrainArgs, role_seed
-from train.supervised.data import training_loss
+from train.supervised.data import fresh_training_windows, training_loss
 from train.supervised.ddp import distributed
 from train.supervised.run_dir import RunDir
 
+#: The draw of the training windows the COB learns from under ``cob_data="fresh"``: far beyond the
+#: draws ``fresh_data`` gives the branches (one per ``fresh_data`` epochs of a run).
+COB_DRAW: Final[int] = 900_001
+
+
+def cob_windows(args: TrainArgs, train_ds: WindowsDataset) -> WindowsDataset:
+    """The windows the COB learns from: ``train_ds`` itself (``cob_data="train"``) or
+    :data:`COB_DRAW` of the same training tracks (``"fresh"``).
+
+    Raises:
+        ValueError: ``"fresh"`` with a file detector (its detections are fixed: there is no fresh draw).
+    """
+    if args.cob_data == "train":
+        return train_ds
+    if args.detections is not None or SCENARIOS[args.scenario].detector == "file":
+        raise ValueError(
+            f"cob_data='fresh' needs a simulated detector or linear-gaussian; {args.scenario!r} reads "
+            "fixed detection files, which have no fresh draw (use cob_data='train')"
+        )
+    return fresh_training_windows(args, COB_DRAW, train_ds)
+
 
 def train_cob(args: TrainArgs, train_ds: WindowsDataset, val_ds: WindowsDataset) -> dict[str, Any]:
-    """Train the learned COB on the frozen ``forward`` and ``backward`` branches of the run."""
+    """Train the learned COB on the frozen ``forward`` and ``backward`` branches of the run, from
+    :func:`cob_windows`."""
     rank, _ = distributed()
     run = RunDir(args.run_dir())
     fwd, _ = load_edlkf(run.best("forward"))
@@ -46,7 +76,7 @@ def train_cob(args: TrainArgs, train_ds: WindowsDataset, val_ds: WindowsDataset)
         arrays = [torch.tensor(a, dtype=torch.float32) for a in (f, b, ds.meas, ds.gt)]
         return (*arrays, torch.tensor(ds.detected))
 
-    tf, tb, tm, tg, td = tensors(train_ds)
+    tf, tb, tm, tg, td = tensors(cob_windows(args, train_ds))
     vf, vb, vm, vg, vd = tensors(val_ds)
     cob = LearnedCOB(CobConfig(per=args.cob_per), fwd.norm)
     gen = torch.Generator().manual_seed(role_seed(args.seed, COB_ROLE))
@@ -81,6 +111,7 @@ def train_cob(args: TrainArgs, train_ds: WindowsDataset, val_ds: WindowsDataset)
                             "batch_size": bs,
                             "window": args.window,
                             "seed": args.seed,
+                            **({} if args.cob_data == "train" else {"cob_data": args.cob_data}),
                             **({} if args.loss_frames == "all" else {"loss_frames": args.loss_frames}),
                         },
                     )
@@ -103,6 +134,7 @@ def train_cob(args: TrainArgs, train_ds: WindowsDataset, val_ds: WindowsDataset)
         val_b = float(training_loss(vb, vg, vd, args.loss_frames))
     return {
         "role": COB_ROLE,
+        "cob_data": args.cob_data,
         "best_val": best,
         "best_iteration": best_it,
         "val_forward": val_f,

@@ -55,15 +55,17 @@ LOSS_FRAMES: Final[tuple[str, ...]] = ("all", "detected")
 LOSSES: Final[tuple[str, ...]] = ("paper", "mse")
 LR_SCHEDULES: Final[tuple[str, ...]] = ("constant", "cosine")
 SELECTIONS: Final[tuple[str, ...]] = ("val-loss", "val-mse", "last")
+COB_DATA: Final[tuple[str, ...]] = ("train", "fresh")
 
 #: The recipes of ``kalpose train --recipe``: the TrainArgs fields each sets (``edlkf``: EDLKF config
 #: overrides, under any ``--set``). ``paper`` is the dataclass defaults; ``improved`` the fixes of
 #: issue #11 (benchmarks/edlkf_recipe_ablation.py switches each off alone). Measured there on
-#: linear-gaussian subval (online-v2, 1000 iterations, seed 0; gap to kf-true: improved +0.18 dB,
-#: paper +0.39): off alone, the lr schedule +0.46, first-measurement init +0.45, fresh data +0.48 and
-#: the MSE loss/selection +0.21 cost; the gain bound was neutral (+0.18) and the diagonal gain did
-#: not help there (full bounded gain +0.11) — kept for the leak of position innovations into yaw
-#: on the mono detectors (issue #11, finding 2), not confirmed on linear-gaussian.
+#: linear-gaussian subval (online-v2, 1000 iterations, seeds 0-2; gap to kf-true: improved
+#: +0.19 dB, paper +0.47): off alone, fresh data costs +0.26, the first-measurement init +0.24, the
+#: lr schedule +0.18, the MSE loss/selection +0.05 and the gain bound +0.01, every seed; the diagonal
+#: gain did not help there (full bounded gain 0.06 dB better) and is kept for the leak of position
+#: innovations into yaw on the mono detectors (issue #11, finding 2), not measured on linear-gaussian.
+#: ``cob_data="fresh"`` (the out-of-sample COB) is measured by benchmarks/cob_out_of_fold.py.
 RECIPES: Final[dict[str, dict[str, Any]]] = {
     "paper": {},
     "improved": {
@@ -75,6 +77,7 @@ RECIPES: Final[dict[str, dict[str, Any]]] = {
         "fresh_data": 8,
         "select": "val-mse",
         "loss": "mse",
+        "cob_data": "fresh",
         "edlkf": (("init", "first"), ("gain", "diagonal"), ("gain_bound", 1.0)),
     },
 }
@@ -126,6 +129,12 @@ class TrainArgs:
     """Optimiser steps of the learned COB."""
     cob_per: str = "frame"
     """Learned COB granularity: ``frame`` or ``window``."""
+    cob_data: str = "train"
+    """What the learned COB is trained on: ``train`` (paper: the branches' estimates of their own
+    training windows, in-sample, so the branches look better there than they will on new data) or
+    ``fresh`` (their estimates of a fresh draw of the training windows that no branch was trained
+    on: new tracks on linear-gaussian, the same tracks measured afresh by a simulated detector;
+    :data:`train.supervised.cob.COB_DRAW`). A file detector has no fresh draw."""
     ship: bool = False
     """Copy the best checkpoints to ``agents/weights/SCENARIO_ROLE.*`` at the end."""
     progress: bool = True
@@ -179,6 +188,7 @@ class TrainArgs:
             ("loss", self.loss, LOSSES),
             ("lr_schedule", self.lr_schedule, LR_SCHEDULES),
             ("select", self.select, SELECTIONS),
+            ("cob_data", self.cob_data, COB_DATA),
         ):
             if value not in valid:
                 raise ValueError(f"unknown {name} {value!r}; valid: {', '.join(valid)}")
