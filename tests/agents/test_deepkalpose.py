@@ -166,15 +166,15 @@ def test_shipped_weights_load(scenario: str) -> None:
 
 
 def test_shipped_weights_are_small() -> None:
-    """A clone stays small: every shipped network together under 26 MiB (about 25.6 MiB now: the
+    """A clone stays small: every shipped network together under 27 MiB (about 26.2 MiB now: the
     EDLKF and COB sets and their RL fine-tunings, the hit-reward ones of issue #18 at about 0.19 MB a
     branch and seed, 3 seeds of hybrid-rts, hybrid-rts-noise and the hybrid's RL fine-tunings at
-    about 0.5 MB each, fused, v2). Raised from 24 MiB for kitti-mono's ``edlkf-forward-rl-acc`` and
-    ``edlkf-backward-rl-acc`` and synthetic-mono's ``edlkf-forward-rl-acc`` (3 seeds each, 0.56 MB a
-    set), the last sets that fit; the next large
+    about 0.5 MB each, deepkalpose-fused on three scenarios, v2). Raised from 24 MiB for the hit-reward
+    ``acc`` branches (kitti-mono forward and backward, synthetic-mono forward: 0.56 MB a set of 3 seeds)
+    and synthetic-mono's deepkalpose-fused (0.59 MB), which issue #11 asks to ship; the next large
     set needs a new home or a smaller format."""
     files = [p for p in WEIGHTS_DIR.rglob("*") if p.suffix in (".json", ".safetensors", ".csv")]
-    assert sum(p.stat().st_size for p in files) < 26 * 1024 * 1024
+    assert sum(p.stat().st_size for p in files) < 27 * 1024 * 1024
 
 
 def test_training_seeds_are_found_and_loaded(tmp_path, monkeypatch) -> None:

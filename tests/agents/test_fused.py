@@ -215,11 +215,12 @@ def test_depth_context_scales_with_depth(lg) -> None:  # type: ignore[no-untyped
     assert np.all((est[..., 3] >= -np.pi) & (est[..., 3] < np.pi))  # wrap_output defaults to True
 
 
-def test_shipped_kitti_mono_weights_beat_raw() -> None:
-    ds = scenario_windows("kitti-mono", "subval").spread(400)
+@pytest.mark.parametrize("scenario", ["kitti-mono", "synthetic-mono"])
+def test_shipped_mono_weights_beat_raw(scenario: str) -> None:
+    ds = scenario_windows(scenario, "subval").spread(400)
     raw = summarize(make_agent("raw").estimate(ds), ds.gt, mask=ds.detected)
     for seed in (0, 1, 2):
-        agent = make_agent("deepkalpose-fused", scenario="kitti-mono", train_seed=seed)
+        agent = make_agent("deepkalpose-fused", scenario=scenario, train_seed=seed)
         assert agent.config.depth_context and list(agent.train_seeds) == [0, 1, 2]  # type: ignore[attr-defined]
         got = summarize(agent.estimate(ds), ds.gt, mask=ds.detected)
         assert got["ared_pct"] < 0.8 * raw["ared_pct"] and got["acc_pi6_pct"] > raw["acc_pi6_pct"], (
