@@ -65,6 +65,7 @@ scene and get ``cover = 0``, and no score (its training mean).
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Final
@@ -85,6 +86,8 @@ from kalpose_env.scene_context import MEAN_CAR_DIMS, window_cover
 from kalpose_env.scenes.camera import project_boxes
 from kalpose_env.serial import config_from_dict, config_to_dict
 from kalpose_env.windows import WindowsDataset, scenario_windows
+
+logger = logging.getLogger(__name__)
 
 #: Checkpoint kind and weight-set role.
 NOISE_KIND: Final[str] = "hybrid-rts-noise"
@@ -221,6 +224,19 @@ class NoiseAgent(Agent):
         self.base = base
         self.meta = meta
         self.source = source
+        self._warned_bare = False
+
+    def _warn_bare(self) -> None:
+        """Say once that bare arrays lack this agent's two signals (a silent loss otherwise)."""
+        if not self._warned_bare:
+            self._warned_bare = True
+            score = " and no detector score (the training mean is used)" if self.net.config.score else ""
+            logger.warning(
+                "hybrid-rts-noise on bare measurement arrays: no scene (cover 0)%s, so it runs without "
+                "the signals it was trained on; give it a windows dataset (estimate(ds), kalpose compare) "
+                "for its full accuracy",
+                score,
+            )
 
     def smooth(
         self,
@@ -240,7 +256,9 @@ class NoiseAgent(Agent):
         return estimate_robust(model, z, valid, T_world_cam=T_world_cam, scale=np.exp(s))
 
     def estimate_arrays(self, meas: FloatArray, detected: BoolArray) -> FloatArray:
-        """Bare measurements: camera frame, no scene (``cover = trunc = 0``)."""
+        """Bare measurements: camera frame, no scene (``cover = 0``; truncation from the measured
+        pose) and no score (its training mean); logs a warning once per agent."""
+        self._warn_bare()
         z, valid = check_windows(meas, detected)
         zero = np.zeros(valid.shape)
         return self.smooth(z, valid, zero, measured_truncation(z, valid), None)
@@ -248,7 +266,9 @@ class NoiseAgent(Agent):
     def estimate_world_frame(
         self, meas: FloatArray, detected: BoolArray, T_world_cam: FloatArray
     ) -> FloatArray:
-        """Bare measurements with ego poses: world frame, no covering detections (``cover = 0``)."""
+        """Bare measurements with ego poses: world frame, no covering detections (``cover = 0``) and
+        no score; logs a warning once per agent."""
+        self._warn_bare()
         z, valid = check_windows(meas, detected)
         zero = np.zeros(valid.shape)
         poses = np.asarray(T_world_cam, dtype=np.float64)

@@ -210,3 +210,20 @@ def test_checkpoint_round_trip_and_refuses_edits(tmp_path, data) -> None:  # typ
     path.write_text(json.dumps(meta))
     with pytest.raises(CheckpointError):
         load_noise_net(path)
+
+
+def test_bare_arrays_warn_once_that_the_scene_and_score_are_missing(data, caplog) -> None:  # type: ignore[no-untyped-def]
+    """``kalpose smooth`` and the env's steps give the agent bare arrays: no scene cover, no score. It
+    still smooths, and it says so once per agent (a windows dataset gives no warning)."""
+    base, ds, _ = data
+    small = ds.spread(20)
+    agent = NoiseAgent(NoiseNet(NoiseConfig(score=True)), base, {}, "test")
+    with caplog.at_level("WARNING", logger="agents.hybrid.noise"):
+        agent.estimate(small)
+        assert not caplog.records
+        for _ in range(2):
+            est = agent.estimate_arrays(small.meas, small.detected)
+        agent.estimate_world_frame(small.meas, small.detected, small.T_world_cam)
+    assert np.isfinite(est).all()
+    msgs = [r.getMessage() for r in caplog.records]
+    assert len(msgs) == 1 and "no scene" in msgs[0] and "no detector score" in msgs[0]
