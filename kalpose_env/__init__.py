@@ -5,7 +5,8 @@ safe to import twice."""
 from gymnasium.envs.registration import register, registry
 
 from kalpose_env.geometry import POSE_DIM, POSE_FIELDS, angle_diff, heading_flip, wrap_angle
-from kalpose_env.windows import SCENARIOS, WindowsDataset, build_windows
+from kalpose_env.scenarios import SCENARIOS
+from kalpose_env.windows import WindowsDataset, build_windows
 
 ENV_ID = "KalPose-v0"
 RESIDUAL_ENV_ID = "KalPoseResidual-v0"

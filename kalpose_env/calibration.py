@@ -251,7 +251,7 @@ def load_source_tracks(source: str, seed: int, kitti_root: str | Path | None = N
     """Ground-truth tracks for calibration: all 21 KITTI sequences, or the 21 synthetic scenes."""
     if source == "kitti":
         from kalpose_env.kitti import load_kitti_tracks
-        from kalpose_env.windows import N_SEQUENCES
+        from kalpose_env.scenarios import N_SEQUENCES
         from kalpose_env.windows import kitti_root as resolve_root
 
         return load_kitti_tracks(resolve_root(kitti_root), range(N_SEQUENCES))

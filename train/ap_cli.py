@@ -18,7 +18,8 @@ from pathlib import Path
 from typing import Any
 
 from kalpose_env.kitti_ap import DIFFICULTIES, PROTOCOLS, APResult, evaluate_kitti_ap
-from kalpose_env.windows import SPLITS, kitti_root, split_sequences
+from kalpose_env.scenarios import SPLITS, split_sequences
+from kalpose_env.windows import kitti_root
 from train.cli_args import non_negative_int, output_file
 
 _METRIC_NAMES = {"2d": "AP_2D", "bev": "AP_BEV", "3d": "AP_3D"}

@@ -231,7 +231,7 @@ def _fit_kf(ns: argparse.Namespace, rest: Sequence[str]) -> int:
 
 
 def _scenarios() -> list[str]:
-    from kalpose_env.windows import SCENARIOS
+    from kalpose_env.scenarios import SCENARIOS
 
     return list(SCENARIOS)
 
@@ -239,7 +239,8 @@ def _scenarios() -> list[str]:
 def build_parser() -> argparse.ArgumentParser:
     """The ``kalpose`` parser: the commands above and those of the *_cli.py modules."""
     from kalpose_env.metrics import PROTOCOLS
-    from kalpose_env.windows import DETECTORS, SOURCES, SPLITS
+    from kalpose_env.scenarios import SPLITS
+    from kalpose_env.windows import DETECTORS, SOURCES
     from train.cli_args import agent_names, one_name
 
     scenarios = _scenarios()

@@ -17,7 +17,8 @@ from agents import agent_names, make_agent
 from kalpose_env import windows
 from kalpose_env.atomic import atomic_write_json
 from kalpose_env.metrics import PROTOCOLS, evaluate
-from kalpose_env.windows import SCENARIOS, WindowsDataset
+from kalpose_env.scenarios import SCENARIOS
+from kalpose_env.windows import WindowsDataset
 
 logger = logging.getLogger(__name__)
 

@@ -49,8 +49,9 @@ from agents.fused.agent import FUSED_KIND, FUSED_ROLE
 from agents.fused.network import FusedConfig, FusedNet, motion_from_model, relative_to_first
 from agents.inputs import check_windows
 from kalpose_env.geometry import DT, YAW
+from kalpose_env.scenarios import SCENARIOS, scenario_sequences
 from kalpose_env.serial import config_to_dict
-from kalpose_env.windows import SCENARIOS, WindowsDataset, scenario_sequences, scenario_windows
+from kalpose_env.windows import WindowsDataset, scenario_windows
 
 log = logging.getLogger(__name__)
 

@@ -19,7 +19,7 @@ from train.cli_args import (
 
 
 def _scenarios() -> list[str]:
-    from kalpose_env.windows import SCENARIOS
+    from kalpose_env.scenarios import SCENARIOS
 
     return [s for s, sc in SCENARIOS.items() if sc.detector != "file"]
 

@@ -46,8 +46,9 @@ from agents.hybrid.agent import HYBRID_KIND, HYBRID_ROLE, model_fingerprint
 from agents.hybrid.network import HybridConfig, HybridNet, base_depth, correction_scales, hybrid_features
 from agents.inputs import check_windows
 from agents.kalman.robust_agent import RobustAgent, make_robust
+from kalpose_env.scenarios import SCENARIOS, scenario_sequences
 from kalpose_env.serial import config_to_dict
-from kalpose_env.windows import SCENARIOS, WindowsDataset, scenario_sequences, scenario_windows
+from kalpose_env.windows import WindowsDataset, scenario_windows
 
 log = logging.getLogger(__name__)
 

@@ -11,7 +11,7 @@ from train.cli_args import int_list, non_negative_float, output_dir, positive_fl
 
 
 def _scenarios() -> list[str]:
-    from kalpose_env.windows import SCENARIOS
+    from kalpose_env.scenarios import SCENARIOS
 
     return [s for s, sc in SCENARIOS.items() if sc.source != "linear-gaussian"]
 

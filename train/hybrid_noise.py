@@ -55,8 +55,9 @@ from agents.inputs import check_windows
 from agents.kalman.robust_agent import make_robust
 from agents.kalman.robust_model import RobustModel, estimate_robust
 from kalpose_env.metrics import relative_translation_error, yaw_error
+from kalpose_env.scenarios import SCENARIOS
 from kalpose_env.serial import config_to_dict
-from kalpose_env.windows import SCENARIOS, WindowsDataset, scenario_windows
+from kalpose_env.windows import WindowsDataset, scenario_windows
 from train.hybrid import (
     VAL_DETECTOR_SEED,
     YAW_CLIP,

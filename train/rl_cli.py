@@ -13,7 +13,7 @@ import argparse
 from typing import Any
 
 from kalpose_env.metrics import REWARDS
-from kalpose_env.windows import SCENARIOS
+from kalpose_env.scenarios import SCENARIOS
 from train.cli_args import non_negative_int, output_dir, positive_float, positive_int
 from train.rl_common import ALGO_NAMES, SHIPPED_SCENARIOS, Args
 from train.rl_finetune import ROLES, FinetuneArgs, finetune

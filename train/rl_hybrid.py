@@ -90,8 +90,9 @@ from kalpose_env.atomic import atomic_write_csv
 from kalpose_env.boxes import same_size_iou3d
 from kalpose_env.geometry import YAW
 from kalpose_env.metrics import IOU3D_THRESHOLD, acc_hit
+from kalpose_env.scenarios import SCENARIOS
 from kalpose_env.serial import config_to_dict
-from kalpose_env.windows import SCENARIOS, WindowsDataset, scenario_windows
+from kalpose_env.windows import WindowsDataset, scenario_windows
 from train.hybrid import VAL_DETECTOR_SEED, HybridTrainConfig, base_poses, draw_options, ship, split_sequences
 
 log = logging.getLogger(__name__)

@@ -12,7 +12,7 @@ from train.cli_args import int_list, output_dir, positive_float, positive_int
 
 
 def _scenarios() -> list[str]:
-    from kalpose_env.windows import SCENARIOS
+    from kalpose_env.scenarios import SCENARIOS
 
     return [s for s, sc in SCENARIOS.items() if sc.source != "linear-gaussian"]
 

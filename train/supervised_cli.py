@@ -89,7 +89,7 @@ def thread_count(text: str) -> int:
 
 
 def _scenarios() -> list[str]:
-    from kalpose_env.windows import SCENARIOS
+    from kalpose_env.scenarios import SCENARIOS
 
     return list(SCENARIOS)
 

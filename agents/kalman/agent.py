@@ -65,7 +65,7 @@ from agents.kalman.smoother import SmoothResult, rts_smooth
 from agents.kalman.spec import KFSpec, KFState
 from kalpose_env.geometry import POSE_DIM
 from kalpose_env.linear_gaussian import LinearGaussianModel
-from kalpose_env.windows import SCENARIOS
+from kalpose_env.scenarios import SCENARIOS
 
 
 class KalmanAgent(Agent):

@@ -43,7 +43,8 @@ from agents.kalman.robust_agent import training_windows
 from agents.kalman.robust_fit import fit_robust
 from agents.kalman.robust_model import KnownErrors, RobustModel, RobustSwitches, estimate_robust
 from kalpose_env.hidden_states import hidden_windows
-from kalpose_env.windows import SCENARIOS, WindowsDataset
+from kalpose_env.scenarios import SCENARIOS
+from kalpose_env.windows import WindowsDataset
 
 _FITS: dict[tuple[Any, ...], RobustModel] = {}
 

@@ -16,7 +16,7 @@ from agents.rl_tuned.tuner import OBS_CLIP, OBS_DIM, NoiseTuner, Probe, TunerCon
 from kalpose_env.env import KalPoseEnv, ObsType
 from kalpose_env.geometry import POSE_DIM
 from kalpose_env.metrics import check_reward, frame_reward
-from kalpose_env.windows import SCENARIOS
+from kalpose_env.scenarios import SCENARIOS
 
 TuningObs = npt.NDArray[np.float32]
 
@@ -95,7 +95,7 @@ class KalPoseTuningEnv(gym.Env[TuningObs, npt.NDArray[np.float32]]):
                    sampling="random", action_scale=2.0, flip_gate=False)
     ```
 
-    * ``scenario``: a key of :data:`kalpose_env.windows.SCENARIOS` (source, detector, base KF).
+    * ``scenario``: a key of :data:`kalpose_env.scenarios.SCENARIOS` (source, detector, base KF).
     * ``base_spec``: a :class:`~agents.kalman.KFSpec` to use instead of ``kf-cv-tuned``'s.
     * ``action_scale``, ``flip_gate``: the :class:`~agents.rl_tuned.tuner.TunerConfig`.
     * ``relative_reward``: reward relative to the base filter (see Rewards).

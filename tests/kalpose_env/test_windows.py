@@ -7,13 +7,7 @@ import pytest
 
 from kalpose_env.detectors import GaussianDetector
 from kalpose_env.tracks import Track, split_at_gaps
-from kalpose_env.windows import (
-    WindowsConfig,
-    build_windows,
-    cut_windows,
-    mean_substitute,
-    split_sequences,
-)
+from kalpose_env.windows import WindowsConfig, build_windows, cut_windows, mean_substitute
 
 
 def _track(n: int, start: int = 0, tid: int = 0) -> Track:
@@ -96,12 +90,6 @@ def test_bad_names_list_valid_ones() -> None:
         cut_windows([_track(5)], GaussianDetector().detect([_track(5)], 0), 0, 1, WindowsConfig())
     with pytest.raises(ValueError, match="empty"):
         cut_windows([_track(5)], GaussianDetector().detect([_track(5)], 0), 20, 1, WindowsConfig())
-
-
-def test_split_sequences_qd3dt() -> None:
-    assert split_sequences("subval") == [1, 4, 11, 12, 13, 14, 15, 18]
-    assert len(split_sequences("subtrain")) == 13
-    assert split_sequences("all") == list(range(21))
 
 
 def test_unknown_options_raise_type_error_naming_them() -> None:

@@ -12,15 +12,14 @@ import pytest
 
 from agents import make_agent
 from kalpose_env.metrics import evaluate
-from kalpose_env.windows import (
+from kalpose_env.scenarios import (
     POINTRCNN_HELDOUT,
     POINTRCNN_TRAIN,
     SCENARIOS,
     SUBVAL_SEQUENCES,
-    build_windows,
     scenario_sequences,
-    scenario_windows,
 )
+from kalpose_env.windows import build_windows, scenario_windows
 from train.cli import main
 
 POINTRCNN = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "detections" / "pointrcnn"

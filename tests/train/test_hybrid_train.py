@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 
 from agents import make_agent
-from kalpose_env.windows import scenario_sequences, scenario_windows
+from kalpose_env.scenarios import scenario_sequences
+from kalpose_env.windows import scenario_windows
 from train.cli import main
 from train.hybrid import HybridTrainConfig, split_sequences
 

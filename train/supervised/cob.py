@@ -33,7 +33,8 @@ from torch import Tensor
 
 from agents.deepkalpose import CobConfig, DeepKalPoseAgent, LearnedCOB, save_cob
 from agents.edlkf import load_edlkf
-from kalpose_env.windows import SCENARIOS, WindowsDataset
+from kalpose_env.scenarios import SCENARIOS
+from kalpose_env.windows import WindowsDataset
 from train.supervised.config import COB_ROLE, TrainArgs, role_seed
 from train.supervised.data import fresh_training_windows, training_loss
 from train.supervised.ddp import distributed

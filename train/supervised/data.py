@@ -25,7 +25,8 @@ from torch import Tensor
 from torch.utils.data import DistributedSampler
 
 from agents.edlkf import paper_loss, pose_diff
-from kalpose_env.windows import WindowsDataset, scenario_sequences, scenario_windows
+from kalpose_env.scenarios import scenario_sequences
+from kalpose_env.windows import WindowsDataset, scenario_windows
 from train.supervised.config import TrainArgs
 
 
