@@ -33,7 +33,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 from kalpose_env.ego import poses_to_world
 from kalpose_env.geometry import DT, wrap_angle
 from kalpose_env.kitti import load_kitti_tracks
-from kalpose_env.windows import kitti_root
+from kalpose_env.paths import kitti_root
 
 FloatArray = npt.NDArray[np.float64]
 WINDOW = 20

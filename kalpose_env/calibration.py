@@ -2,7 +2,7 @@
 
 ``calibration_table(tracks, detector, seed)`` measures a detector model on ground-truth tracks
 and bins the result by ground-truth depth exactly like the real table of
-``shared/data/mono_detector_stats.md`` (:data:`REAL_TABLE`): per bin the number of GT car
+``data/mono_detector_stats.md`` (:data:`REAL_TABLE`): per bin the number of GT car
 frames, recall (all cars and visible cars), and the error statistics of the detected frames.
 ``compare_to_target`` applies the calibration targets of the ``mono`` issue:
 
@@ -71,7 +71,7 @@ def _real_row(values: Sequence[Any]) -> dict[str, Any]:
 
 
 #: The real table: MonoDLE on 1641 KITTI tracking frames, matched to GT Car by 2D IoU >= 0.5.
-#: Source: ``shared/data/mono_detector_stats.md`` (figures copied verbatim).
+#: Source: ``data/mono_detector_stats.md`` (figures copied verbatim).
 REAL_TABLE: Final[tuple[dict[str, Any], ...]] = (
     _real_row(["0–10 m", 855, 0.43, 0.96, 369, 0.10, 0.04, 0.24, 0.09, 0.44, 0.65, 0.029, 1.6, 0.038]),
     _real_row(["10–20 m", 1588, 0.87, 0.98, 1375, 0.11, 0.05, 0.40, 0.02, 0.84, 1.16, 0.027, 1.5, 0.037]),
@@ -215,7 +215,7 @@ def format_calibration(sim: Sequence[dict[str, Any]], real: Sequence[dict[str, A
     real_by_bin = {r["bin"]: r for r in real}
     keys = list(COLUMNS)
     lines = [
-        "Simulated / real per GT depth bin (real: shared/data/mono_detector_stats.md)",
+        "Simulated / real per GT depth bin (real: data/mono_detector_stats.md)",
         "",
         "| " + " | ".join(COLUMNS[k] for k in keys) + " |",
         "|" + "---|" * len(keys),
@@ -251,8 +251,8 @@ def load_source_tracks(source: str, seed: int, kitti_root: str | Path | None = N
     """Ground-truth tracks for calibration: all 21 KITTI sequences, or the 21 synthetic scenes."""
     if source == "kitti":
         from kalpose_env.kitti import load_kitti_tracks
+        from kalpose_env.paths import kitti_root as resolve_root
         from kalpose_env.scenarios import N_SEQUENCES
-        from kalpose_env.windows import kitti_root as resolve_root
 
         return load_kitti_tracks(resolve_root(kitti_root), range(N_SEQUENCES))
     if source == "synthetic":
@@ -270,14 +270,14 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
         prog="kalpose calibrate",
         description="Compare the mono detector model with real monocular detector errors "
-        "(shared/data/mono_detector_stats.md), per GT depth bin.",
+        "(data/mono_detector_stats.md), per GT depth bin.",
     )
     parser.add_argument("--source", choices=("kitti", "synthetic"), default="kitti")
     parser.add_argument("--seed", type=int, default=0, help="detector (and scene) seed")
     parser.add_argument(
         "--kitti-root",
         default=None,
-        help="KITTI tracking root (default: $KALPOSE_KITTI_ROOT or ../shared/data/kitti_tracking)",
+        help="KITTI tracking root (default: $KALPOSE_KITTI_ROOT or data/kitti_tracking)",
     )
     parser.add_argument("--strict", action="store_true", help="exit with status 1 when a target fails")
     args = parser.parse_args(argv)

@@ -153,7 +153,7 @@ class MonoHidden:
 class MonoDetector:
     r"""A monocular (image-based) 3D car detector, calibrated to real MonoDLE errors on KITTI.
 
-    The defaults reproduce ``shared/data/mono_detector_stats.md`` on the 581 KITTI tracking Car
+    The defaults reproduce ``data/mono_detector_stats.md`` on the 581 KITTI tracking Car
     tracks (``kalpose calibrate`` / :mod:`kalpose_env.calibration` prints the comparison). For
     frame ``t`` of a track with ground truth ``(x, y, z, θ)``, box height ``h``, occlusion level
     ``o`` and truncation ``τ``, with ``f(z)`` a profile piecewise linear over

@@ -21,6 +21,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Final
 
+from kalpose_env.paths import data_path
+
 SPLITS: Final[tuple[str, ...]] = ("subtrain", "subval", "all")
 #: Sequences of the qd-3dt ``subval`` split (KITTI tracking training set); also used by
 #: the synthetic source, whose 21 scenes mirror KITTI's 21 sequences.
@@ -67,15 +69,16 @@ class Scenario:
         return (*own, *(s for s in SPLITS if s not in own))
 
     def default_detections(self) -> Path | None:
-        """The default detections directory, resolved against the repository root (None: none)."""
+        """The default detections directory inside the data folder (:func:`kalpose_env.paths.data_root`;
+        None: none)."""
         if self.detections is None:
             return None
-        return (Path(__file__).resolve().parent.parent / self.detections).resolve()
+        return data_path(*self.detections.split("/"))
 
 
 #: Default directory of the ``kitti-pointrcnn`` scenario: real PointRCNN (LiDAR) Car detections of
-#: the 13 qd-3dt subtrain sequences (``../shared/data/detections/README.md``).
-POINTRCNN_DETECTIONS: Final[str] = "../shared/data/detections/pointrcnn"
+#: the 13 qd-3dt subtrain sequences (``data/detections/README.md``), relative to the data folder.
+POINTRCNN_DETECTIONS: Final[str] = "detections/pointrcnn"
 #: The kitti-pointrcnn sequences held out for evaluation (its default split ``heldout``): never
 #: trained, fitted or validated on. The other 9 of the 13 files are its ``subtrain`` split.
 POINTRCNN_HELDOUT: Final[tuple[int, ...]] = (5, 7, 10, 19)

@@ -43,6 +43,7 @@ from kalpose_env.detectors import Detector, GaussianDetector
 from kalpose_env.ego import identity_poses
 from kalpose_env.geometry import Z
 from kalpose_env.linear_gaussian import LinearGaussianModel, linear_gaussian_tracks
+from kalpose_env.paths import kitti_root
 from kalpose_env.scenarios import (
     N_SEQUENCES,
     SCENARIOS,
@@ -57,8 +58,6 @@ FloatArray = npt.NDArray[np.float64]
 
 SOURCES: Final[tuple[str, ...]] = ("synthetic", "linear-gaussian", "kitti")
 DETECTORS: Final[tuple[str, ...]] = ("gaussian", "mono", "file")
-DEFAULT_KITTI_ROOT: Final[str] = "../shared/data/kitti_tracking"
-KITTI_ROOT_ENV: Final[str] = "KALPOSE_KITTI_ROOT"
 #: The keyword options :func:`build_windows` understands (anything else is a TypeError: a typo such
 #: as ``spilt=`` or ``sequnces=`` must not silently give the default windows).
 BUILD_OPTIONS: Final[tuple[str, ...]] = (
@@ -111,18 +110,6 @@ def check_sequences(source: str, sequences: Any) -> list[int] | None:
     if not out:
         raise ValueError("sequences is empty: give at least one sequence index, or none to use the split")
     return out
-
-
-def kitti_root(root: str | os.PathLike[str] | None = None) -> Path:
-    """Resolve the KITTI tracking root: argument, else ``$KALPOSE_KITTI_ROOT``, else the default
-    ``../shared/data/kitti_tracking`` relative to the repository root (the folder holding
-    ``kalpose_env/``), so the default works from any working directory."""
-    if root is not None:
-        return Path(root)
-    env = os.environ.get(KITTI_ROOT_ENV)
-    if env:
-        return Path(env)
-    return (Path(__file__).resolve().parent.parent / DEFAULT_KITTI_ROOT).resolve()
 
 
 @dataclass(frozen=True)

@@ -20,12 +20,14 @@ try:
 except ImportError:  # pragma: no cover - torch is a hard dependency
     pass
 
-KITTI_ROOT = ROOT.parent / "shared" / "data" / "kitti_tracking"
-
 
 @pytest.fixture(scope="session")
 def kitti_root() -> Path:
-    root = Path(os.environ.get("KALPOSE_KITTI_ROOT", KITTI_ROOT))
+    """The KITTI tracking root the package resolves (the repository's ``data/kitti_tracking`` unless
+    ``$KALPOSE_KITTI_ROOT`` / ``$KALPOSE_DATA`` point elsewhere)."""
+    from kalpose_env.paths import kitti_root as resolve
+
+    root = resolve()
     if not (root / "label_02").is_dir():
         pytest.fail(f"KITTI labels needed by the tests are missing at {root}")
     return root

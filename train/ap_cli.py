@@ -2,7 +2,7 @@
 
     kalpose ap --detections DET [--gt GT] [--sequences 6 8 | --split subval] [--json OUT]
 
-``GT`` is a KITTI tracking root (default: the KITTI root of :func:`kalpose_env.windows.kitti_root`) or a
+``GT`` is a KITTI tracking root (default: the KITTI root of :func:`kalpose_env.paths.kitti_root`) or a
 folder of object-format label files; ``DET`` the matching detections (tracking result files
 ``NNNN.txt``, or object-format files). The table shows AP_2D, AP_BEV and AP_3D at IoU 0.7 and 0.5,
 easy / moderate / hard, R40 and R11; ``--json`` writes ``{"R40": {"3d@0.7": [e, m, h], ...}, "R11":
@@ -18,8 +18,8 @@ from pathlib import Path
 from typing import Any
 
 from kalpose_env.kitti_ap import DIFFICULTIES, PROTOCOLS, APResult, evaluate_kitti_ap
+from kalpose_env.paths import kitti_root
 from kalpose_env.scenarios import SPLITS, split_sequences
-from kalpose_env.windows import kitti_root
 from train.cli_args import non_negative_int, output_file
 
 _METRIC_NAMES = {"2d": "AP_2D", "bev": "AP_BEV", "3d": "AP_3D"}
@@ -40,7 +40,7 @@ def add_ap_parser(subparsers: Any) -> argparse.ArgumentParser:
         type=Path,
         default=None,
         help="KITTI tracking root (with label_02/) or folder of object-format label files "
-        "(default: the KITTI root, $KALPOSE_KITTI_ROOT or ../shared/data/kitti_tracking)",
+        "(default: the KITTI root, $KALPOSE_KITTI_ROOT or data/kitti_tracking)",
     )
     p.add_argument(
         "--detections", type=Path, required=True, help="folder of tracking result or object-format files"

@@ -40,9 +40,9 @@ from kalpose_env.detection_files import sequence_files
 from kalpose_env.geometry import Z
 from kalpose_env.kitti_ap import DIFFICULTIES, PROTOCOLS, evaluate_kitti_ap
 from kalpose_env.linking import LINK_PRESETS
+from kalpose_env.paths import kitti_root
 from kalpose_env.scenarios import SCENARIOS, scenario_detections, scenario_sequences
 from kalpose_env.simulated_detections import write_mono_detections
-from kalpose_env.windows import kitti_root
 from train.smooth import SmoothSettings, smooth_directory
 
 logger = logging.getLogger(__name__)

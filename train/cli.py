@@ -298,7 +298,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     c.add_argument("--seed", type=non_negative_int, default=0, help="data (scene and detector) seed")
     c.add_argument(
-        "--kitti-root", default=None, help="KITTI tracking root; default: $KALPOSE_KITTI_ROOT or ../shared"
+        "--kitti-root",
+        default=None,
+        help="KITTI tracking root; default: $KALPOSE_KITTI_ROOT or data/kitti_tracking",
     )
     c.add_argument("--json", type=output_file, default=None, help="write the results JSON to this file")
     c.add_argument(

@@ -15,9 +15,9 @@ from __future__ import annotations
 import argparse
 from typing import Any
 
+from kalpose_env.paths import kitti_root
 from kalpose_env.scenarios import SPLITS, split_sequences
 from kalpose_env.simulated_detections import MonoFileModel, write_mono_detections
-from kalpose_env.windows import kitti_root
 from train.cli_args import non_negative_float, non_negative_int, output_dir
 
 

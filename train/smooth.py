@@ -307,7 +307,7 @@ def smooth_directory(
     if world and ego_poses is None:
         raise ValueError(
             "a world-frame agent needs the ego poses: pass --ego-poses DIR "
-            "(e.g. ../shared/data/kitti_tracking/ego_poses) or filter in the camera frame"
+            "(e.g. data/kitti_tracking/ego_poses) or filter in the camera frame"
         )
     total = SmoothStats()
     for seq, path in files.items():

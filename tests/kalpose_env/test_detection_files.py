@@ -3,7 +3,6 @@ written lines parse back to the same numbers."""
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import numpy as np
@@ -20,10 +19,9 @@ from kalpose_env.detection_files import (
     write_text,
 )
 from kalpose_env.kitti import KittiObjects, parse_kitti_file
+from kalpose_env.paths import data_root
 
-DATA = Path(
-    os.environ.get("KALPOSE_SHARED_DATA", Path(__file__).resolve().parents[2].parent / "shared" / "data")
-)
+DATA = data_root()
 POINTRCNN = DATA / "detections" / "pointrcnn"
 
 ODD = (

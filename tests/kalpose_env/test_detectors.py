@@ -151,7 +151,7 @@ def test_mono_constructor_validates_and_accepts_lists() -> None:
 
 
 # ---------------------------------------------------------------------------------------------
-# calibration against shared/data/mono_detector_stats.md (the real assertion of the model)
+# calibration against data/mono_detector_stats.md (the real assertion of the model)
 
 
 @pytest.mark.parametrize("seed", [0, 1])

@@ -55,7 +55,7 @@ def test_windows_are_bit_identical_to_before(source: str, kitti_ds: WindowsDatas
 
 def test_states_come_from_the_same_draws_as_the_measurements(kitti_ds: WindowsDataset) -> None:
     from kalpose_env.kitti import load_kitti_tracks
-    from kalpose_env.windows import kitti_root
+    from kalpose_env.paths import kitti_root
 
     det = MonoDetector()
     for tr in load_kitti_tracks(kitti_root(), [4])[:5]:

@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import time
 from pathlib import Path
 
@@ -16,13 +15,12 @@ from kalpose_env.ap_inputs import load_eval_set, load_object_dirs
 from kalpose_env.boxes import bev_iou, image_iou, iou3d
 from kalpose_env.kitti import KittiFormatError
 from kalpose_env.kitti_ap import RESULT_KEYS, evaluate, evaluate_kitti_ap, get_thresholds
+from kalpose_env.paths import data_root, kitti_root
 
-DATA = Path(
-    os.environ.get("KALPOSE_SHARED_DATA", Path(__file__).resolve().parents[2].parent / "shared" / "data")
-)
+DATA = data_root()
 AP_REF = DATA / "ap_reference"
 POINTRCNN = DATA / "detections" / "pointrcnn"
-KITTI = Path(os.environ.get("KALPOSE_KITTI_ROOT", DATA / "kitti_tracking"))
+KITTI = kitti_root()
 TOL = 0.01  # AP points
 
 

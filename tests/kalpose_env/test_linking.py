@@ -10,6 +10,7 @@ import pytest
 
 from kalpose_env.kitti import KittiFormatError, KittiObjects, parse_kitti_file
 from kalpose_env.linking import LINK_PRESETS, LinkSettings, associate, link_ids, link_tracks
+from kalpose_env.paths import data_root
 
 #: Label sequences whose every Car track piece the association recovers exactly. Over all 21
 #: sequences 577 of the 581 pieces are recovered; 4 pieces of sequences 0004, 0014 and 0018 are
@@ -88,11 +89,7 @@ def test_file_ids_win_and_new_ids_do_not_collide() -> None:
 
 
 def test_lidar_gates_are_tighter() -> None:
-    import os
-
-    data = Path(
-        os.environ.get("KALPOSE_SHARED_DATA", Path(__file__).resolve().parents[2].parent / "shared" / "data")
-    )
+    data = data_root()
     det = parse_kitti_file(data / "detections" / "pointrcnn" / "0005.txt", with_score=True)
     mono = link_tracks(det, 5, LINK_PRESETS["mono"])
     lidar = link_tracks(det, 5, LINK_PRESETS["lidar"])

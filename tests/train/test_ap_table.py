@@ -4,7 +4,6 @@
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 
 import pytest
@@ -12,15 +11,14 @@ import pytest
 from agents import make_agent
 from kalpose_env.kitti_ap import evaluate_kitti_ap
 from kalpose_env.linking import LINK_PRESETS
+from kalpose_env.paths import data_root
 from kalpose_env.simulated_detections import write_mono_detections
 from kalpose_env.windows import build_windows
 from train.ap_table import format_ap_section, link_preset
 from train.evaluate import CompareArgs, run_full_report
 from train.smooth import SmoothSettings, smooth_directory
 
-DATA = Path(
-    os.environ.get("KALPOSE_SHARED_DATA", Path(__file__).resolve().parents[2].parent / "shared" / "data")
-)
+DATA = data_root()
 POINTRCNN = DATA / "detections" / "pointrcnn"
 
 

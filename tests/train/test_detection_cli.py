@@ -7,6 +7,7 @@ from pathlib import Path
 
 import pytest
 
+from kalpose_env.paths import data_path
 from kalpose_env.simulated_detections import write_mono_detections
 from train.cli import main
 
@@ -25,7 +26,7 @@ def test_detect_smooth_ap_end_to_end(tmp_path: Path, capsys: pytest.CaptureFixtu
     import json
 
     from kalpose_env.kitti_ap import evaluate_kitti_ap
-    from kalpose_env.windows import kitti_root
+    from kalpose_env.paths import kitti_root
 
     det, sm = tmp_path / "det", tmp_path / "sm"
     assert main(["detect", "--out", str(det), "--sequences", "4", "18"]) == 0
@@ -55,7 +56,7 @@ def test_detection_directory_mistakes(tmp_path: Path, capsys: pytest.CaptureFixt
     assert "not found" in capsys.readouterr().err
     assert main(["ap", "--detections", str(empty)]) == 2
     assert "no sequence has both" in capsys.readouterr().err
-    pointrcnn = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "detections" / "pointrcnn"
+    pointrcnn = data_path("detections", "pointrcnn")
     args = ["--detections", str(pointrcnn), "--sequences", "1"]
     assert main(["smooth", *args, "--agent", "raw", "--out", out]) == 2
     assert "sequence(s) 0001" in capsys.readouterr().err.replace("\n", "")

@@ -12,6 +12,7 @@ import pytest
 
 from agents import make_agent
 from kalpose_env.metrics import evaluate
+from kalpose_env.paths import data_path
 from kalpose_env.scenarios import (
     POINTRCNN_HELDOUT,
     POINTRCNN_TRAIN,
@@ -22,7 +23,7 @@ from kalpose_env.scenarios import (
 from kalpose_env.windows import build_windows, scenario_windows
 from train.cli import main
 
-POINTRCNN = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "detections" / "pointrcnn"
+POINTRCNN = data_path("detections", "pointrcnn")
 
 
 def labels_as_results(kitti_root: Path, out: Path, sequences: list[int], shift: float = 0.0) -> Path:

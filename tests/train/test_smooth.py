@@ -3,7 +3,6 @@ smoothed files scored through the windows path give compare's estimates."""
 
 from __future__ import annotations
 
-import os
 import re
 from pathlib import Path
 
@@ -18,6 +17,7 @@ from kalpose_env.detectors import MonoDetector
 from kalpose_env.kitti import load_kitti_tracks, parse_kitti_file
 from kalpose_env.linking import LinkedTrack
 from kalpose_env.metrics import evaluate
+from kalpose_env.paths import data_root
 from kalpose_env.simulated_detections import MonoFileModel, write_mono_detections
 from kalpose_env.windows import build_windows
 from train.smooth import (
@@ -29,9 +29,7 @@ from train.smooth import (
     takes_whole_tracks,
 )
 
-DATA = Path(
-    os.environ.get("KALPOSE_SHARED_DATA", Path(__file__).resolve().parents[2].parent / "shared" / "data")
-)
+DATA = data_root()
 POINTRCNN = DATA / "detections" / "pointrcnn"
 REPLACED = {*POSE_FIELDS, ALPHA_FIELD}
 

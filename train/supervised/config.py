@@ -154,7 +154,7 @@ class TrainArgs:
     """Validate on the windows of these sequences, held out of training (default: on
     ``val_fraction`` of the training tracks)."""
     kitti_root: str | None = None
-    """KITTI tracking root (labels; default ``../shared/data/kitti_tracking``)."""
+    """KITTI tracking root (labels; default ``$KALPOSE_KITTI_ROOT`` or ``data/kitti_tracking``)."""
     loss_frames: str = "all"
     """Frames the loss averages over: ``all`` (paper: every frame of the window, missed ones
     included) or ``detected`` (the frames the detector saw: what the paper's protocol scores)."""
