@@ -17,17 +17,24 @@ the estimates moved back into each frame's camera.
 
 from __future__ import annotations
 
+import weakref
+from typing import Final, Literal
+
 import numpy as np
 import numpy.typing as npt
 
 from agents.inputs import check_windows
 from agents.kalman.filter import kf_filter
+from agents.kalman.peraxis import AxisBlocks, axis_blocks, axis_estimate
 from agents.kalman.smoother import rts_smooth
 from agents.kalman.spec import KFSpec
 from kalpose_env.ego import poses_to_camera, poses_to_world, relative_to_first
 
 FloatArray = npt.NDArray[np.float64]
 BoolArray = npt.NDArray[np.bool_]
+Engine = Literal["auto", "dense"]
+ENGINES: Final[tuple[str, ...]] = ("auto", "dense")
+_BLOCKS: weakref.WeakKeyDictionary[KFSpec, AxisBlocks | None] = weakref.WeakKeyDictionary()
 
 
 def estimate_poses(
@@ -37,10 +44,30 @@ def estimate_poses(
     *,
     smoother: bool = False,
     T_filter_cam: npt.ArrayLike | None = None,
+    engine: Engine = "auto",
 ) -> FloatArray:
     """Poses (N, T, m) of the filter (``smoother=False``) or the RTS smoother over windows
     ``meas`` (N, T, m), ``detected`` (N, T) (module docstring), in the frame of ``meas``
-    (``T_filter_cam``: the camera poses in that frame, :func:`~agents.kalman.filter.kf_filter`)."""
+    (``T_filter_cam``: the camera poses in that frame, :func:`~agents.kalman.filter.kf_filter`).
+
+    ``engine="auto"`` runs the exact per-axis filter (:mod:`agents.kalman.peraxis`) whenever the
+    spec splits per axis and no ``T_filter_cam`` is given (the world frame's rotated R couples
+    the axes), the dense (d, d) one otherwise; ``"dense"`` always runs the dense one (the
+    reference the per-axis path is tested against, to 1e-10)."""
+    if engine not in ENGINES:
+        raise ValueError(f"unknown engine {engine!r}; valid: {', '.join(ENGINES)}")
+    blocks = spec_blocks(spec) if engine == "auto" else None
+    offset = None
+    if blocks is not None and T_filter_cam is not None:
+        offset = translation_only_offset(T_filter_cam, np.shape(meas)[:2])
+        if offset is None:
+            blocks = None  # a turning camera: R_f = J R Jᵀ couples x, y and z (dense path)
+    if blocks is not None:
+        z, valid = check_windows(meas, detected, spec.meas_dim)
+        pose, started = axis_estimate(spec, blocks, z, valid, smoother=smoother, depth_offset=offset)
+        if smoother:
+            started = np.repeat(np.any(started, axis=1, keepdims=True), started.shape[1], axis=1)
+        return backfill(pose, started, pose_fallback(spec))
     r = kf_filter(meas, detected, spec, T_filter_cam=T_filter_cam)
     fb = pose_fallback(spec)
     if smoother:
@@ -70,11 +97,42 @@ def estimate_poses_world(
     return est
 
 
+def translation_only_offset(T_filter_cam: npt.ArrayLike, shape: tuple[int, ...]) -> FloatArray | None:
+    """The camera depth offset (N, T) of a filter frame that is the camera's translated, or None.
+
+    When every camera pose in the filter's frame has the identity rotation, ``J = I`` (R is not
+    rotated) and the camera depth of a filter-frame position is ``z − t_z``: the per-axis filter
+    applies exactly with that offset. Any rotation (or a shape that is not (N, T, 4, 4)) → None.
+    """
+    T = np.asarray(T_filter_cam, dtype=np.float64)
+    if T.shape != (*shape, 4, 4) or not np.all(np.isfinite(T)):
+        return None
+    if not np.array_equal(T[..., :3, :3], np.broadcast_to(np.eye(3), (*shape, 3, 3))):
+        return None
+    return np.asarray(-T[..., 2, 3])
+
+
+def spec_blocks(spec: KFSpec) -> AxisBlocks | None:
+    """The per-axis blocks of ``spec`` (:func:`agents.kalman.peraxis.axis_blocks`), computed once
+    per spec object (a spec is immutable) and forgotten with it."""
+    try:
+        return _BLOCKS[spec]
+    except KeyError:
+        blocks = axis_blocks(spec)
+        _BLOCKS[spec] = blocks
+        return blocks
+
+
 def backfill_poses(x: FloatArray, started: BoolArray, spec: KFSpec, fallback: FloatArray) -> FloatArray:
     """Poses (N, T, m) from filtered states, frames before a track starts given the pose at its
     first estimated frame (= the first valid measurement for a measurement-initialised track);
     windows with no valid measurement at all get ``fallback`` (m,)."""
-    pose = spec.pose(np.where(started[..., None], x, 0.0))
+    return backfill(spec.pose(np.where(started[..., None], x, 0.0)), started, fallback)
+
+
+def backfill(pose: FloatArray, started: BoolArray, fallback: FloatArray) -> FloatArray:
+    """:func:`backfill_poses` on poses (N, T, m) already taken from the states."""
+    pose = np.where(started[..., None], pose, 0.0)
     n, t = started.shape
     any_st = started.any(axis=1)
     first = np.argmax(started, axis=1)
