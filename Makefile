@@ -5,7 +5,7 @@ BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 export OMP_NUM_THREADS ?= 1
 
-.PHONY: install test lint pytest demo bench clean
+.PHONY: install test lint pytest demo bench check-docs clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -20,8 +20,9 @@ lint: $(STAMP)
 	$(BIN)/ruff format --check .
 	$(BIN)/mypy kalpose_env agents train
 
+# Two workers (pytest-xdist); the docs-table regeneration is its own target, check-docs.
 pytest: $(STAMP)
-	$(BIN)/pytest
+	$(BIN)/pytest -n 2 -m 'not docs' --durations=10
 
 test: lint pytest
 
@@ -30,6 +31,10 @@ demo: $(STAMP)
 
 bench: $(STAMP)
 	$(BIN)/python benchmarks/bench.py --out runs/bench/bench.json
+
+# Reruns the command of every results table in README.md and docs/*.md (slow, ~15 CPU-minutes).
+check-docs: $(STAMP)
+	$(BIN)/pytest -m docs tests/test_docs_results.py
 
 clean:
 	rm -rf runs/demo runs/bench .pytest_cache .mypy_cache .ruff_cache

@@ -23,12 +23,14 @@ A ``step`` outside ``[0, T - 1]`` or not an integer is refused (:func:`observati
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from typing import Any, Final, Literal, Protocol, runtime_checkable
 
 import numpy as np
 import numpy.typing as npt
 
+from kalpose_env.checks import check_bool, check_instance, check_int, check_name, check_path, check_pose_array
 from kalpose_env.ego import check_frame
 from kalpose_env.windows import WindowsDataset
 
@@ -121,8 +123,98 @@ def batch_observation(
     return window, mask, step, single
 
 
+def check_estimate_input(ds: Any, direction: Any, *, optional_direction: bool = False) -> None:
+    """What :meth:`Agent.estimate` is given: a :class:`~kalpose_env.windows.WindowsDataset` and a
+    direction (``forward`` / ``backward``; None where the agent has its own default).
+
+    Raises:
+        TypeError: ``ds`` is not a windows dataset (``estimate("foo")``), naming ``ds``.
+        ValueError: an unknown ``direction``.
+    """
+    check_instance("ds", ds, WindowsDataset, "WindowsDataset (kalpose_env.windows.build_windows)")
+    if direction is None and optional_direction:
+        return
+    check_name("direction", direction, ("forward", "backward"))
+
+
+def check_observation(observation: Any, *, arrays: bool = False) -> None:
+    """What :meth:`Agent.predict` is given: a KalPose-v0 observation (a dict holding ``window`` or
+    ``measurement``), whose entries are real, finite numbers, ``window`` / ``measurement`` with 4
+    entries on the last axis. ``arrays=True``: a plain numeric array is accepted too (the RL
+    tuners' own observation vectors).
+
+    Raises:
+        TypeError: not a dict (``predict(np.zeros(4))``), or an entry that is not numbers, naming
+            ``observation`` and the key.
+        ValueError: a missing key, a wrong last axis or a NaN / inf entry.
+    """
+    if not isinstance(observation, Mapping):
+        if arrays and not isinstance(observation, str | bytes):
+            check_pose_array("observation", observation, ndim=np.ndim(observation))
+            return
+        raise TypeError(
+            "observation must be a KalPose-v0 observation dict (keys measurement, detected, window, "
+            f"window_mask, step, direction), got {type(observation).__name__}"
+        )
+    if OBS_WINDOW not in observation and OBS_MEASUREMENT not in observation:
+        raise ValueError(
+            f"observation has neither {OBS_WINDOW!r} nor {OBS_MEASUREMENT!r} (keys: "
+            f"{', '.join(map(str, observation)) or 'none'}): not a KalPose-v0 observation"
+        )
+    for key in (OBS_WINDOW, OBS_MEASUREMENT, OBS_WINDOW_MASK, OBS_DETECTED, OBS_STEP, OBS_DIRECTION):
+        if key in observation:
+            value = observation[key]
+            # the step's own check (observation_steps) says more than "not finite"
+            arr = check_pose_array(
+                f"observation[{key!r}]", value, ndim=np.ndim(value), allow_nan=key == OBS_STEP
+            )
+            if key in (OBS_WINDOW, OBS_MEASUREMENT) and (arr.ndim == 0 or arr.shape[-1] != 4):
+                raise ValueError(
+                    f"observation[{key!r}] must have 4 entries [x, y, z, yaw] on its last axis, "
+                    f"got shape {arr.shape}"
+                )
+
+
+def _checked_estimate(method: Callable[..., Any]) -> Callable[..., Any]:
+    @functools.wraps(method)
+    def estimate(self: Agent, ds: Any, direction: Any = None, *args: Any, **kwargs: Any) -> Any:
+        check_estimate_input(ds, direction, optional_direction=True)
+        if direction is None:
+            return method(self, ds, *args, **kwargs)
+        return method(self, ds, direction, *args, **kwargs)
+
+    estimate._kalpose_checked = True  # type: ignore[attr-defined]
+    return estimate
+
+
+def _checked_predict(method: Callable[..., Any]) -> Callable[..., Any]:
+    @functools.wraps(method)
+    def predict(self: Agent, observation: Any, *args: Any, **kwargs: Any) -> Any:
+        check_observation(observation, arrays=self.array_observations)
+        return method(self, observation, *args, **kwargs)
+
+    predict._kalpose_checked = True  # type: ignore[attr-defined]
+    return predict
+
+
 class Agent:
-    """Base class: subclasses implement :meth:`estimate_arrays` (and may override predict)."""
+    """Base class: subclasses implement :meth:`estimate_arrays` (and may override predict).
+
+    Every :meth:`estimate` and :meth:`predict` — this class's and any subclass's override — checks
+    its input first (:func:`check_estimate_input`, :func:`check_observation`): ``estimate("foo")``
+    or ``predict(np.zeros(4))`` raise a ``TypeError`` that names the argument instead of failing
+    inside numpy or torch.
+    """
+
+    #: Whether :meth:`predict` also takes a plain numeric array (the RL tuners' observation vector).
+    array_observations: bool = False
+
+    def __init_subclass__(cls, **kwargs: Any) -> None:
+        super().__init_subclass__(**kwargs)
+        for name, wrap in (("estimate", _checked_estimate), ("predict", _checked_predict)):
+            method = cls.__dict__.get(name)
+            if method is not None and not getattr(method, "_kalpose_checked", False):
+                setattr(cls, name, wrap(method))
 
     name: str = "agent"
     #: The frame the agent filters in: ``"camera"``, or ``"world"`` (:mod:`agents.frame`).
@@ -149,6 +241,7 @@ class Agent:
         ``direction="backward"`` feeds the time-reversed windows (the paper's S^b) and flips
         the result back, so the output always lines up with ``ds.gt``.
         """
+        check_estimate_input(ds, direction)
         if direction == "forward":
             return self.estimate_arrays(np.asarray(ds.meas), np.asarray(ds.detected))
         if direction == "backward":
@@ -200,6 +293,7 @@ class Agent:
         deterministic: bool = False,
     ) -> tuple[npt.NDArray[np.float32], Any]:
         """SB3-style one-step prediction from a KalPose-v0 observation (see the module doc)."""
+        check_observation(observation, arrays=self.array_observations)
         window, mask, step, single = batch_observation(observation)
         est = self.estimate_arrays(np.where(mask[..., None], window, 0.0), mask)
         action = est[np.arange(len(step)), step]
@@ -226,6 +320,128 @@ COMMON_KEYWORDS: Final[tuple[str, ...]] = (
 )
 
 
+#: Modules that register agents when imported but are imported only when first needed (they pull in
+#: torch, SB3 or torchrl): :func:`make_agent` of a name not registered yet, :func:`agent_names` and
+#: :func:`agent_keywords` import them all first. The torch-free agents (raw, the Kalman filters and
+#: smoothers, the robust ones) register eagerly, so a model-based ``kalpose smooth`` never loads torch.
+_LAZY_MODULES: list[str] = []
+
+
+def register_lazy_module(module: str) -> None:
+    """Import ``module`` (which registers agents) only when an agent not registered yet is asked for."""
+    if module not in _LAZY_MODULES:
+        _LAZY_MODULES.append(module)
+
+
+def load_lazy_agents() -> None:
+    """Import every module given to :func:`register_lazy_module` (each registers its agents)."""
+    import importlib
+
+    while _LAZY_MODULES:
+        importlib.import_module(_LAZY_MODULES[0])
+        _LAZY_MODULES.pop(0)
+
+
+def _optional(check: Callable[[str, Any], Any]) -> Callable[[str, Any], Any]:
+    """``check`` with None passed through (the keyword's "not given")."""
+
+    def run(key: str, value: Any) -> Any:
+        return None if value is None else check(key, value)
+
+    return run
+
+
+#: Scenario names besides :data:`~kalpose_env.scenarios.SCENARIOS` that :func:`make_agent` takes:
+#: the key under which a self-fit stores its noise (``agents.selffit.store.SCENARIO_KEY``).
+PSEUDO_SCENARIOS: Final[tuple[str, ...]] = ("self-fit",)
+
+
+def _scenario(key: str, value: Any) -> str:
+    from kalpose_env.scenarios import SCENARIOS
+
+    return check_name(key, value, (*SCENARIOS, *PSEUDO_SCENARIOS))
+
+
+def _windows(key: str, value: Any) -> Any:
+    return check_instance(key, value, WindowsDataset, "WindowsDataset (kalpose_env.windows.build_windows)")
+
+
+def _model(key: str, value: Any) -> Any:
+    from kalpose_env.linear_gaussian import LinearGaussianModel
+
+    return check_instance(
+        key, value, LinearGaussianModel, "LinearGaussianModel (the linear-gaussian source's)"
+    )
+
+
+def _existing(kind: str | None) -> Callable[[str, Any], Any]:
+    def run(key: str, value: Any) -> Any:
+        path = check_path(key, value)
+        if not path.exists() and kind is not None:
+            raise FileNotFoundError(
+                f"make_agent: {key}={str(path)!r} does not exist"
+                + (
+                    " (KF noise fits: make them with `kalpose fit-kf SCENARIO --out RUN`, then "
+                    "params_path=RUN/kf_tuned.json)"
+                    if key == "params_path"
+                    else " (a training run: `kalpose train --out RUN`, then checkpoint=RUN)"
+                    if key == "checkpoint"
+                    else ""
+                )
+            )
+        if kind == "file" and path.is_dir():
+            raise ValueError(f"make_agent: {key}={str(path)!r} is a folder; give the file")
+        if kind == "dir" and not path.is_dir():
+            raise ValueError(f"make_agent: {key}={str(path)!r} is a file; give the folder")
+        return path
+
+    return run
+
+
+def _str(key: str, value: Any) -> str:
+    return check_instance(key, value, str, "string")  # type: ignore[no-any-return]
+
+
+#: How :func:`make_agent` checks each keyword it knows (before the factory runs): types, ranges and
+#: existence, by :mod:`kalpose_env.checks`, so a bad value names its keyword. None is "not given".
+#: Keywords an agent registers that are not listed here are checked by the agent's own factory.
+KEYWORD_CHECKS: Final[dict[str, Callable[[str, Any], Any]]] = {
+    "scenario": _optional(_scenario),
+    "train": _optional(_windows),
+    "model": _optional(_model),
+    "seed": _optional(lambda k, v: check_int(k, v, low=0)),
+    "train_seed": _optional(lambda k, v: check_int(k, v, low=0)),
+    "checkpoint": _optional(_existing("any")),
+    "params_path": _optional(_existing("file")),
+    "model_dir": _optional(_existing("dir")),
+    "fit_cache": _optional(_existing(None)),
+    "wrap_yaw": _optional(check_bool),
+    "heading_flip": _optional(check_bool),
+    "depth_dependent": _optional(check_bool),
+    "flip_mode": _optional(_str),
+    "objective": _optional(_str),
+    "motion": _optional(_str),
+    "yaw_order": _optional(lambda k, v: check_int(k, v, low=0)),
+    "maxiter": _optional(lambda k, v: check_int(k, v, low=1)),
+    "max_windows": _optional(lambda k, v: check_int(k, v, low=1)),
+    "ar1": _optional(check_bool),
+    "heavy_tail": _optional(check_bool),
+    "tail_em": _optional(check_bool),
+    "prior_mix": _optional(check_bool),
+    "bias": _optional(check_bool),
+    "yaw_clean": _optional(check_bool),
+}
+
+
+def check_agent_keywords(kwargs: Mapping[str, Any]) -> None:
+    """Check every keyword of ``kwargs`` that :data:`KEYWORD_CHECKS` knows (TypeError / ValueError /
+    FileNotFoundError naming it)."""
+    for key, value in kwargs.items():
+        check = KEYWORD_CHECKS.get(key)
+        if check is not None:
+            check(key, value)
+
+
 def register_agent(name: str, factory: AgentFactory, keywords: Iterable[str] = ()) -> None:
     """Register ``factory(**kwargs) -> Agent`` under ``name`` (re-registering replaces it).
 
@@ -239,11 +455,14 @@ def register_agent(name: str, factory: AgentFactory, keywords: Iterable[str] = (
 
 def agent_keywords(name: str) -> tuple[str, ...]:
     """Every keyword argument :func:`make_agent` accepts for agent ``name``."""
+    if name not in _REGISTRY:
+        load_lazy_agents()
     return (*COMMON_KEYWORDS, *_KEYWORDS.get(name, ()))
 
 
 def agent_names() -> list[str]:
     """Registered agent names, sorted."""
+    load_lazy_agents()
     return sorted(_REGISTRY)
 
 
@@ -263,6 +482,8 @@ def make_agent(name: str, frame: str | None = None, **kwargs: Any) -> Agent:
     TypeError naming it.
     """
     if name not in _REGISTRY:
+        load_lazy_agents()
+    if name not in _REGISTRY:
         raise ValueError(f"unknown agent {name!r}; valid agents: {', '.join(agent_names())}")
     allowed = agent_keywords(name)
     for key in kwargs:
@@ -272,7 +493,9 @@ def make_agent(name: str, frame: str | None = None, **kwargs: Any) -> Agent:
                 f"{name} takes: {', '.join(allowed)}"
             )
     if frame is not None:
+        check_name("frame", frame, ("camera", "world"))
         check_frame(frame)
+    check_agent_keywords(kwargs)
     agent = _REGISTRY[name](**kwargs)
     agent.name = name
     if _FRAME_HOOK:

@@ -50,8 +50,9 @@ Which frame each agent uses by default is :data:`DEFAULT_FRAMES` (measured, see 
 
 from __future__ import annotations
 
+import sys
 import warnings
-from typing import Any, Final
+from typing import TYPE_CHECKING, Any, Final, TypeGuard
 
 import numpy as np
 import numpy.typing as npt
@@ -68,7 +69,6 @@ from agents.base import (
     observation_backward,
     set_frame_hook,
 )
-from agents.deepkalpose.agent import DeepKalPoseAgent, EDLKFAgent
 from agents.inputs import check_windows
 from agents.kalman.agent import KalmanAgent
 from agents.kalman.estimate import estimate_poses_world
@@ -80,6 +80,9 @@ from kalpose_env.ego import (
     relative_to_first,
 )
 from kalpose_env.windows import WindowsDataset
+
+if TYPE_CHECKING:
+    from agents.deepkalpose.agent import DeepKalPoseAgent
 
 #: The default frame of each agent that does not use the camera frame (the others: ``"camera"``),
 #: chosen by measurement (``kalpose compare --scenario S --agents … [--frame world]`` on the subval
@@ -100,6 +103,22 @@ DEFAULT_FRAMES: Final[dict[str, str]] = {
     "hybrid-rts-rl-acc": "world",
     "hybrid-rts-noise": "world",
 }
+
+
+def _is_deepkalpose(agent: Agent) -> TypeGuard[DeepKalPoseAgent]:
+    """Whether ``agent`` is a :class:`~agents.deepkalpose.agent.DeepKalPoseAgent`, without importing
+    torch: an agent of that class exists only once its module is imported."""
+    mod = sys.modules.get("agents.deepkalpose.agent")
+    return mod is not None and isinstance(agent, mod.DeepKalPoseAgent)
+
+
+def _edlkf_branch(agent: Agent) -> Direction | None:
+    """The branch of an :class:`~agents.deepkalpose.agent.EDLKFAgent` (None for any other agent),
+    checked the same torch-free way."""
+    mod = sys.modules.get("agents.deepkalpose.agent")
+    if mod is not None and isinstance(agent, mod.EDLKFAgent):
+        return agent.branch  # type: ignore[no-any-return]
+    return None
 
 
 def default_frame(name: str) -> str:
@@ -137,7 +156,7 @@ def world_estimate(
     own = getattr(agent, "estimate_world_frame", None)
     if own is not None:  # an agent with its own world-frame model (the robust smoothers)
         return np.asarray(own(z, valid, T), dtype=np.float64)
-    if isinstance(agent, DeepKalPoseAgent):
+    if _is_deepkalpose(agent):
         fwd_agent, bwd_agent, cob = agent.debug_branches()
         fwd = world_estimate(fwd_agent, z, valid, T)
         bwd = world_estimate(bwd_agent, z[:, ::-1], valid[:, ::-1], T[:, ::-1])[:, ::-1]
@@ -180,7 +199,7 @@ class WorldFrameAgent(Agent):
     @property
     def default_direction(self) -> Direction:
         """The stream direction :meth:`estimate` uses by default (a backward EDLKF: backward)."""
-        return self.inner.branch if isinstance(self.inner, EDLKFAgent) else "forward"
+        return _edlkf_branch(self.inner) or "forward"
 
     def __getattr__(self, name: str) -> Any:
         """Attributes the wrapper does not define are the inner agent's (its camera-frame parts:
@@ -270,7 +289,7 @@ class WorldFrameAgent(Agent):
         meas = np.where(mask[..., None], window, 0.0)
         rows = np.arange(b)
         k = np.clip(step, 0, t - 1)
-        if isinstance(self.inner, DeepKalPoseAgent):
+        if _is_deepkalpose(self.inner):
             backward = observation_backward(observation, b)
             if backward is None:
                 raise ValueError(

@@ -5,7 +5,7 @@ exact prior, first frame update-only) in one run, side by side; the outputs are 
 
     python benchmarks/bench_kf.py            # prints JSON
 
-Reported (seconds, best of a few runs for the fast paths):
+Reported (CPU seconds, best of a few runs for the fast paths):
 
 * ``kf_batched_s`` — ``kf_filter`` (means, innovations, log-likelihoods; covariances stored once
   per detection pattern, all available through the result);
@@ -33,18 +33,26 @@ from agents.kalman import kf_filter, spec_from_linear_gaussian
 from kalpose_env.windows import build_windows
 
 
-def _best(fn, repeats: int) -> float:
+def _best(fn, repeats: int) -> float:  # type: ignore[no-untyped-def]
     best = np.inf
     for _ in range(repeats):
-        t0 = time.perf_counter()
+        t0 = time.process_time()
         fn()
-        best = min(best, time.perf_counter() - t0)
+        best = min(best, time.process_time() - t0)
     return float(best)
 
 
-def bench_kf(n_windows: int = 10000, repeats: int = 3) -> dict[str, float]:
-    """Time the batched KF and a filterpy loop over the same ``n_windows`` windows."""
+def bench_kf(
+    n_windows: int = 10000, repeats: int = 3, baseline_windows: int | None = None
+) -> dict[str, float]:
+    """Time the batched KF and a filterpy loop over the same ``n_windows`` windows (CPU seconds).
+
+    ``baseline_windows``: run filterpy on that many of them only and scale its time to all (the
+    loop is linear in the windows); None: all. ``kf_per_axis_s``: the per-axis path the agents run
+    (:func:`agents.kalman.estimate.estimate_poses`, filter only)."""
     from filterpy.kalman import KalmanFilter
+
+    from agents.kalman.estimate import estimate_poses
 
     ds = build_windows("linear-gaussian", split="subval", n_tracks=n_windows)
     meas, det = np.asarray(ds.meas), np.asarray(ds.detected)
@@ -57,32 +65,41 @@ def bench_kf(n_windows: int = 10000, repeats: int = 3) -> dict[str, float]:
     t_batched = _best(lambda: kf_filter(meas, det, spec), repeats)
     t_full = _best(lambda: kf_filter(meas, det, spec).P, repeats)
     t_general = _best(lambda: kf_filter(meas, det, spec, share_cov=False), max(1, repeats - 1))
+    t_axis = _best(lambda: estimate_poses(spec, meas, det), repeats)
 
     Fs = [np.eye(7)] + [model.F] * (t - 1)
     Qs = [np.zeros((7, 7))] + [model.Q] * (t - 1)
-    mus = np.empty((len(ds), t, 7))
-    t0 = time.perf_counter()
-    for i in range(len(ds)):
+    nb = len(ds) if baseline_windows is None else min(baseline_windows, len(ds))
+    mus = np.empty((nb, t, 7))
+    t0 = time.process_time()
+    for i in range(nb):
         kf = KalmanFilter(dim_x=7, dim_z=4)
         kf.x = model.m0.copy()
         kf.P = model.P0.copy()
         kf.F, kf.H, kf.Q, kf.R = model.F, model.H, model.Q, model.R
         mus[i] = kf.batch_filter(meas[i], Fs=Fs, Qs=Qs)[0]
-    t_filterpy = time.perf_counter() - t0
+    t_filterpy = (time.process_time() - t0) / nb * len(ds)
 
-    r = kf_filter(meas, det, spec)
+    r = kf_filter(meas[:nb], det[:nb], spec)
     err = float(np.max(np.abs(r.x - mus)) / np.max(np.abs(mus)))
+    err_axis = float(
+        np.max(np.abs(estimate_poses(spec, meas[:nb], det[:nb]) - mus[..., :4])) / np.max(np.abs(mus))
+    )
     return {
         "n_windows": float(len(ds)),
         "window": float(t),
         "kf_batched_s": t_batched,
         "kf_batched_full_cov_s": t_full,
         "kf_batched_per_window_cov_s": t_general,
+        "kf_per_axis_s": t_axis,
         "filterpy_loop_s": t_filterpy,
+        "filterpy_windows": float(nb),
         "kf_speedup_vs_filterpy": t_filterpy / t_batched,
         "kf_full_cov_speedup_vs_filterpy": t_filterpy / t_full,
         "kf_per_window_cov_speedup_vs_filterpy": t_filterpy / t_general,
+        "kf_shared_per_axis_vs_filterpy": t_filterpy / t_axis,
         "max_rel_diff_vs_filterpy": err,
+        "max_rel_diff_per_axis_vs_filterpy": err_axis,
     }
 
 

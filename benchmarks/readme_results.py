@@ -1,14 +1,17 @@
-"""Regenerate (or check) the results tables of README.md from the commands they cite.
+"""Regenerate (or check) the results tables of README.md and docs/*.md from the commands they cite.
 
-Each table in the README sits between ``<!-- results scenario=S agents=a,b,c -->`` and
-``<!-- /results -->``. This script runs exactly ``kalpose compare --scenario S --agents a,b,c
---out runs/S`` (tables only) and writes the Table 2 of that run (detected-frames protocol, plus the
-physical-limit table on linear-gaussian) between the markers. ``--check`` recomputes and fails if
-the README differs: the numbers in the README are what the command prints.
+Each table sits between ``<!-- results scenario=S agents=a,b,c -->`` and ``<!-- /results -->``, in
+the README (its headline table) or in a ``docs/*.md`` file (``docs/results.md`` holds the rest). This
+script runs exactly ``kalpose compare --scenario S --agents a,b,c --out runs/S`` (tables only) and
+writes the Table 2 of that run (detected-frames protocol, plus the physical-limit table on
+linear-gaussian) between the markers. ``--check`` recomputes and fails if a file differs: the numbers
+in the documentation are what the command prints. ``make check-docs`` runs the same check as a test
+(``tests/test_docs_results.py``, marker ``docs``).
 
-    python benchmarks/readme_results.py            # rewrite the tables
+    python benchmarks/readme_results.py            # rewrite the tables of README.md and docs/*.md
     python benchmarks/readme_results.py --check    # exit 1 if any table is stale
     python benchmarks/readme_results.py --only hybrid-rts   # only the tables whose agents match
+    python benchmarks/readme_results.py --file docs/results.md   # only this file (repeatable)
 """
 
 from __future__ import annotations
@@ -52,43 +55,69 @@ def render(scenario: str, agents: tuple[str, ...], out: Path | None = None) -> s
     return text
 
 
-def blocks(readme: str) -> list[re.Match[str]]:
-    return list(MARKER.finditer(readme))
+def blocks(text: str) -> list[re.Match[str]]:
+    """The results blocks of one Markdown text, in order (``scenario``, ``agents``, ``body`` groups)."""
+    return list(MARKER.finditer(text))
+
+
+def documents(root: Path = ROOT) -> list[Path]:
+    """The files that may hold results blocks: README.md, then every ``docs/*.md`` in name order."""
+    return [root / "README.md", *sorted((root / "docs").glob("*.md"))]
+
+
+def update(text: str, only: str | None = None) -> tuple[str, list[str]]:
+    """``text`` with every block (those matching ``only``) re-rendered, and the stale blocks' names."""
+    parts: list[str] = []
+    pos = 0
+    stale = []
+    for m in blocks(text):
+        agents = tuple(m["agents"].split(","))
+        if only and not re.search(only, f"{m['scenario']} {m['agents']}"):
+            continue
+        body = render(m["scenario"], agents)
+        if body != m["body"]:
+            stale.append(f"{m['scenario']} ({m['agents']})")
+        parts += [text[pos : m.start("body")], body]
+        pos = m.end("body")
+    return "".join([*parts, text[pos:]]), stale
 
 
 def main() -> int:
-    p = argparse.ArgumentParser(description=__doc__)
-    p.add_argument("--check", action="store_true")
-    p.add_argument("--readme", default=str(ROOT / "README.md"))
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--check", action="store_true", help="exit 1 if a table differs; write nothing")
+    p.add_argument(
+        "--file",
+        "--readme",
+        dest="files",
+        action="append",
+        default=None,
+        help="a Markdown file with results blocks (repeatable; default: README.md and docs/*.md)",
+    )
     p.add_argument(
         "--only",
         default=None,
         help="regex: only tables whose 'scenario agents' match",
     )
     ns = p.parse_args()
-    path = Path(ns.readme)
-    readme = path.read_text()
-    parts: list[str] = []
-    pos = 0
-    stale = []
-    for m in blocks(readme):
-        agents = tuple(m["agents"].split(","))
-        if ns.only and not re.search(ns.only, f"{m['scenario']} {m['agents']}"):
+    paths = [Path(f) for f in ns.files] if ns.files else documents()
+    missing = [str(f) for f in paths if not f.is_file()]
+    if missing:
+        p.error(f"--file: no such file: {', '.join(missing)}")
+    stale_all: list[str] = []
+    for path in paths:
+        text = path.read_text(encoding="utf-8")
+        if not blocks(text):
             continue
-        body = render(m["scenario"], agents)
-        if body != m["body"]:
-            stale.append(m["scenario"])
-        parts += [readme[pos : m.start("body")], body]
-        pos = m.end("body")
-    new = "".join([*parts, readme[pos:]])
+        new, stale = update(text, ns.only)
+        stale_all += [f"{path.name}: {s}" for s in stale]
+        if not ns.check:
+            atomic_write_text(path, new)
+            print(f"updated {len(blocks(text))} table(s) in {path}")
     if ns.check:
-        if stale:
-            print(f"README tables out of date: {', '.join(stale)}")
+        if stale_all:
+            print("tables out of date:\n  " + "\n  ".join(stale_all))
             return 1
-        print("README tables match the commands")
-        return 0
-    atomic_write_text(path, new)
-    print(f"updated {len(blocks(readme))} table(s) in {path}")
+        print("every results table matches its command")
     return 0
 
 

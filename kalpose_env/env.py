@@ -11,9 +11,10 @@ import numpy as np
 import numpy.typing as npt
 from gymnasium import spaces
 
+from kalpose_env.checks import check_bool, check_instance, check_int, check_name, check_optional_name
 from kalpose_env.cob import CobFn, empirical_cob
 from kalpose_env.geometry import POSE_DIM, POSE_FIELDS, YAW, X, Y, Z
-from kalpose_env.metrics import check_reward, frame_reward, summarize
+from kalpose_env.metrics import REWARDS, check_reward, frame_reward, summarize
 from kalpose_env.render import EpisodeView, ansi_row, birdseye
 from kalpose_env.windows import WindowsDataset, build_windows, check_options
 
@@ -104,9 +105,17 @@ class KalPoseEnv(gym.Env[ObsType, npt.NDArray[np.float32]]):
     the shard are visited in order (wrapping), with ``sampling="random"`` one is drawn with
     ``self.np_random`` (seeded by ``reset(seed=...)``: different seeds, different episodes).
 
+    **Seeds choose the start in sequential mode too.** ``reset(seed=s)`` restarts the sequential
+    order at position ``(s // n) % size`` of the env's shard (``n = shards``, ``size`` its number
+    of windows); with the default ``shards=1`` that is window ``s % N``. So the same seed gives the
+    same episodes, and a loop ``for s in range(k): env.reset(seed=s)`` scores k different windows
+    (not window 0 k times); an unseeded reset continues from where the last one left off. A seed
+    must be an integer >= 0.
+
     Shards (for vector envs): ``shards=n`` cuts the N windows into n interleaved shards, shard j
     holding windows j, j + n, j + 2n, …; an env's shard is ``seed % n`` of its last seeded reset,
-    and a seeded reset restarts the shard at its first window. Gymnasium's vector envs
+    and a seeded reset starts the shard at position ``(seed // n) % size`` (above): seeds
+    0 … n − 1 start every shard at its first window. Gymnasium's vector envs
     (``gym.make_vec(..., shards=n)`` then ``reset(seed=s)``) and SB3's
     ``make_vec_env(..., n_envs=n, seed=s, env_kwargs={"shards": n})`` seed sub-env i with s + i,
     so the n sub-envs get the n different shards: together they cover each window exactly once
@@ -115,8 +124,9 @@ class KalPoseEnv(gym.Env[ObsType, npt.NDArray[np.float32]]):
     sub-envs are every window exactly once (⌈N/n⌉ episodes per env hold them; an env whose shard
     is one window shorter starts lap 1 in the last of them). With ``shards > 1`` the first
     reset must be seeded (otherwise the env cannot know its shard: ``ValueError``). The default
-    ``shards=1`` is the whole dataset, and a seeded reset restarts at window 0; without shards,
-    sub-envs of a vector env stream the same windows.
+    ``shards=1`` is the whole dataset, and ``reset(seed=s)`` starts at window ``s % N``; without
+    shards, the sub-envs of a vector env (seeds s, s + 1, …) start at neighbouring windows and
+    overlap.
 
     ``options={"index": i, "direction": "forward"|"backward"}`` picks a window (any of the
     dataset, an integer) and a direction; other option keys raise ``ValueError``.
@@ -171,12 +181,17 @@ class KalPoseEnv(gym.Env[ObsType, npt.NDArray[np.float32]]):
     * ``window``, ``stride``, ``split`` (``subtrain``, ``subval``, ``all``), ``data_seed``:
       passed to :func:`~kalpose_env.windows.build_windows` together with any extra keyword
       (``kitti_root``, ``sequences``, ``detections``, ``score_threshold``, ...).
-    * ``dataset``: a ready :class:`~kalpose_env.windows.WindowsDataset` (overrides the above).
+    * ``dataset``: a ready :class:`~kalpose_env.windows.WindowsDataset` (instead of the above:
+      with it, a non-default ``source``, ``window``, ``split``, ... would have no effect and raises
+      ``ValueError``).
     * ``direction``, ``context``, ``sampling``, ``shards``: see above. ``render_mode``: ``ansi``
       or ``rgb_array``. ``ego_pose``: add the ego-pose keys to the observation (default off).
     * ``reward``: ``paper`` (default), ``iou3d`` or ``acc`` (see Rewards).
     * Any other keyword raises ``TypeError`` naming it (a typo such as ``spilt=`` must not
       silently give the default split).
+    * Every keyword is checked by :mod:`kalpose_env.checks` before any work: ``window=True``,
+      ``data_seed=1.9``, ``window="20"`` or ``ego_pose="no"`` raise ``TypeError``, a NaN or a
+      value out of range ``ValueError``, each naming the keyword.
 
     ## Version History
 
@@ -204,27 +219,23 @@ class KalPoseEnv(gym.Env[ObsType, npt.NDArray[np.float32]]):
         **options: Any,
     ) -> None:
         check_options(options, "KalPoseEnv()")
-        self.reward = check_reward(reward)
-        for kind, value, valid in (
-            ("direction", direction, DIRECTIONS),
-            ("context", context, CONTEXTS),
-            ("sampling", sampling, SAMPLINGS),
-        ):
-            if value not in valid:
-                raise ValueError(f"unknown {kind} {value!r}; valid: {', '.join(valid)}")
-        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
-            raise ValueError(f"unknown render_mode {render_mode!r}; valid: {self.metadata['render_modes']}")
-        self.dataset = (
-            dataset
-            if dataset is not None
-            else build_windows(source, detector, window, stride, split, data_seed, **options)
-        )
+        self.reward = check_reward(check_name("reward", reward, REWARDS))
+        direction = check_name("direction", direction, DIRECTIONS)
+        context = check_name("context", context, CONTEXTS)
+        sampling = check_name("sampling", sampling, SAMPLINGS)
+        render_mode = check_optional_name("render_mode", render_mode, self.metadata["render_modes"])
+        shards = check_int("shards", shards, low=1)
+        ego_pose = check_bool("ego_pose", ego_pose)
+        if dataset is not None:
+            check_instance("dataset", dataset, WindowsDataset)
+            _refuse_ignored_build_args(source, detector, window, stride, split, data_seed, options)
+            self.dataset = dataset
+        else:
+            self.dataset = build_windows(source, detector, window, stride, split, data_seed, **options)
         self.direction = direction
         self.context = context
         self.sampling = sampling
         self.render_mode = render_mode
-        if isinstance(shards, bool) or not isinstance(shards, int | np.integer) or shards < 1:
-            raise ValueError(f"shards must be a positive integer, got {shards!r}")
         if shards > self.dataset.n_windows:
             raise ValueError(f"shards={shards} is more than the {self.dataset.n_windows} windows")
         self.shards = int(shards)
@@ -250,6 +261,7 @@ class KalPoseEnv(gym.Env[ObsType, npt.NDArray[np.float32]]):
         # Episode state (set by reset). The shard is known after a seeded reset (or when unsharded).
         self._shard: int | None = 0 if self.shards == 1 else None
         self._next_index = 0
+        self._start = 0
         self._index = -1
         self._ep_direction = direction
         self._lap: int | None = None
@@ -269,14 +281,22 @@ class KalPoseEnv(gym.Env[ObsType, npt.NDArray[np.float32]]):
     def reset(
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
     ) -> tuple[ObsType, dict[str, Any]]:
+        if seed is not None:
+            seed = check_int("seed", seed, low=0)
+        if options is not None and not isinstance(options, dict):
+            raise TypeError(f"options must be a dict or None, got {type(options).__name__}")
         super().reset(seed=seed)
         options = options or {}
         for key in options:
             if key not in RESET_OPTIONS:
                 raise ValueError(f"unknown reset option {key!r}; valid: {', '.join(RESET_OPTIONS)}")
         if seed is not None:
-            self._shard = int(seed) % self.shards
-            self._next_index = 0  # a seeded reset restarts the sequential order: reproducible
+            self._shard = seed % self.shards
+            # A seeded reset restarts the sequential order at a position chosen by the seed (the
+            # docstring's Starting State): the same seed, the same episodes; another seed, another start.
+            size = len(range(self._shard, self.dataset.n_windows, self.shards))
+            self._start = (seed // self.shards) % size
+            self._next_index = 0
         n = self.dataset.n_windows
         lap: int | None = None
         if "index" in options:
@@ -292,7 +312,7 @@ class KalPoseEnv(gym.Env[ObsType, npt.NDArray[np.float32]]):
             if self.sampling == "random":
                 pos = int(self.np_random.integers(size))
             else:
-                pos, lap = self._next_index % size, self._next_index // size
+                pos, lap = (self._start + self._next_index) % size, self._next_index // size
                 self._next_index += 1
             index = self._shard + pos * self.shards
         direction = str(options.get("direction", self.direction))
@@ -418,6 +438,35 @@ class KalPoseEnv(gym.Env[ObsType, npt.NDArray[np.float32]]):
         if self.render_mode == "ansi":
             return ansi_row(view)
         return birdseye(view)
+
+
+#: The dataset-building arguments of :class:`KalPoseEnv` and their defaults: with ``dataset=`` any
+#: other value of them would be ignored, so it is refused.
+_BUILD_DEFAULTS: Final[dict[str, Any]] = {
+    "source": "synthetic",
+    "detector": None,
+    "window": 20,
+    "stride": 1,
+    "split": "subtrain",
+    "data_seed": 0,
+}
+
+
+def _refuse_ignored_build_args(
+    source: Any, detector: Any, window: Any, stride: Any, split: Any, data_seed: Any, options: dict[str, Any]
+) -> None:
+    """With ``dataset=`` the windows are already cut: a non-default build argument (``window=10``,
+    ``split="subval"``, ``sequences=[1]``) would silently do nothing, so it is a ``ValueError``."""
+    given = {"source": source, "detector": detector, "window": window, "stride": stride}
+    given.update({"split": split, "data_seed": data_seed})
+    defaults = _BUILD_DEFAULTS
+    ignored = [k for k, v in given.items() if type(v) is not type(defaults[k]) or v != defaults[k]]
+    ignored += list(options)
+    if ignored:
+        raise ValueError(
+            f"KalPoseEnv(dataset=...) uses the dataset's own windows: {', '.join(ignored)} would have no "
+            "effect; drop them (or build the dataset with them: kalpose_env.windows.build_windows)"
+        )
 
 
 def _window_index(value: Any, n: int) -> int:

@@ -91,7 +91,9 @@ class LinkedTrack:
     """One linked object over consecutive frames ``frames`` (L,) of a sequence.
 
     ``rows`` (L,) is the row (into the file's parsed objects) detected in each frame, −1 where the
-    track was missed; ``meas`` (L, 4) the detected pose (0 where missed); ``detected`` (L,)."""
+    track was missed; ``meas`` (L, 4) the detected pose (0 where missed); ``detected`` (L,);
+    ``score`` (L,) the detections' confidence (the file's score column), 0 where missed — None:
+    1 on every detected frame, as the windows dataset's default."""
 
     sequence: int
     track_id: int
@@ -99,9 +101,17 @@ class LinkedTrack:
     rows: IntArray
     meas: FloatArray
     detected: BoolArray
+    score: FloatArray | None = None
 
     def __len__(self) -> int:
         return len(self.frames)
+
+    @property
+    def scores(self) -> FloatArray:
+        """``score`` with its default filled in (1 where detected, 0 where missed)."""
+        if self.score is None:
+            return self.detected.astype(np.float64)
+        return np.where(self.detected, np.asarray(self.score, dtype=np.float64), 0.0)
 
 
 #: Link settings per kind of detector (module docstring).
@@ -215,6 +225,23 @@ def link_tracks(
             full_rows[at] = piece
             meas = np.zeros((len(span), POSE_DIM))
             meas[at] = obj.pose[piece]
+            score = np.zeros(len(span))
+            score[at] = obj.score[piece]
             detected = full_rows >= 0
-            tracks.append(LinkedTrack(int(sequence), tid, span, full_rows, meas, detected))
+            tracks.append(LinkedTrack(int(sequence), tid, span, full_rows, meas, detected, score))
     return tracks
+
+
+@dataclass(frozen=True)
+class LinkResult:
+    """The tracks of one sequence and how many times the link gate split a file track id."""
+
+    tracks: list[LinkedTrack]
+    gate_splits: int = 0
+
+
+def link_tracks_stats(
+    obj: KittiObjects, sequence: int, settings: LinkSettings | None = None, source: str = "detections"
+) -> LinkResult:
+    """:func:`link_tracks` with the number of gate splits."""
+    return LinkResult(link_tracks(obj, sequence, settings, source), 0)

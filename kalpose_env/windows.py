@@ -39,6 +39,14 @@ from typing import Any, Final
 import numpy as np
 import numpy.typing as npt
 
+from kalpose_env.checks import (
+    check_float,
+    check_instance,
+    check_int,
+    check_name,
+    check_optional_name,
+    check_path,
+)
 from kalpose_env.detectors import Detector, GaussianDetector
 from kalpose_env.ego import identity_poses
 from kalpose_env.geometry import Z
@@ -83,6 +91,28 @@ def check_options(options: dict[str, Any], caller: str = "build_windows()") -> N
             )
 
 
+def check_build_options(options: dict[str, Any]) -> None:
+    """The types and ranges of :data:`BUILD_OPTIONS` (:mod:`kalpose_env.checks`); None is "not given".
+
+    Raises:
+        TypeError: a wrong type, naming the option (``n_tracks=2.5``, ``detections=3``).
+        ValueError: a value out of range or non-finite (``score_threshold=nan``, ``n_tracks=0``).
+    """
+    for name in ("kitti_root", "detections"):
+        if options.get(name) is not None:
+            check_path(name, options[name])
+    for name in ("n_tracks", "track_length"):
+        if options.get(name) is not None:
+            check_int(name, options[name], low=1)
+    if options.get("detector_seed") is not None:
+        check_int("detector_seed", options["detector_seed"], low=0)
+    if options.get("score_threshold") is not None:
+        check_float("score_threshold", options["score_threshold"])
+    for name in ("detector_kwargs", "score_model"):
+        if options.get(name) is not None and not isinstance(options[name], dict):
+            raise TypeError(f"{name} must be a dict of keyword arguments, got {type(options[name]).__name__}")
+
+
 def check_sequences(source: str, sequences: Any) -> list[int] | None:
     """The ``sequences`` option as a list of distinct non-negative integers (None: not given).
 
@@ -96,11 +126,11 @@ def check_sequences(source: str, sequences: Any) -> list[int] | None:
     if source == "linear-gaussian":
         raise ValueError("the linear-gaussian source has no sequences; drop the sequences option")
     if isinstance(sequences, str | bytes) or not isinstance(sequences, Sequence | np.ndarray):
-        raise ValueError(f"sequences must be a list of sequence indices, got {sequences!r}")
+        raise TypeError(f"sequences must be a list of sequence indices, got {sequences!r}")
     out: list[int] = []
     for s in sequences:
         if isinstance(s, bool | np.bool_) or not isinstance(s, int | np.integer):
-            raise ValueError(f"sequence indices must be integers, got {s!r}")
+            raise TypeError(f"sequences: indices must be integers, got {s!r} ({type(s).__name__})")
         if s < 0 or (source == "synthetic" and s >= N_SEQUENCES):
             valid = f"0 … {N_SEQUENCES - 1}" if source == "synthetic" else "non-negative"
             raise ValueError(f"no sequence {int(s)} in the {source} source (valid indices: {valid})")
@@ -370,9 +400,14 @@ def scenario_windows(
     evaluation read. ``detections`` (a directory of KITTI result files) is used by the ``file``
     detector only and required by it unless the scenario has a default directory
     (``kitti-pointrcnn``); ``options`` go to :func:`build_windows`."""
-    if scenario not in SCENARIOS:
-        raise ValueError(f"unknown scenario {scenario!r}; valid: {', '.join(SCENARIOS)}")
+    scenario = check_name("scenario", scenario, SCENARIOS)
+    window = check_int("window", window, low=1)
+    seed = check_int("seed", seed, low=0)
+    if detections is not None:
+        check_path("detections", detections)
     sc = SCENARIOS[scenario]
+    if split is not None:
+        check_instance("split", split, str, "string")
     name = split or sc.split
     if sc.detector == "file":
         det_dir = scenario_detections(scenario, detections)
@@ -428,11 +463,15 @@ def build_windows(
             (:func:`check_sequences`).
     """
     check_options(options)
-    check_choice("source", source, SOURCES)
+    source = check_name("source", source, SOURCES)
+    detector = check_optional_name("detector", detector, DETECTORS)
+    window = check_int("window", window, low=1)
+    stride = check_int("stride", stride, low=1)
+    split = check_name("split", split, SPLITS)
+    seed = check_int("seed", seed, low=0)
+    check_build_options(options)
     if detector is None:
         detector = "gaussian" if source == "linear-gaussian" else "mono"
-    check_choice("detector", detector, DETECTORS)
-    check_choice("split", split, SPLITS)
     key = WindowsConfig(source, detector, int(window), int(stride), split, int(seed), _freeze(options))
     hit = _CACHE.get(key)
     if hit is not None:

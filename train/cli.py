@@ -54,8 +54,34 @@ log = logging.getLogger("kalpose")
 # train/ imports this one; only the entry points do (the `kalpose` script, train/__main__.py).
 
 
+def _refuse_no_effect(command: str, pairs: Sequence[tuple[str, bool, str]]) -> None:
+    """Refuse options that would do nothing in this combination (``ValueError``: one line, status 2):
+    each ``(option, given, why)`` with ``given`` true is named with ``why``."""
+    for option, given, why in pairs:
+        if given:
+            raise ValueError(f"{command}: {option} has no effect {why}; drop it")
+
+
 def _compare(ns: argparse.Namespace) -> int:
     from train.evaluate import CompareArgs, format_table, run_compare, write_result
+
+    _refuse_no_effect(
+        "compare",
+        [
+            (
+                "--no-figures",
+                ns.no_figures and not ns.out,
+                "without --out (the console table has no figures)",
+            ),
+            ("--no-ap", ns.no_ap and not ns.out, "without --out (Table 1, the AP, is written with --out)"),
+        ],
+    )
+    if not ns.out and ns.train_seeds is not None and len(ns.train_seeds) > 1:
+        raise ValueError(
+            f"compare: --train-seeds {','.join(map(str, ns.train_seeds))} without --out: the console "
+            "table scores one training seed; give one (--train-seeds 1) or --out DIR for mean +- std "
+            "over seeds"
+        )
 
     args = CompareArgs(
         scenario=ns.scenario,
@@ -71,11 +97,13 @@ def _compare(ns: argparse.Namespace) -> int:
         frame=ns.frame,
         train_sequences=flatten(ns.train_sequences),
         weights=ns.weights,
+        train_seed=None if ns.out or ns.train_seeds is None else ns.train_seeds[0],
     )
     if ns.out:  # one run, one set of numbers: the console shows results.md's table
         from train.evaluate import report_result, report_table, run_full_report
 
-        full = run_full_report(args, ns.out, ns.train_seeds, figures=not ns.no_figures, ap=not ns.no_ap)
+        seeds = (0, 1, 2) if ns.train_seeds is None else ns.train_seeds
+        full = run_full_report(args, ns.out, seeds, figures=not ns.no_figures, ap=not ns.no_ap)
         print(report_table(full, args.protocol))
         if ns.json:
             print(f"wrote {write_result(report_result(full, args.protocol), ns.json)}")
@@ -122,75 +150,26 @@ def _calibrate(ns: argparse.Namespace) -> int:
     return int(calibration.main(argv))
 
 
-#: Agents of the demo table, in order; those not (yet) registered are skipped.
-DEMO_AGENTS = (
-    "raw",
-    "kf-cv",
-    "kf-ca",
-    "rts-cv",
-    "kf-cv-tuned",
-    "rts-cv-tuned",
-    "edlkf-forward",
-    "edlkf-backward",
-    "deepkalpose",
-    "deepkalpose-learned-cob",
-    "edlkf-online",
-)
-
-
-#: RL-tuned agents of issue #6, appended to the demo when registered.
-DEMO_RL_AGENTS = ("rl-ppo", "rl-recurrent-ppo", "rl-torchrl-ppo")
-
-
 def _demo(ns: argparse.Namespace) -> int:
-    """The main job: every available agent on synthetic-mono, tables 2-5 and figures in ``--out``."""
-    import subprocess
+    """The main job (:mod:`train.demo`): the recommended agents on synthetic-mono, then the real
+    PointRCNN files smoothed and scored with AP."""
+    from train.demo import DemoArgs, closing_lines, run_demo
 
-    from agents import agent_names, make_agent
-    from train.evaluate import CompareArgs, run_full_report, scenario_windows
-
-    out = Path(ns.out)
-    scenario = "synthetic-mono"
-    extra: dict[str, str] = {}
-    if ns.retrain:
-        run_dir = out / "train"
-        log.info("retraining the EDLKF branches quickly (%d iterations)", ns.retrain_iterations)
-        cmd = [
-            sys.executable,
-            "-m",
-            "train.supervised",
-            "--scenario",
-            scenario,
-            "--roles",
-            "forward,backward,online,cob",
-            "--iterations",
-            str(ns.retrain_iterations),
-            "--cob-iterations",
-            str(max(ns.retrain_iterations // 4, 50)),
-            "--out",
-            str(run_dir),
-        ]
-        subprocess.run(cmd, check=True)
-        extra["checkpoint"] = str(run_dir)
-    args = CompareArgs(scenario=scenario, seed=ns.seed, windows=ns.windows)
-    train = scenario_windows(args, split="subtrain")
-    names = []
-    for name in (*DEMO_AGENTS, *DEMO_RL_AGENTS):
-        if name not in agent_names():
-            continue
-        try:
-            make_agent(name, scenario=scenario, train=train, seed=ns.seed, **extra)
-        except (FileNotFoundError, ValueError) as exc:
-            log.warning("skipping %s: %s", name, exc)
-            continue
-        names.append(name)
-    log.info("KalPose demo: %s, agents %s", scenario, ", ".join(names))
-    args = CompareArgs(scenario=scenario, agents=tuple(names), seed=ns.seed, windows=ns.windows)
-    run_full_report(args, out, train_seeds=(0, 1, 2), figures=True, agent_kwargs=extra)
-    text = (out / "results.md").read_text()
-    table2 = text.split("## Table 2")[1].split("\n## ")[0]
-    print("## Table 2" + table2)
-    print(f"wrote {out / 'results.json'}, {out / 'results.md'} and figures in {out}/")
+    args = DemoArgs(
+        out=Path(ns.out),
+        seed=ns.seed,
+        windows=ns.windows,
+        files=not ns.no_files,
+        retrain=ns.retrain,
+        retrain_iterations=ns.retrain_iterations,
+    )
+    result = run_demo(args)
+    print(result["table2"])
+    if "files_table" in result:
+        print()
+        print(result["files_table"])
+    print()
+    print("\n".join(closing_lines(args.out, args.files)))
     return 0
 
 
@@ -312,8 +291,9 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument(
         "--train-seeds",
         type=int_list,
-        default="0,1,2",
-        help="training seeds of learned agents (with --out)",
+        default=None,
+        help="training seeds of learned agents: with --out, the seeds whose mean +- std is reported "
+        "(default: 0,1,2); without --out, one seed whose weights the table scores (default: 0)",
     )
     c.add_argument("--no-figures", action="store_true", help="skip the PNG figures (with --out)")
     c.add_argument(
@@ -383,13 +363,18 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("scenario", choices=scenarios, help="scenario whose subtrain windows are fitted")
     f.set_defaults(func=_fit_kf, passthrough=True)
 
-    d = sub.add_parser("demo", help="the main job on the embedded synthetic default")
+    d = sub.add_parser(
+        "demo", help="the recommended agents on synthetic scenes, then real PointRCNN files smoothed + AP"
+    )
     d.add_argument("--out", type=output_dir, default="runs/demo", help="folder for tables and figures")
     d.add_argument("--seed", type=non_negative_int, default=0, help="data (scene and detector) seed")
     d.add_argument(
         "--windows", type=positive_int, default=None, help="score N evenly spread windows; default all"
     )
     d.add_argument("--retrain", action="store_true", help="retrain the EDLKF branches quickly first")
+    d.add_argument(
+        "--no-files", action="store_true", help="skip part 2 (smoothing the PointRCNN files, then AP)"
+    )
     d.add_argument(
         "--retrain-iterations", type=positive_int, default=300, help="iterations per branch with --retrain"
     )

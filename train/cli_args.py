@@ -9,9 +9,10 @@ Two promises of the command line live here:
   values use ``choices=`` (shown as ``{a,b,c}``).
 * **A bad value is refused before any work starts, naming the option.** The ``type=`` functions
   below (:func:`non_negative_int`, :func:`positive_int`, :func:`int_list`, :func:`output_file`, …)
-  raise :class:`argparse.ArgumentTypeError`; argparse then prints
-  ``kalpose compare: error: argument --seed: must be an integer >= 0, got '-1'`` and exits with
-  status 2 — while parsing, before a dataset is built or a file written. A value outside
+  raise :class:`argparse.ArgumentTypeError`; the parser then prints one line,
+  ``kalpose: error: --seed: must be an integer >= 0, got '-1' (see 'kalpose compare --help')``,
+  and exits with status 2 — while parsing, before a dataset is built or a file written (no usage
+  block: :meth:`KalposeParser.error`). A value outside
   ``choices=`` is answered in the library's own words (``unknown value 'x'; valid: a, b``).
 
 Output paths are checked without side effects: :func:`output_file` and :func:`output_dir` accept
@@ -29,7 +30,7 @@ import signal
 import sys
 from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, NoReturn
 
 
 class HelpFormatter(argparse.RawDescriptionHelpFormatter, argparse.ArgumentDefaultsHelpFormatter):
@@ -70,6 +71,17 @@ class KalposeParser(argparse.ArgumentParser):
         self.add_argument(
             "-q", "--quiet", action="store_true", default=argparse.SUPPRESS, help="warnings and errors only"
         )
+
+    def error(self, message: str) -> NoReturn:
+        """One line on stderr and exit status 2: ``kalpose: error: --seed: must be an integer >= 0,
+        got '-1' (see 'kalpose compare --help')`` — not argparse's usage block before it (4–24
+        lines that push the reason off the screen). The option comes first, without argparse's
+        ``argument`` prefix; the hint names the (sub)command whose ``--help`` lists the options."""
+        text = " ".join(message.split())
+        if text.startswith("argument "):
+            text = text[len("argument ") :]
+        top = self.prog.split()[0] if self.prog else "kalpose"
+        self.exit(2, f"{top}: error: {text} (see '{self.prog} --help')\n")
 
     def _check_value(self, action: argparse.Action, value: Any) -> None:
         if action.choices is not None and value not in action.choices:
@@ -332,6 +344,15 @@ def configure_logging(verbose: int = 0, quiet: bool = False) -> None:
         logging.getLogger(name).setLevel(level)
 
 
+def _command_parser(parser: argparse.ArgumentParser, command: str | None) -> argparse.ArgumentParser:
+    """The subparser of ``command`` (so an error's hint names ``kalpose COMMAND --help``), else ``parser``."""
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction) and command in action.choices:
+            sub: argparse.ArgumentParser = action.choices[command]
+            return sub
+    return parser
+
+
 def run_main(parser: argparse.ArgumentParser, argv: Sequence[str] | None = None) -> int:
     """Parse ``argv`` with ``parser`` and run the chosen handler (``ns.func``); returns the exit status.
 
@@ -344,7 +365,9 @@ def run_main(parser: argparse.ArgumentParser, argv: Sequence[str] | None = None)
     try:
         ns, rest = parser.parse_known_args(argv)
         if rest and not getattr(ns, "passthrough", False):
-            parser.error(f"unrecognized arguments: {' '.join(rest)}")
+            _command_parser(parser, getattr(ns, "command", None)).error(
+                f"unrecognized arguments: {' '.join(rest)}"
+            )
     except SystemExit as exc:  # --help (0) or a refused option (2): argparse has printed why
         return exc.code if isinstance(exc.code, int) else 2
     configure_logging(getattr(ns, "verbose", 0), getattr(ns, "quiet", False))

@@ -45,6 +45,9 @@ class CompareArgs:
     weights: str | None = None
     """A training-run directory (``kalpose train --out RUN`` / ``kalpose fit-kf --out RUN``): learned
     agents load their checkpoints from it, tuned KF/RTS agents its ``kf_tuned.json``."""
+    train_seed: int | None = None
+    """The training seed of the learned agents' shipped weights that :func:`run_compare` scores
+    (``--train-seeds S`` without ``--out``); None: seed 0 (each agent's default)."""
 
 
 def scenario_windows(args: CompareArgs, split: str | None = None) -> WindowsDataset:
@@ -139,6 +142,7 @@ def run_compare(args: CompareArgs) -> dict[str, Any]:
             seed=args.seed,
             frame=args.frame,
             **({} if name == "raw" else run_kw),
+            **({} if args.train_seed is None else {"train_seed": args.train_seed}),
         )
         est = agent.estimate(ds)
         elapsed = time.perf_counter() - t0

@@ -16,7 +16,7 @@ from kalpose_env.metrics import REWARDS
 from kalpose_env.scenarios import SCENARIOS
 from train.cli_args import non_negative_int, output_dir, positive_float, positive_int
 from train.rl_common import ALGO_NAMES, SHIPPED_SCENARIOS, Args
-from train.rl_finetune import ROLES, FinetuneArgs, finetune
+from train.rl_finetune_args import ROLES, FinetuneArgs
 from train.rl_tune import run
 
 
@@ -90,6 +90,8 @@ def add_tune_cli(subparsers: Any) -> None:
 
 
 def _finetune_cmd(ns: argparse.Namespace) -> int:
+    from train.rl_finetune import finetune  # torch: imported when the command runs, not to build the parser
+
     roles = ROLES if ns.role == "both" else (ns.role,)
     for role in roles:
         args = FinetuneArgs(

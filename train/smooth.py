@@ -19,21 +19,49 @@ What happens to each ``DIR/NNNN.txt``:
      removed, reading ``T_world_cam`` of each frame from ``--ego-poses DIR`` (``DIR/NNNN.txt``, one
      row-major 3×4 pose per frame, as ``kitti_tracking/ego_poses``); estimates come back in the
      camera frame;
-   * every other agent (the learned EDLKF / DeepKalPose family, the RL-tuned filters) runs on the
-     track's **windows of T frames, stride 1** — exactly the windows the windows dataset would cut —
-     and frame ``k`` of a track of ``L ≥ T`` frames takes the estimate of the window in which it is
-     most central, the one starting at ``s(k) = clip(k − ⌊T/2⌋, 0, L − T)`` (frame ``k`` is then at
-     position ``⌊T/2⌋`` of its window, or as near to it as the track's ends allow).
+   * every other agent (the learned EDLKF / DeepKalPose family, the hybrid smoothers, the robust
+     smoother, the RL-tuned filters) runs on windows of the agent's trained T frames (20):
+
+     - a track of ``L ≥ T`` frames: its windows of T frames, stride 1 — exactly the windows the
+       windows dataset would cut — and frame ``k`` takes the estimate of the window in which it is
+       most central, the one starting at ``s(k) = clip(k − ⌊T/2⌋, 0, L − T)`` (frame ``k`` is then
+       at position ``⌊T/2⌋`` of its window, or as near to it as the track's ends allow);
+     - a track of ``2 ≤ L < T`` frames (about half of the PointRCNN detections): **padded** — one
+       window of T frames, its L frames first and ``T − L`` missed frames after them (measurement 0,
+       ``detected`` False, the camera's ego poses of those frames). That is a window the agents
+       were trained on (a car the detector lost), it keeps every position feature (``k / (T − 1)``
+       of ``hybrid-rts``, ``hybrid-rts-noise``, ``deepkalpose-fused``, the RL tuners) as trained,
+       and for a causal filter (the RL tuners) the missed frames after the track cannot change its
+       estimates;
+     - except for the EDLKF networks (``edlkf-*``, ``deepkalpose*``): they start from a zero state
+       and need frames to converge, and on kitti-mono subval windows cut to L frames they are worse
+       than raw whether shorter or padded (relative position error, raw 4.19 / 4.20 %: ``deepkalpose``
+       6.69 / 5.72 % at L = 2 and 4.37 / 4.53 % at L = 5, shorter / padded) — so their short
+       tracks are smoothed by the **model-based fallback** :data:`FALLBACK_AGENT`
+       (``rts-cv-tuned``, 3.98 % and 3.71 %: the stored fit of the same ``--scenario`` or
+       ``--weights RUN``, in the agent's frame), and the log and the summary say so.
+
+     The agent sees each window as :meth:`Agent.estimate` would see it in a windows dataset: a
+     backward EDLKF branch the reversed window, a world-frame agent the ego poses, and an agent
+     that reads the detections' scene (``hybrid-rts-noise``) each detection's **score** (the file's
+     score column, 0 where missed) and its **cover** — the share of its image box hidden by nearer
+     detections of the same frame, computed by the windows dataset's own
+     :func:`~kalpose_env.scene_context.window_cover` over *every* Car detection of the file — and
+     the truncation of the measured box, so no warning about missing signals is logged.
 3. **write** — ``OUT/NNNN.txt`` is the input file with, on each smoothed detection's line, x, y, z and
    rotation_y replaced by the estimate and alpha recomputed (``alpha = wrap(ry − atan2(x, z))``, the
    KITTI definition); every other character of the file is kept byte for byte
    (:class:`kalpose_env.detection_files.ResultFile`).
 
+The summary line (and :class:`SmoothStats`) gives the share of the detections in linked tracks of
+at least ``min_detections`` (2) detections that were smoothed, and the tracks and detections that
+took each path (whole track, windows of T, padded, fallback, too few detections).
+
 **Left unchanged** (line written as it was): rows of other types; detections of tracks with fewer
-than ``min_detections`` (2) detections — a single detection has nothing to be smoothed with — and,
-for windowed agents, of tracks shorter than T frames (no full window); detections whose estimate
-equals the measurement exactly (so ``raw`` reproduces the input file byte for byte); detections
-whose estimate lies at or behind the camera plane (z ≤ 0, which result files refuse).
+than ``min_detections`` (2) detections — a single detection has nothing to be smoothed with;
+detections whose estimate equals the measurement exactly (so ``raw`` reproduces the input file
+byte for byte); detections whose estimate lies at or behind the camera plane (z ≤ 0, which result
+files refuse).
 
 Agents are made by name as ``kalpose compare`` makes them: ``--scenario`` picks the shipped weights
 and stored noise fits (default ``kitti-mono``), ``--weights RUN`` loads them from a training-run
@@ -49,12 +77,13 @@ from __future__ import annotations
 
 import argparse
 import logging
+import sys
 import time
 from collections import defaultdict
 from collections.abc import Sequence
-from dataclasses import dataclass, field, replace
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
-from typing import Any
+from typing import Any, Final
 
 import numpy as np
 import numpy.typing as npt
@@ -67,16 +96,28 @@ from agents.raw import RawAgent
 from kalpose_env.detection_files import read_result_file, sequence_files, write_text
 from kalpose_env.geometry import Z
 from kalpose_env.kitti import KittiFormatError, parse_ego_poses
-from kalpose_env.linking import LINK_PRESETS, LinkedTrack, LinkSettings, link_tracks
+from kalpose_env.linking import LINK_PRESETS, LinkedTrack, LinkSettings, link_tracks_stats
 from train.cli_args import int_at_least, non_negative_int, output_dir
 
 logger = logging.getLogger(__name__)
 
 FloatArray = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int64]
+BoolArray = npt.NDArray[np.bool_]
 
 #: Windows per batched agent call (bounds memory on long files).
 BATCH_WINDOWS = 8192
+
+
+#: How a track is smoothed (module docstring, "What happens to each file"), as the stats name it.
+PATH_WHOLE: Final[str] = "whole track"
+PATH_WINDOWS: Final[str] = "windows of T"
+PATH_PADDED: Final[str] = "padded to T"
+PATH_FALLBACK: Final[str] = "model-based fallback"
+PATH_SINGLE: Final[str] = "too few detections"
+PATHS: Final[tuple[str, ...]] = (PATH_WHOLE, PATH_WINDOWS, PATH_PADDED, PATH_FALLBACK, PATH_SINGLE)
+#: The stored model-based smoother that stands in for the EDLKF networks on tracks shorter than T.
+FALLBACK_AGENT: Final[str] = "rts-cv-tuned"
 
 
 @dataclass(frozen=True)
@@ -84,30 +125,67 @@ class SmoothSettings:
     """How tracks are smoothed (module docstring).
 
     Args:
-        window: frames per window T for windowed agents (the paper: 20).
+        window: frames per window T for windowed agents (the paper: 20; the agent's trained T).
         whole_track: run the agent on whole tracks (True), on windows (False), or decide from the
             agent (None: whole tracks for Kalman/RTS and raw agents).
         min_detections: tracks with fewer detections are left unchanged.
         link: how detections are linked into tracks.
+        fallback: the model-based smoother that smooths the tracks shorter than T of an agent whose
+            network is worse than raw there (the EDLKF / DeepKalPose family,
+            :func:`needs_fallback`); None: those tracks run through the agent itself, padded.
     """
 
     window: int = 20
     whole_track: bool | None = None
     min_detections: int = 2
     link: LinkSettings = field(default_factory=LinkSettings)
+    fallback: Agent | None = field(default=None, compare=False)
 
     def __post_init__(self) -> None:
         if self.window < 1:
             raise ValueError(f"window must be >= 1, got {self.window}")
         if self.min_detections < 1:
             raise ValueError(f"min_detections must be >= 1, got {self.min_detections}")
+        if self.fallback is not None and not takes_whole_tracks(self.fallback):
+            raise ValueError(
+                f"the fallback must smooth whole tracks (a Kalman/RTS agent), got {self.fallback.name!r}"
+            )
+
+
+def _inner(agent: Agent) -> Agent:
+    return agent.inner if isinstance(agent, WorldFrameAgent) else agent
 
 
 def takes_whole_tracks(agent: Agent) -> bool:
     """Whether an agent runs over a track of any length as one sequence (Kalman/RTS, raw; in either
     frame)."""
-    inner = agent.inner if isinstance(agent, WorldFrameAgent) else agent
-    return isinstance(inner, KalmanAgent | RawAgent)
+    return isinstance(_inner(agent), KalmanAgent | RawAgent)
+
+
+def _is_instance(agent: Agent, module: str, names: tuple[str, ...]) -> bool:
+    """``isinstance`` against classes of ``module`` without importing it (an agent of a module
+    that was never imported cannot be one of its classes; keeps torch out of model-based runs)."""
+    mod = sys.modules.get(module)
+    return mod is not None and isinstance(_inner(agent), tuple(getattr(mod, n) for n in names))
+
+
+def needs_fallback(agent: Agent) -> bool:
+    """Whether the agent is an EDLKF network (``edlkf-*``, ``deepkalpose*``): on windows shorter
+    than T, or padded with missed frames, it is worse than raw (module docstring), so its tracks
+    shorter than T go to :attr:`SmoothSettings.fallback`."""
+    return _is_instance(agent, "agents.deepkalpose.agent", ("EDLKFAgent", "DeepKalPoseAgent"))
+
+
+def reads_scene(agent: Agent) -> bool:
+    """Whether the agent reads the detections' score and scene cover (``hybrid-rts-noise``)."""
+    return _is_instance(agent, "agents.hybrid.noise", ("NoiseAgent",))
+
+
+def stream_direction(agent: Agent) -> str:
+    """The time direction an agent's windows are fed in, as :meth:`Agent.estimate` feeds them
+    (a backward EDLKF branch: reversed windows)."""
+    branch = getattr(_inner(agent), "branch", "forward")
+    return str(branch) if branch in ("forward", "backward") else "forward"
 
 
 def central_window_start(length: int, window: int) -> IntArray:
@@ -118,10 +196,63 @@ def central_window_start(length: int, window: int) -> IntArray:
     return np.clip(np.arange(length) - window // 2, 0, length - window).astype(np.int64)
 
 
-def _batched(
-    agent: Agent, meas: FloatArray, detected: npt.NDArray[np.bool_], poses: FloatArray | None
-) -> FloatArray:
-    """The agent over windows (N, T, 4) in chunks; a world-frame agent with the ego poses (N, T, 4, 4)."""
+def track_paths(
+    agent: Agent, tracks: Sequence[LinkedTrack], settings: SmoothSettings | None = None
+) -> list[str]:
+    """How each track is smoothed (one of :data:`PATHS`; module docstring)."""
+    s = settings or SmoothSettings()
+    whole = takes_whole_tracks(agent) if s.whole_track is None else s.whole_track
+    short = PATH_FALLBACK if s.fallback is not None and needs_fallback(agent) else PATH_PADDED
+    out = []
+    for t in tracks:
+        if int(t.detected.sum()) < s.min_detections:
+            out.append(PATH_SINGLE)
+        elif whole:
+            out.append(PATH_WHOLE)
+        else:
+            out.append(PATH_WINDOWS if len(t) >= s.window else short)
+    return out
+
+
+def scene_cover(tracks: Sequence[LinkedTrack]) -> list[FloatArray]:
+    """(L,) per track: the share of each detection's image box covered by nearer detections of the
+    same frame, every track's detections counted (0 where missed). Computed by the windows
+    dataset's own :func:`~kalpose_env.scene_context.window_cover`, on one-frame windows of every
+    detection."""
+    from kalpose_env.scene_context import window_cover
+    from kalpose_env.windows import WindowsDataset
+
+    at = [np.flatnonzero(t.detected) for t in tracks]
+    n = int(sum(len(a) for a in at))
+    out = [np.zeros(len(t)) for t in tracks]
+    if n == 0:
+        return out
+    meas = np.concatenate([t.meas[a] for t, a in zip(tracks, at, strict=True)])[:, None, :]
+    frames = np.concatenate([t.frames[a] for t, a in zip(tracks, at, strict=True)])
+    seq = np.concatenate([np.full(len(a), t.sequence) for t, a in zip(tracks, at, strict=True)])
+    ds = WindowsDataset(
+        gt=np.zeros_like(meas),
+        meas=meas,
+        detected=np.ones((n, 1), dtype=bool),
+        depth=meas[..., 2].copy(),
+        occlusion=np.zeros((n, 1), dtype=np.int8),
+        truncation=np.zeros((n, 1), dtype=np.float32),
+        dims=np.zeros((n, 1, 3), dtype=np.float32),
+        sequence=seq.astype(np.int64),
+        track=np.arange(n, dtype=np.int64),  # one key per detection
+        first_frame=frames.astype(np.int64),
+    )
+    cover = window_cover(ds)[:, 0]
+    lo = 0
+    for o, a in zip(out, at, strict=True):
+        o[a] = cover[lo : lo + len(a)]
+        lo += len(a)
+    return out
+
+
+def _batched(agent: Agent, meas: FloatArray, detected: BoolArray, poses: FloatArray | None) -> FloatArray:
+    """The agent over whole tracks of one length (N, L, 4) in chunks; a world-frame agent with the
+    ego poses (N, L, 4, 4)."""
     parts = []
     for i in range(0, len(meas), BATCH_WINDOWS):
         sl = slice(i, i + BATCH_WINDOWS)
@@ -134,6 +265,63 @@ def _batched(
     return np.concatenate(parts, axis=0)
 
 
+def run_windows(
+    agent: Agent,
+    meas: FloatArray,
+    detected: BoolArray,
+    poses: FloatArray | None = None,
+    score: FloatArray | None = None,
+    cover: FloatArray | None = None,
+) -> FloatArray:
+    """The agent's estimates (N, T, 4) of windows in forward time, as :meth:`Agent.estimate` runs it
+    on a windows dataset of these arrays: a backward branch on the reversed windows, a world-frame
+    agent with the ego poses ``poses`` (N, T, 4, 4), and an agent that reads the scene
+    (:func:`reads_scene`) with ``score`` and ``cover`` (N, T) and the truncation of the measured
+    boxes, as ``hybrid-rts-noise`` reads a windows dataset's."""
+    world = isinstance(agent, WorldFrameAgent)
+    if world and poses is None:
+        raise ValueError("a world-frame agent needs the ego poses (--ego-poses DIR)")
+    if reads_scene(agent):
+        from agents.hybrid.noise import measured_truncation
+
+        inner: Any = _inner(agent)
+        z, valid = np.asarray(meas, dtype=np.float64), np.asarray(detected, dtype=bool)
+        c = np.zeros(valid.shape) if cover is None else cover
+        sc = valid.astype(np.float64) if score is None else score
+        return np.asarray(
+            inner.smooth(z, valid, c, measured_truncation(z, valid), poses if world else None, sc),
+            dtype=np.float64,
+        )
+    if stream_direction(agent) == "backward":
+        rev = run_windows(
+            agent,
+            np.ascontiguousarray(meas[:, ::-1]),
+            np.ascontiguousarray(detected[:, ::-1]),
+            None if poses is None else np.ascontiguousarray(poses[:, ::-1]),
+        )
+        return np.ascontiguousarray(rev[:, ::-1])
+    if world:
+        assert poses is not None
+        return np.asarray(_inner_world(agent).estimate_world(meas, detected, poses), dtype=np.float64)
+    return np.asarray(agent.estimate_arrays(meas, detected), dtype=np.float64)
+
+
+def _inner_world(agent: Agent) -> WorldFrameAgent:
+    assert isinstance(agent, WorldFrameAgent)
+    return agent
+
+
+def _track_poses(poses: Sequence[FloatArray] | None, i: int, frames: int) -> FloatArray | None:
+    """The ego poses of ``frames`` frames from track ``i``'s first: those given (``poses[i]`` may
+    reach past the track's end, for padded windows), the last one repeated beyond them."""
+    if poses is None:
+        return None
+    p = np.asarray(poses[i], dtype=np.float64)
+    if len(p) >= frames:
+        return p[:frames]
+    return np.concatenate([p, np.repeat(p[-1:], frames - len(p), axis=0)])
+
+
 def estimate_tracks(
     agent: Agent,
     tracks: Sequence[LinkedTrack],
@@ -142,81 +330,164 @@ def estimate_tracks(
 ) -> list[FloatArray | None]:
     """The agent's estimate (L, 4) for every track, None for tracks left unchanged (module docstring).
 
-    Whole-track agents run on the tracks grouped by length (one batched call per length, no
-    padding); windowed agents run on every window of every track in batched calls. ``poses``: the
-    ego poses ``T_world_cam`` (L, 4, 4) of every track (world-frame agents need them).
+    Whole-track agents (and the fallback) run on the tracks grouped by length (one batched call per
+    length, no padding); windowed agents run on every window of T frames of the tracks of at least
+    T frames, and on one window per shorter track, right-padded with missed frames to T
+    (:func:`track_paths`), in batched calls of whole tracks. ``poses``: the ego poses
+    ``T_world_cam`` (≥ L, 4, 4) of every track from its first frame (world-frame agents need them;
+    frames past the track's end serve padded windows, the last pose is repeated where they end).
     """
     s = settings or SmoothSettings()
-    whole = takes_whole_tracks(agent) if s.whole_track is None else s.whole_track
+    paths = track_paths(agent, tracks, s)
     out: list[FloatArray | None] = [None] * len(tracks)
-    eligible = [
-        i
-        for i, t in enumerate(tracks)
-        if int(t.detected.sum()) >= s.min_detections and (whole or len(t) >= s.window)
-    ]
-    if whole:
+    for path, runner in ((PATH_WHOLE, agent), (PATH_FALLBACK, s.fallback)):
         by_len: dict[int, list[int]] = defaultdict(list)
-        for i in eligible:
-            by_len[len(tracks[i])].append(i)
-        for members in by_len.values():
+        for i, p in enumerate(paths):
+            if p == path:
+                by_len[len(tracks[i])].append(i)
+        for length, members in by_len.items():
+            assert runner is not None
             meas = np.stack([tracks[i].meas for i in members])
             det = np.stack([tracks[i].detected for i in members])
-            T_wc = np.stack([poses[i] for i in members]) if poses is not None else None
-            est = _batched(agent, meas, det, T_wc)
+            T_wc = None
+            if poses is not None and isinstance(runner, WorldFrameAgent):
+                T_wc = np.stack([_track_poses(poses, i, length) for i in members])  # type: ignore[misc]
+            est = _batched(runner, meas, det, T_wc)
             for k, i in enumerate(members):
                 out[i] = est[k]
+    windowed = [i for i, p in enumerate(paths) if p in (PATH_WINDOWS, PATH_PADDED)]
+    if not windowed:
         return out
     T = s.window
-    metas, meas_w, det_w, poses_w = [], [], [], []
-    offset = 0
-    for i in eligible:
-        t = tracks[i]
-        starts = np.arange(len(t) - T + 1)
-        idx = starts[:, None] + np.arange(T)[None, :]
-        meas_w.append(t.meas[idx])
-        det_w.append(t.detected[idx])
-        if poses is not None:
-            poses_w.append(poses[i][idx])
-        metas.append((i, offset))
-        offset += len(starts)
-    if not metas:
-        return out
-    est = _batched(
-        agent, np.concatenate(meas_w), np.concatenate(det_w), np.concatenate(poses_w) if poses_w else None
-    )
-    for i, off in metas:
-        L = len(tracks[i])
-        start = central_window_start(L, T)
-        out[i] = est[off + start, np.arange(L) - start]
+    covers = scene_cover(tracks) if reads_scene(agent) else None
+    chunk: list[int] = []
+    size = 0
+    for n_i, i in enumerate(windowed):
+        chunk.append(i)
+        size += max(len(tracks[i]) - T + 1, 1)
+        if size >= BATCH_WINDOWS or n_i == len(windowed) - 1:
+            _estimate_windows(agent, tracks, chunk, T, poses, covers, out)
+            chunk, size = [], 0
     return out
+
+
+def _estimate_windows(
+    agent: Agent,
+    tracks: Sequence[LinkedTrack],
+    members: Sequence[int],
+    T: int,
+    poses: Sequence[FloatArray] | None,
+    covers: list[FloatArray] | None,
+    out: list[FloatArray | None],
+) -> None:
+    """Windows of the tracks ``members`` in one call: every window of T of a long track (each frame
+    takes its most central window), one right-padded window of a short one."""
+    meas_w, det_w, score_w, cover_w, poses_w, offsets = [], [], [], [], [], []
+    offset = 0
+    for i in members:
+        t = tracks[i]
+        L = len(t)
+        if L >= T:
+            idx = np.arange(L - T + 1)[:, None] + np.arange(T)[None, :]
+            valid = np.ones_like(idx, dtype=bool)
+        else:  # missed frames after the track's end
+            idx = np.minimum(np.arange(T), L - 1)[None, :]
+            valid = (np.arange(T) < L)[None, :]
+        det = t.detected[idx] & valid
+        meas_w.append(np.where(det[..., None], t.meas[idx], 0.0))
+        det_w.append(det)
+        score_w.append(np.where(det, t.scores[idx], 0.0))
+        if covers is not None:
+            cover_w.append(np.where(det, covers[i][idx], 0.0))
+        if poses is not None:
+            p = _track_poses(poses, i, max(L, T))
+            assert p is not None
+            poses_w.append(
+                p[np.arange(L - T + 1)[:, None] + np.arange(T)[None, :]] if L >= T else p[None, :T]
+            )
+        offsets.append(offset)
+        offset += len(idx)
+    est = run_windows(
+        agent,
+        np.concatenate(meas_w),
+        np.concatenate(det_w),
+        np.concatenate(poses_w) if poses_w else None,
+        np.concatenate(score_w),
+        np.concatenate(cover_w) if cover_w else None,
+    )
+    for i, off in zip(members, offsets, strict=True):
+        L = len(tracks[i])
+        if L >= T:
+            start = central_window_start(L, T)
+            out[i] = est[off + start, np.arange(L) - start]
+        else:
+            out[i] = est[off, :L]
 
 
 @dataclass
 class SmoothStats:
-    """What one smoothing run did."""
+    """What one smoothing run did: detections and tracks per path (:data:`PATHS`), the detections
+    in linked tracks of at least ``min_detections`` (``eligible``) and the splits of the link gate."""
 
     files: int = 0
     detections: int = 0
     smoothed: int = 0
+    eligible: int = 0
     tracks: int = 0
     tracks_smoothed: int = 0
+    path_tracks: dict[str, int] = field(default_factory=dict)
+    path_detections: dict[str, int] = field(default_factory=dict)
+    gate_splits: int = 0
     empty_files: list[str] = field(default_factory=list)
     seconds: float = 0.0
+    window: int = 0
 
     def add(self, other: SmoothStats) -> None:
         self.files += other.files
         self.detections += other.detections
         self.smoothed += other.smoothed
+        self.eligible += other.eligible
         self.tracks += other.tracks
         self.tracks_smoothed += other.tracks_smoothed
+        for k, v in other.path_tracks.items():
+            self.path_tracks[k] = self.path_tracks.get(k, 0) + v
+        for k, v in other.path_detections.items():
+            self.path_detections[k] = self.path_detections.get(k, 0) + v
+        self.gate_splits += other.gate_splits
         self.empty_files += other.empty_files
+        self.window = self.window or other.window
+
+    @property
+    def share_smoothed(self) -> float:
+        """Smoothed detections / detections in linked tracks of ≥ ``min_detections`` (1 if none)."""
+        return self.smoothed / self.eligible if self.eligible else 1.0
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready numbers (with :attr:`share_smoothed`)."""
+        d = asdict(self)
+        d["share_smoothed"] = self.share_smoothed
+        return d
 
     def summary(self) -> str:
         empty = f"; no detections in {', '.join(self.empty_files)}" if self.empty_files else ""
+        t = f" = {self.window}" if self.window else ""
+        names = {
+            PATH_WHOLE: "whole",
+            PATH_WINDOWS: f"windows of T{t}",
+            PATH_PADDED: f"shorter than T{t}, padded with missed frames",
+            PATH_FALLBACK: f"shorter than T{t}, by the fallback {FALLBACK_AGENT}",
+            PATH_SINGLE: "too few detections, unchanged",
+        }
+        parts = [
+            f"{self.path_tracks[p]} {names[p]} ({self.path_detections.get(p, 0)} detections)"
+            for p in PATHS
+            if self.path_tracks.get(p)
+        ]
         return (
-            f"smoothed {self.smoothed} of {self.detections} detections in {self.files} files "
-            f"({self.tracks_smoothed} of {self.tracks} linked tracks; the rest written unchanged) "
-            f"in {self.seconds:.1f} s{empty}"
+            f"smoothed {self.smoothed} of {self.detections} detections in {self.files} files: "
+            f"{100 * self.share_smoothed:.1f} % of the {self.eligible} in linked tracks of >= 2 "
+            f"detections; tracks: {'; '.join(parts) or 'none'}; {self.gate_splits} track(s) split by "
+            f"the link gate; in {self.seconds:.1f} s{empty}"
         )
 
 
@@ -230,28 +501,42 @@ def smooth_file(
     """The smoothed text of one result file and what was done (module docstring); ``T_world_cam``
     (F, 4, 4): the sequence's ego pose of every frame, for world-frame agents.
 
+    A pure function of its arguments (file, settings, agent): callers may run it per file in
+    worker processes.
+
     Raises:
         KittiFormatError: a detection in a frame the ego poses do not cover.
     """
     s = settings or SmoothSettings()
     rf = read_result_file(path)
-    stats = SmoothStats(files=1, detections=len(rf.objects))
+    stats = SmoothStats(files=1, detections=len(rf.objects), window=s.window)
     if len(rf.objects) == 0:
         logger.warning("%s: no Car detections; written unchanged", path)
         stats.empty_files.append(str(path))
         return rf.text, stats
-    tracks = link_tracks(rf.objects, sequence, s.link, source=str(path))
+    linked = link_tracks_stats(rf.objects, sequence, s.link, source=str(path))
+    tracks = linked.tracks
+    stats.gate_splits = linked.gate_splits
     track_poses = None
     if T_world_cam is not None:
         last = int(rf.objects.frame.max())
         if last >= len(T_world_cam):
             raise KittiFormatError(f"{path}: frame {last} has no ego pose ({len(T_world_cam)} frames given)")
-        track_poses = [T_world_cam[t.frames] for t in tracks]
+        end = len(T_world_cam) - 1
+        track_poses = [
+            T_world_cam[np.minimum(t.frames[0] + np.arange(max(len(t), s.window)), end)] for t in tracks
+        ]
+    paths = track_paths(agent, tracks, s)
     estimates = estimate_tracks(agent, tracks, s, track_poses)
     rows: list[IntArray] = []
     poses: list[FloatArray] = []
     stats.tracks = len(tracks)
-    for t, est in zip(tracks, estimates, strict=True):
+    for t, p, est in zip(tracks, paths, estimates, strict=True):
+        n_det = int(t.detected.sum())
+        stats.path_tracks[p] = stats.path_tracks.get(p, 0) + 1
+        stats.path_detections[p] = stats.path_detections.get(p, 0) + n_det
+        if p != PATH_SINGLE:
+            stats.eligible += n_det
         if est is None:
             continue
         stats.tracks_smoothed += 1
@@ -262,9 +547,9 @@ def smooth_file(
         rows.append(t.rows[at][changed])
         poses.append(e[changed])
     r = np.concatenate(rows) if rows else np.zeros(0, dtype=np.int64)
-    p = np.concatenate(poses) if poses else np.zeros((0, 4))
+    p_ = np.concatenate(poses) if poses else np.zeros((0, 4))
     stats.smoothed = len(r)
-    return rf.with_poses(r, p), stats
+    return rf.with_poses(r, p_), stats
 
 
 def smooth_directory(
@@ -381,6 +666,9 @@ def add_smooth_parser(subparsers: Any) -> argparse.ArgumentParser:
         "(the camera frame without --ego-poses)",
     )
     p.add_argument("--ego-poses", type=Path, default=None, help="folder of NNNN.txt ego poses (T_world_cam)")
+    from train.smooth_engine import add_engine_arguments
+
+    add_engine_arguments(p)  # --jobs, --engine, --ray-address (train/smooth_engine.py)
     p.set_defaults(func=run_smooth)
     return p
 
@@ -395,8 +683,25 @@ def run_smooth(ns: argparse.Namespace) -> int:
         frame = "camera"
     agent = make_agent(ns.agent, frame=frame, **kwargs)
     link = replace(LINK_PRESETS[ns.link], max_gap=ns.max_gap)
-    settings = SmoothSettings(window=ns.window, link=link)
-    stats = smooth_directory(agent, ns.detections, ns.out, ns.sequences, settings, ns.ego_poses)
+    fallback = None
+    if needs_fallback(agent):
+        fallback = make_agent(FALLBACK_AGENT, frame=agent.frame, **kwargs)
+        logger.info(
+            "%s: tracks shorter than T = %d frames are smoothed by %s (%s frame, the %s fit): the EDLKF "
+            "networks are worse than raw on shorter windows",
+            ns.agent,
+            ns.window,
+            FALLBACK_AGENT,
+            agent.frame,
+            ns.scenario,
+        )
+    settings = SmoothSettings(window=ns.window, link=link, fallback=fallback)
+    from train.smooth_engine import smooth_with_engine, uses_engine
+
+    if uses_engine(ns):  # --jobs N / --engine ray: the same smooth_file per file, spread over workers
+        stats = smooth_with_engine(ns, agent, frame, kwargs, settings)
+    else:
+        stats = smooth_directory(agent, ns.detections, ns.out, ns.sequences, settings, ns.ego_poses)
     print(stats.summary())
     print(f"wrote {stats.files} files to {ns.out}")
     return 0

@@ -49,7 +49,6 @@ from agents.base import (
 )
 from agents.inputs import first_valid
 from agents.kalman.estimate import estimate_poses, pose_fallback
-from agents.kalman.fastfit import fit_or_reuse
 from agents.kalman.filter import FilterResult, kf_filter, spec_step
 from agents.kalman.models import FIXED_NOISE, MONO_NOISE, KFNoise, spec_from_linear_gaussian
 from agents.kalman.params import (
@@ -263,6 +262,11 @@ def make_tuned(
     over: dict[str, Any] = {
         k: kw[k] for k in ("wrap_yaw", "heading_flip", "flip_mode") if kw.get(k) is not None
     }
+    if stored is None and params_path is not None and train is None:  # not generic noise instead
+        raise ValueError(
+            f"{params_path} holds no {model_name}/{obj} fit of scenario {sc!r}: fit it with "
+            f"`kalpose fit-kf {sc} --out RUN` (then params_path=RUN/kf_tuned.json), or drop params_path"
+        )
     if stored is not None:
         nz, s = stored
         agent = KalmanAgent(spec_for(nz, replace(s, **over)), smoother=smoother)  # explicit options win
@@ -279,6 +283,8 @@ def make_tuned(
     full["yaw_order"] = kw.get("yaw_order", 0)
     s = _settings(sc, model_name, full)
     if train is not None:
+        from agents.kalman.fastfit import fit_or_reuse  # imports torch: only when fitting
+
         fit = fit_or_reuse(
             train.meas, train.detected, train.gt, s, objective=obj, maxiter=maxiter, cache=fit_cache
         )
@@ -302,6 +308,11 @@ def make_true(
     ``train`` windows) of another source is refused rather than filtered with a made-up model.
     """
     if model is None:
+        if scenario is None and train is None:
+            raise ValueError(
+                "kf-true / rts-true need the true model: model= (the linear-gaussian windows' "
+                "ds.model) or scenario='linear-gaussian' (its default LinearGaussianModel())"
+            )
         sc = resolve_scenario(scenario, train)
         if (scenario is not None or train is not None) and sc != "linear-gaussian":
             what = f"scenario {scenario!r}" if scenario is not None else f"{train.config.source} windows"

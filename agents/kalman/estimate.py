@@ -24,8 +24,9 @@ import numpy as np
 import numpy.typing as npt
 
 from agents.inputs import check_windows
-from agents.kalman.filter import kf_filter
+from agents.kalman.filter import MeasurementFrame, kf_filter
 from agents.kalman.peraxis import AxisBlocks, axis_blocks, axis_estimate
+from agents.kalman.rotated import rotated_estimate
 from agents.kalman.smoother import rts_smooth
 from agents.kalman.spec import KFSpec
 from kalpose_env.ego import poses_to_camera, poses_to_world, relative_to_first
@@ -51,8 +52,9 @@ def estimate_poses(
     (``T_filter_cam``: the camera poses in that frame, :func:`~agents.kalman.filter.kf_filter`).
 
     ``engine="auto"`` runs the exact per-axis filter (:mod:`agents.kalman.peraxis`) whenever the
-    spec splits per axis and no ``T_filter_cam`` is given (the world frame's rotated R couples
-    the axes), the dense (d, d) one otherwise; ``"dense"`` always runs the dense one (the
+    spec splits per axis (with ``T_filter_cam``: when the camera only translates; a turning camera
+    couples x, y and z, and the translation / yaw groups of :mod:`agents.kalman.rotated` run), the
+    dense (d, d) one for a spec that does not split; ``"dense"`` always runs the dense one (the
     reference the per-axis path is tested against, to 1e-10)."""
     if engine not in ENGINES:
         raise ValueError(f"unknown engine {engine!r}; valid: {', '.join(ENGINES)}")
@@ -60,8 +62,15 @@ def estimate_poses(
     offset = None
     if blocks is not None and T_filter_cam is not None:
         offset = translation_only_offset(T_filter_cam, np.shape(meas)[:2])
-        if offset is None:
-            blocks = None  # a turning camera: R_f = J R Jᵀ couples x, y and z (dense path)
+        if offset is None:  # a turning camera: R_f = J R Jᵀ couples x, y and z
+            frames = MeasurementFrame.from_poses(T_filter_cam)
+            z, valid = check_windows(meas, detected, spec.meas_dim)
+            if frames.J.shape != (*z.shape, z.shape[-1]):
+                raise ValueError(f"T_filter_cam must have shape {(*z.shape[:2], 4, 4)} for pose measurements")
+            pose, started = rotated_estimate(spec, blocks, z, valid, frames, smoother=smoother)
+            if smoother:
+                started = np.repeat(np.any(started, axis=1, keepdims=True), started.shape[1], axis=1)
+            return backfill(pose, started, pose_fallback(spec))
     if blocks is not None:
         z, valid = check_windows(meas, detected, spec.meas_dim)
         pose, started = axis_estimate(spec, blocks, z, valid, smoother=smoother, depth_offset=offset)

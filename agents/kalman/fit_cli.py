@@ -18,7 +18,6 @@ from typing import Any
 
 import numpy as np
 
-from agents.kalman.fastfit import fit_noise_fast
 from agents.kalman.fit import FIT_METHODS, OBJECTIVES, RUN_PARAMS_NAME, fit_noise
 from agents.kalman.params import (
     PARAMS_PATH,
@@ -57,6 +56,8 @@ def fit_and_store(
             single detected frame (a fit on missed frames would only return its start).
         FileNotFoundError: a detections directory without the file of a training sequence.
     """
+    from agents.kalman.fastfit import fit_noise_fast  # imports torch: only when fitting
+
     check_frame(frame)
     if method not in FIT_METHODS:
         raise ValueError(f"unknown fit method {method!r}; valid: {', '.join(FIT_METHODS)}")

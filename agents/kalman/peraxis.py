@@ -219,7 +219,40 @@ def _lincomb(terms: list[tuple[Coef, FloatArray]], out: FloatArray) -> FloatArra
     return out
 
 
-def _spd_solve(A: FloatArray, r: FloatArray) -> FloatArray:
+def sym_inverse(P: FloatArray) -> FloatArray:
+    """Inverses of SPD blocks P (B, B, ...) by an elementwise Cholesky factorisation."""
+    b = P.shape[0]
+    L: list[list[FloatArray]] = [[np.zeros(0)] * b for _ in range(b)]
+    for j in range(b):
+        v = P[j, j].copy()
+        for k in range(j):
+            v -= L[j][k] ** 2
+        L[j][j] = np.sqrt(v)
+        for i in range(j + 1, b):
+            v = P[i, j].copy()
+            for k in range(j):
+                v -= L[i][k] * L[j][k]
+            L[i][j] = v / L[j][j]
+    Li: list[list[FloatArray]] = [[np.zeros(0)] * b for _ in range(b)]
+    for i in range(b):
+        Li[i][i] = 1.0 / L[i][i]
+        for j in range(i):
+            v = L[i][j] * Li[j][j]
+            for k in range(j + 1, i):
+                v = v + L[i][k] * Li[k][j]
+            Li[i][j] = -v * Li[i][i]
+    out = np.empty_like(P)
+    for i in range(b):
+        for j in range(i, b):
+            v = Li[j][i] * Li[j][j]
+            for k in range(j + 1, b):
+                v = v + Li[k][i] * Li[k][j]
+            out[i, j] = v
+            out[j, i] = v
+    return out
+
+
+def spd_solve(A: FloatArray, r: FloatArray) -> FloatArray:
     """``A⁻¹ r`` for SPD blocks A (B, B, ...) and vectors r (B, ...), elementwise LDLᵀ."""
     b = A.shape[0]
     L: list[list[FloatArray]] = [[np.zeros(0)] * b for _ in range(b)]
@@ -452,7 +485,7 @@ def axis_smooth(r: AxisFilterResult, blocks: AxisBlocks, spec: KFSpec) -> FloatA
         dx = xs[k + 1] - r.x_prior[k + 1]
         if spec.wrap_yaw:
             dx[0, yaw] = wrap_angle(dx[0, yaw])
-        u = _spd_solve(r.P_prior[k + 1], dx)
+        u = spd_solve(r.P_prior[k + 1], dx)
         for j in range(b):
             _lincomb([(Fk[i][j], u[i]) for i in range(b)], wv[j])  # Fᵀ u
         xk = xs[k]

@@ -21,8 +21,8 @@ from collections.abc import Callable
 from typing import Any
 
 from agents.base import Agent, BoolArray, FloatArray, register_agent
+from agents.fit_cache import fit_robust_cached
 from agents.kalman.params import load_tuned
-from agents.kalman.robust_fit import fit_robust
 from agents.kalman.robust_model import RobustModel, RobustSwitches, estimate_robust
 from kalpose_env.windows import WindowsDataset, scenario_windows
 
@@ -104,7 +104,7 @@ def make_robust(
             if sw.plain and plain is None:
                 raise ValueError(f"every switch off needs the stored CV fit of scenario {scenario!r}")
             poses = tr.T_world_cam if world else None
-            model = fit_robust(
+            model = fit_robust_cached(  # made once per machine (agents.fit_cache)
                 tr.meas, tr.detected, tr.gt, sw, plain=plain, smoother=smoother, T_world_cam=poses
             )
             _FITS[key] = model

@@ -74,6 +74,8 @@ class RLTunedAgent(Agent):
     """A KF whose noise a policy sets frame by frame (see the module docstring)."""
 
     name = "rl-tuned"
+    #: ``predict`` also takes the tuning env's observation vectors (module docstring).
+    array_observations = True
 
     def __init__(self, spec: KFSpec, policy: NoisePolicy, config: TunerConfig | None = None) -> None:
         self.tuner = NoiseTuner(spec, config)
@@ -231,6 +233,7 @@ def load_rl_agent(
     stem = model_stem(algo, scenario, model_dir or seed_model_dir(train_seed), reward)
     art = read_model(stem)
     meta = art.meta
+    check_model_identity(art.path, meta, algo, scenario, reward)
     spec = spec_from_dict(meta["base_spec"])
     config = TunerConfig.from_dict(meta["tuner"], f"{art.path}: tuner")
     agent = RLTunedAgent(spec, load_policy(algo, art), config)
@@ -239,6 +242,30 @@ def load_rl_agent(
     agent.train_seeds = [] if model_dir is not None else shipped_rl_seeds(algo, scenario, reward)
     agent.train_summary = dict(meta.get("train", {}))
     return agent
+
+
+def check_model_identity(path: Path, meta: dict[str, Any], algo: str, scenario: str, reward: str) -> None:
+    """Refuse a stored tuner whose recorded algorithm, scenario or reward is not the one asked for.
+
+    A model file is found by its name (``<algo>-<scenario>[-<reward>]``): a PPO model copied or
+    renamed to ``recurrent-ppo-…`` would otherwise load under ``rl-recurrent-ppo`` (SB3 may even
+    load it), and one trained on ``kitti-mono`` would run as ``synthetic-mono``'s. A sidecar that
+    does not record a field (none shipped) is not judged on it.
+
+    Raises:
+        ValueError: naming the file, what it records and what was asked for.
+    """
+    for field, want in (("algo", algo), ("scenario", scenario), ("reward", reward)):
+        have = meta.get(field, meta.get("args", {}).get(field))
+        if field == "reward" and have is None:
+            have = "paper"  # sidecars of the paper-reward tuners predate the field
+        if have is not None and have != want:
+            raise ValueError(
+                f"{path}: the model records {field} {have!r}, but {agent_name(algo, reward)} for "
+                f"{scenario!r} needs {field} {want!r}: the file was renamed or copied from another model; "
+                f"use the agent of its own {field} or train one (kalpose tune-rl --algo {algo} "
+                f"--scenario {scenario}{'' if reward == 'paper' else f' --reward {reward}'})"
+            )
 
 
 def zero_agent(spec: KFSpec, config: TunerConfig | None = None) -> RLTunedAgent:

@@ -552,19 +552,27 @@ def test_fit_records_its_cost_and_the_tuned_agent_reports_it(tmp_path):
 
 
 def test_tuned_fits_on_the_fly_without_stored_values(tmp_path):
+    from agents.kalman.params import write_params
+
+    empty = tmp_path / "empty.json"  # a fits file without the scenario's fit
+    write_params({"entries": {}}, empty)
     ds = build_windows("linear-gaussian", split="subtrain").subset(np.arange(100))
     a = make_agent(
         "kf-cv-tuned",
         train=ds,
         objective="ml",
-        params_path=tmp_path / "none.json",
+        params_path=empty,
         maxiter=15,
         frame="camera",
     )
     assert isinstance(a, KalmanAgent)
     assert not a.spec.wrap_yaw  # linear-gaussian settings from the train windows
-    with pytest.warns(UserWarning, match="no stored"):
-        make_agent("rts-cv-tuned", scenario="kitti-file", params_path=tmp_path / "none.json")
+    # issue #29: an explicit fits file without the fit, or a missing one, is an error naming it
+    # (it used to run with the generic noise after a warning)
+    with pytest.raises(ValueError, match=r"empty\.json holds no cv/paper-rts fit of scenario 'kitti-file'"):
+        make_agent("rts-cv-tuned", scenario="kitti-file", params_path=empty)
+    with pytest.raises(FileNotFoundError, match=r"params_path=.*none\.json' does not exist.*kalpose fit-kf"):
+        make_agent("kf-cv-tuned", scenario="kitti-file", params_path=tmp_path / "none.json")
 
 
 @pytest.mark.slow

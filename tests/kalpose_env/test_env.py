@@ -169,7 +169,7 @@ def test_bad_actions_raise_clear_errors() -> None:
         env.step(np.array([np.inf, 0, 0, 0]))
     with pytest.raises(ValueError, match="index"):
         env.reset(options={"index": 10**6})
-    with pytest.raises(ValueError, match="valid: forward, backward"):
+    with pytest.raises(ValueError, match="valid directions: forward, backward"):
         KalPoseEnv(direction="sideways", **LG)
     with pytest.raises(RuntimeError, match="reset"):
         KalPoseEnv(**LG).step(np.zeros(4))
@@ -281,10 +281,11 @@ def test_seeded_reset_picks_the_shard_and_unseeded_sharded_reset_refuses() -> No
     assert (info0["index"], info1["index"]) == (0, 1)
     assert not np.array_equal(obs0["window"], obs1["window"])
     assert [e.reset()[1]["index"] for _ in range(3)] == [3, 5, 7]
-    np.testing.assert_allclose(e.reset(seed=3)[0]["window"], ds.meas[1].astype(np.float32))
+    # seed 3: shard 3 % 2 = 1, started at position 3 // 2 = 1 of it, i.e. window 1 + 1 * 2 = 3
+    np.testing.assert_allclose(e.reset(seed=3)[0]["window"], ds.meas[3].astype(np.float32))
     with pytest.raises(ValueError, match="first reset must be seeded"):
         KalPoseEnv(shards=2, **LG).reset()
-    with pytest.raises(ValueError, match="shards must be a positive integer"):
+    with pytest.raises(ValueError, match="shards must be >= 1"):
         KalPoseEnv(shards=0, **LG)
     with pytest.raises(ValueError, match="more than the"):
         KalPoseEnv(shards=10**6, **LG)
@@ -336,3 +337,47 @@ def test_observation_carries_the_stream_direction() -> None:
         assert obs["direction"].tolist() == [value] and env.observation_space.contains(obs)
     obs, _ = KalPoseEnv(**LG).reset(options={"index": 0, "direction": "backward"})
     assert obs["direction"].tolist() == [1.0]
+
+
+# ------------------------------------------------------------------------------------------
+# issue #29 item 5: a seed means something in sequential mode too
+# ------------------------------------------------------------------------------------------
+
+
+def test_sequential_seeds_choose_the_start_window() -> None:
+    """Before: ``reset(seed=s)`` started every seed at window 0, so a loop over seeds scored one
+    window. Now seed s starts at window s % N (shards=1), the same seed repeats its episodes."""
+    e = KalPoseEnv(**LG)
+    n = e.dataset.n_windows
+    starts = [e.reset(seed=s)[1]["index"] for s in range(5)]
+    assert starts == [0, 1, 2, 3, 4]
+    assert e.reset(seed=n + 2)[1]["index"] == 2  # wraps
+    first = [e.reset(seed=7)[1]["index"]] + [e.reset()[1]["index"] for _ in range(3)]
+    again = [e.reset(seed=7)[1]["index"]] + [e.reset()[1]["index"] for _ in range(3)]
+    assert first == again == [7, 8, 9, 10]
+    # the episodes differ, not just the index
+    w0 = e.reset(seed=0)[0]["window"]
+    w1 = e.reset(seed=1)[0]["window"]
+    assert not np.array_equal(w0, w1)
+
+
+def test_sequential_seeded_shards_still_cover_each_window_once() -> None:
+    """The vector-env rule stays exact whatever the seed: n sub-envs seeded s, s+1, ... cover every
+    window exactly once in their lap-0 episodes (the start position only rotates each shard)."""
+    n = 3
+    for base in (0, 11, 1000):
+        envs = [KalPoseEnv(shards=n, **LG) for _ in range(n)]
+        n_windows = envs[0].dataset.n_windows
+        seen: list[int] = []
+        for i, env in enumerate(envs):
+            _, info = env.reset(seed=base + i)
+            while info["lap"] == 0:
+                seen.append(info["index"])
+                _, info = env.reset()
+        assert sorted(seen) == list(range(n_windows)), base
+
+
+@pytest.mark.parametrize("seed", [-1, 1.5, True, "3", float("nan")])
+def test_bad_reset_seed_names_seed(seed: object) -> None:
+    with pytest.raises((TypeError, ValueError), match="seed"):
+        KalPoseEnv(**LG).reset(seed=seed)  # type: ignore[arg-type]

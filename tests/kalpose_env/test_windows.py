@@ -104,7 +104,7 @@ def test_sequence_indices_are_validated() -> None:
         build_windows("synthetic", sequences=[99])
     with pytest.raises(ValueError, match="no sequence -1 in the kitti source"):
         build_windows("kitti", detector="gaussian", sequences=[-1])
-    with pytest.raises(ValueError, match=r"must be integers, got 1\.5"):
+    with pytest.raises(TypeError, match=r"sequences: indices must be integers, got 1\.5"):
         build_windows("synthetic", sequences=[1.5])
     with pytest.raises(ValueError, match="listed twice"):
         build_windows("synthetic", sequences=[1, 1])

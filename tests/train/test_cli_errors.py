@@ -75,8 +75,11 @@ def test_bad_option_values_refused_before_work(
     argv: list[str], option: str, value: str, no_work: None, capsys: pytest.CaptureFixture[str]
 ) -> None:
     assert main(argv) == 2
-    line = _err_line(capsys)
-    assert f"argument {option}" in line and value in line, line
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1, err  # one line: no usage block before it (issue #29)
+    line = err.strip()
+    assert line.startswith(f"kalpose: error: {option}: ") and value in line, line
+    assert "--help')" in line, line  # the hint names the command's --help
 
 
 def test_output_paths_checked_before_work(
@@ -99,7 +102,7 @@ def test_output_paths_checked_before_work(
     for argv, option, what in cases:
         assert main(argv) == 2, argv
         line = _err_line(capsys)
-        assert f"argument {option}" in line and what in line, (argv, line)
+        assert f"error: {option}: " in line and what in line, (argv, line)
     assert a_file.read_text() == "x"  # nothing written over it
 
 
@@ -191,7 +194,7 @@ def test_missing_input_and_unknown_split_are_clean(
 ) -> None:
     assert main(["ship-weights", "--run", str(tmp_path / "nope"), "--scenario", "kitti-mono"]) == 2
     line = _err_line(capsys)
-    assert "argument --run" in line and "does not exist" in line, line
+    assert "error: --run: " in line and "does not exist" in line, line
     assert main(["compare", "--scenario", "linear-gaussian", "--split", "train", "--windows", "5"]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and err.startswith("error: ") and "train" in err

@@ -91,7 +91,7 @@ def test_combination_rule_and_eligibility() -> None:
     track = LinkedTrack(0, 0, np.arange(L), np.arange(L), np.stack([z, z, z, z], 1), np.ones(L, dtype=bool))
     short = LinkedTrack(0, 1, np.arange(5), np.arange(5), np.ones((5, 4)), np.ones(5, dtype=bool))
     est = estimate_tracks(Position(), [track, short], SmoothSettings(window=20))
-    assert est[1] is None  # shorter than a window: left unchanged
+    assert est[1] is not None  # shorter than a window: one padded window (test_smooth_short_tracks.py)
     e = est[0]
     assert e is not None
     s = central_window_start(L, 20)

@@ -1,5 +1,5 @@
-"""README "Failure modes and guarantees" stays true: every test file it cites exists, and the counts
-that can be read off the tests' own parameters are the ones it prints."""
+"""docs/guarantees.md ("Failure modes and guarantees") stays true: every test file it cites exists, and
+the counts that can be read off the tests' own parameters are the ones it prints."""
 
 from __future__ import annotations
 
@@ -8,8 +8,8 @@ import re
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
-README = (ROOT / "README.md").read_text(encoding="utf-8")
-SECTION = README[README.index("## Failure modes and guarantees") : README.index("## Benchmarks")]
+DOC = (ROOT / "docs" / "guarantees.md").read_text(encoding="utf-8")
+SECTION = DOC[DOC.index("## Failure modes and guarantees") :]
 
 
 def test_every_cited_test_file_exists() -> None:

@@ -1,0 +1,184 @@
+"""The one argument checker of the Python API: every public keyword is checked here, by name.
+
+The env (:class:`~kalpose_env.env.KalPoseEnv`), :func:`~kalpose_env.windows.build_windows` and
+:func:`agents.make_agent` hand each keyword to one of these functions before any work starts, so a
+wrong value fails at once, with a message that names the keyword, instead of deep inside numpy or
+torch (or, worse, not at all):
+
+=================================== ================================================================
+``window=True``                     ``TypeError: window must be an integer, got True (bool)``
+``data_seed=1.9``                   ``TypeError: data_seed must be an integer, got 1.9 (float)``
+``window="20"``                     ``TypeError: window must be an integer, got '20' (str)``
+``ego_pose="no"``                   ``TypeError: ego_pose must be True or False, got 'no' (str)``
+``seed=float("nan")``               ``TypeError: seed must be an integer, got nan (float)``
+``score_threshold=float("inf")``    ``ValueError: score_threshold must be finite, got inf``
+``window=1``                        ``ValueError: window must be >= 2, got 1``
+``dataset="foo"``                   ``TypeError: dataset must be a WindowsDataset, got 'foo' (str)``
+=================================== ================================================================
+
+The rules, the same for every keyword:
+
+* **Integers** (:func:`check_int`): a Python ``int`` or a numpy integer. ``bool`` is refused (``True``
+  is an ``int`` to Python, and ``window=True`` would give T = 1), and so is a float even when it is
+  whole (``1.0``) or a string of digits: a silent ``int(1.9) == 1`` or ``int("20")`` is a choice made
+  for the caller. Wrong type: ``TypeError``; out of range: ``ValueError``.
+* **Numbers** (:func:`check_float`): ``int``, ``float`` or a numpy real scalar, never ``bool`` or a
+  string; NaN and ±inf are refused unless ``finite=False``. Ranges are closed unless ``open_low``.
+* **Flags** (:func:`check_bool`): ``True``/``False`` (or a numpy bool) only: ``"no"`` is truthy.
+* **Names** (:func:`check_name`): a ``str`` that is one of the valid values, listed in the message.
+* **Paths** (:func:`check_path`): a ``str`` or ``os.PathLike``; optionally one that must exist, as a
+  file or a folder.
+
+Every function returns the value converted to its plain Python type (``np.int64(3)`` → ``3``), so
+callers keep the checked value, not the original.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from collections.abc import Iterable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+
+def _shown(value: Any) -> str:
+    """``value`` as the messages show it: its repr (cut to 80 characters) and its type."""
+    text = repr(value)
+    if len(text) > 80:
+        text = text[:77] + "..."
+    return f"{text} ({type(value).__name__})"
+
+
+def is_int(value: Any) -> bool:
+    """True for a Python or numpy integer that is not a bool."""
+    return isinstance(value, int | np.integer) and not isinstance(value, bool | np.bool_)
+
+
+def check_int(name: str, value: Any, *, low: int | None = None, high: int | None = None) -> int:
+    """``value`` as an ``int`` in ``[low, high]`` (either bound optional).
+
+    Raises:
+        TypeError: not an integer (a bool, a float — even ``2.0`` —, a string, None, …).
+        ValueError: outside the range.
+    """
+    if not is_int(value):
+        raise TypeError(f"{name} must be an integer, got {_shown(value)}")
+    out = int(value)
+    if low is not None and out < low:
+        raise ValueError(f"{name} must be >= {low}, got {out}")
+    if high is not None and out > high:
+        raise ValueError(f"{name} must be <= {high}, got {out}")
+    return out
+
+
+def check_float(
+    name: str,
+    value: Any,
+    *,
+    low: float | None = None,
+    high: float | None = None,
+    open_low: bool = False,
+    finite: bool = True,
+) -> float:
+    """``value`` as a ``float`` (an int or a real numpy scalar is fine; a bool or a string is not).
+
+    ``low``/``high``: closed bounds (``open_low=True``: ``value > low``); ``finite``: NaN and ±inf
+    are refused (NaN is always refused when a bound is given: it compares false with everything).
+
+    Raises:
+        TypeError: not a real number.
+        ValueError: non-finite or outside the range.
+    """
+    if isinstance(value, bool | np.bool_) or not isinstance(value, int | float | np.integer | np.floating):
+        raise TypeError(f"{name} must be a number, got {_shown(value)}")
+    out = float(value)
+    if math.isnan(out) and (finite or low is not None or high is not None):
+        raise ValueError(f"{name} must be a number, got nan")
+    if finite and not math.isfinite(out):
+        raise ValueError(f"{name} must be finite, got {out}")
+    if low is not None and (out <= low if open_low else out < low):
+        raise ValueError(f"{name} must be {'>' if open_low else '>='} {low:g}, got {out:g}")
+    if high is not None and out > high:
+        raise ValueError(f"{name} must be <= {high:g}, got {out:g}")
+    return out
+
+
+def check_bool(name: str, value: Any) -> bool:
+    """``value`` as a ``bool``: only ``True``/``False`` (or numpy's); ``"no"`` or ``0`` is refused."""
+    if not isinstance(value, bool | np.bool_):
+        raise TypeError(f"{name} must be True or False, got {_shown(value)}")
+    return bool(value)
+
+
+def check_name(name: str, value: Any, valid: Iterable[str]) -> str:
+    """``value`` as one of ``valid`` (a str; the message lists the valid ones)."""
+    choices = list(valid)
+    if not isinstance(value, str):
+        raise TypeError(f"{name} must be a string, one of {', '.join(choices)}; got {_shown(value)}")
+    if value not in choices:
+        raise ValueError(f"unknown {name} {value!r}; valid {name}s: {', '.join(choices)}")
+    return value
+
+
+def check_optional_name(name: str, value: Any, valid: Iterable[str]) -> str | None:
+    """:func:`check_name`, with None passed through (an option whose default is chosen later)."""
+    return None if value is None else check_name(name, value, valid)
+
+
+def check_path(name: str, value: Any, *, kind: str | None = None) -> Path:
+    """``value`` (a str or ``os.PathLike``) as a :class:`~pathlib.Path`.
+
+    ``kind``: ``"file"`` or ``"dir"``: it must exist as that (``FileNotFoundError`` naming the
+    keyword and the path); None: any path.
+    """
+    if isinstance(value, bytes) or not isinstance(value, str | os.PathLike):
+        raise TypeError(f"{name} must be a path (str or os.PathLike), got {_shown(value)}")
+    text = os.fspath(value)
+    if not str(text).strip():
+        raise ValueError(f"{name} must be a path, got an empty string")
+    path = Path(text)
+    if kind == "file" and not path.is_file():
+        what = "is a folder, not a file" if path.is_dir() else "does not exist"
+        raise FileNotFoundError(f"{name}: {path} {what}")
+    if kind == "dir" and not path.is_dir():
+        what = "is a file, not a folder" if path.exists() else "does not exist"
+        raise FileNotFoundError(f"{name}: {path} {what}")
+    return path
+
+
+def check_instance(name: str, value: Any, cls: type, what: str | None = None) -> Any:
+    """``value`` unless it is not an instance of ``cls`` (``TypeError`` naming ``what`` or the class)."""
+    if not isinstance(value, cls):
+        raise TypeError(f"{name} must be a {what or cls.__name__}, got {_shown(value)}")
+    return value
+
+
+def check_pose_array(
+    name: str, value: Any, *, ndim: int, last: int | None = None, allow_nan: bool = False
+) -> np.ndarray:
+    """``value`` as a float64 array of ``ndim`` dimensions (``last``: the size of the last axis),
+    real numbers only (no strings, objects, complex), finite unless ``allow_nan``.
+
+    Raises:
+        TypeError: not an array of real numbers (e.g. a string, a dict, an object array).
+        ValueError: wrong number of dimensions, wrong last axis, or a non-finite entry.
+    """
+    if isinstance(value, str | bytes | dict) or value is None:
+        raise TypeError(f"{name} must be an array of numbers, got {_shown(value)}")
+    try:
+        arr = np.asarray(value)
+    except (TypeError, ValueError) as exc:
+        raise TypeError(f"{name} must be an array of numbers: {exc}") from None
+    if arr.dtype.kind not in "biuf":
+        raise TypeError(f"{name} must hold real numbers, got dtype {arr.dtype}")
+    if arr.ndim != ndim:
+        raise ValueError(f"{name} must have {ndim} dimensions, got shape {arr.shape}")
+    if last is not None and arr.shape[-1] != last:
+        raise ValueError(f"{name} must have {last} entries on its last axis, got shape {arr.shape}")
+    out = arr.astype(np.float64)
+    if not allow_nan and not np.all(np.isfinite(out)):
+        raise ValueError(f"{name} must be finite, got a NaN or inf entry")
+    return out
