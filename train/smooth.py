@@ -609,17 +609,30 @@ def smooth_directory(
     return total
 
 
-def weights_kwargs(run: str | Path | None) -> dict[str, Any]:
-    """Agent keyword arguments that load learned weights and noise fits from a run directory."""
+def weights_kwargs(run: str | Path | None, agent: str = "", scenario: str = "SCENARIO") -> dict[str, Any]:
+    """Agent keyword arguments that load learned weights and noise fits from a run directory
+    (``agent`` reading KF fits: ``RUN/kf_tuned.json`` must exist, :func:`train.cli_args.check_run_fits`)."""
     if run is None:
         return {}
     d = Path(run)
     if not d.is_dir():
         raise FileNotFoundError(f"--weights run directory not found: {d}")
+    from train.cli_args import check_run_fits
+
+    check_run_fits(d, [agent], scenario)
     kw: dict[str, Any] = {"checkpoint": str(d)}
     if (d / "kf_tuned.json").is_file():
         kw["params_path"] = str(d / "kf_tuned.json")
     return kw
+
+
+def _scenario_choices() -> tuple[str, ...]:
+    """``--scenario``: a checked choice, as in ``compare`` and ``fit-kf`` (a typo is refused, not
+    smoothed with generic noise)."""
+    from agents.base import PSEUDO_SCENARIOS
+    from kalpose_env.scenarios import SCENARIOS
+
+    return (*SCENARIOS, *PSEUDO_SCENARIOS)
 
 
 def add_smooth_parser(subparsers: Any) -> argparse.ArgumentParser:
@@ -636,6 +649,7 @@ def add_smooth_parser(subparsers: Any) -> argparse.ArgumentParser:
     p.add_argument(
         "--scenario",
         default="kitti-mono",
+        choices=_scenario_choices(),
         help="whose shipped weights / noise fits to use (default kitti-mono)",
     )
     p.add_argument("--weights", type=Path, default=None, help="training-run directory with weights and fits")
@@ -675,7 +689,10 @@ def add_smooth_parser(subparsers: Any) -> argparse.ArgumentParser:
 
 def run_smooth(ns: argparse.Namespace) -> int:
     """Handler of ``kalpose smooth``."""
-    kwargs: dict[str, Any] = {"scenario": ns.scenario, **weights_kwargs(ns.weights)}
+    from train.smooth_engine import smooth_with_engine, uses_engine
+
+    engine = uses_engine(ns)  # --jobs N / --engine ray (options checked before any agent is made)
+    kwargs: dict[str, Any] = {"scenario": ns.scenario, **weights_kwargs(ns.weights, ns.agent, ns.scenario)}
     if ns.train_seed:
         kwargs["train_seed"] = ns.train_seed
     frame = ns.frame
@@ -696,9 +713,7 @@ def run_smooth(ns: argparse.Namespace) -> int:
             ns.scenario,
         )
     settings = SmoothSettings(window=ns.window, link=link, fallback=fallback)
-    from train.smooth_engine import smooth_with_engine, uses_engine
-
-    if uses_engine(ns):  # --jobs N / --engine ray: the same smooth_file per file, spread over workers
+    if engine:  # the same smooth_file per file, spread over workers (train/smooth_engine.py)
         stats = smooth_with_engine(ns, agent, frame, kwargs, settings)
     else:
         stats = smooth_directory(agent, ns.detections, ns.out, ns.sequences, settings, ns.ego_poses)

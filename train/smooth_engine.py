@@ -36,6 +36,7 @@ Engines:
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import json
 import logging
 import multiprocessing
@@ -264,9 +265,7 @@ def import_ray() -> Any:
         import ray
         import ray.data
     except ImportError as exc:
-        raise ImportError(
-            "--engine ray needs Ray Data: pip install 'kalpose[ray]' (or pip install 'ray[data]')"
-        ) from exc
+        raise ImportError(f"--engine {RAY_MISSING} ({exc})") from exc
     return ray
 
 
@@ -327,6 +326,20 @@ def smooth_ray(
 # -- the CLI -----------------------------------------------------------------------------------------
 
 
+#: What ``--engine ray`` says when Ray is not installed.
+RAY_MISSING: Final[str] = "ray needs Ray Data, which is not installed: pip install 'kalpose[ray]'"
+
+
+def engine_choice(value: str) -> str:
+    """The ``--engine`` type: one of :data:`ENGINES`; ``ray`` only when Ray is installed (checked
+    without importing it, so the refusal comes at parse time, before any agent or fit is made)."""
+    if value not in ENGINES:
+        raise argparse.ArgumentTypeError(f"invalid choice: {value!r} (choose from {', '.join(ENGINES)})")
+    if value == "ray" and importlib.util.find_spec("ray") is None:
+        raise argparse.ArgumentTypeError(RAY_MISSING)
+    return value
+
+
 def add_engine_arguments(p: argparse.ArgumentParser) -> None:
     """``--jobs``, ``--engine`` and ``--ray-address`` of ``kalpose smooth``."""
     p.add_argument(
@@ -338,9 +351,11 @@ def add_engine_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument(
         "--engine",
-        choices=ENGINES,
+        type=engine_choice,
         default="local",
-        help="local: processes on this machine; ray: Ray Data actors (pip install 'kalpose[ray]')",
+        metavar="{local,ray}",
+        help="local: processes on this machine; ray: Ray Data actors (pip install 'kalpose[ray]') "
+        "(default local)",
     )
     p.add_argument(
         "--ray-address",
@@ -351,9 +366,16 @@ def add_engine_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def uses_engine(ns: argparse.Namespace) -> bool:
-    """Whether the parsed ``kalpose smooth`` options ask for an engine of this module."""
+    """Whether the parsed ``kalpose smooth`` options ask for an engine of this module (checked
+    before any agent is made).
+
+    Raises:
+        ValueError: ``--ray-address`` without ``--engine ray``.
+    """
     if getattr(ns, "ray_address", None) and getattr(ns, "engine", "local") != "ray":
-        raise ValueError("--ray-address needs --engine ray")
+        raise ValueError(
+            f"--ray-address {ns.ray_address} needs --engine ray (the local engine runs on this machine)"
+        )
     return getattr(ns, "jobs", 1) > 1 or getattr(ns, "engine", "local") == "ray"
 
 
