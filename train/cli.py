@@ -98,6 +98,8 @@ def _compare(ns: argparse.Namespace) -> int:
         train_sequences=flatten(ns.train_sequences),
         weights=ns.weights,
         train_seed=None if ns.out or ns.train_seeds is None else ns.train_seeds[0],
+        reference=ns.reference,
+        detector_seeds=ns.detector_seeds,
     )
     if ns.out:  # one run, one set of numbers: the console shows results.md's table
         from train.evaluate import report_result, report_table, run_full_report
@@ -182,7 +184,7 @@ def _debug(ns: argparse.Namespace) -> int:
     args = CompareArgs(
         scenario=ns.scenario, split=ns.split, detections=ns.detections, seed=ns.seed, kitti_root=ns.kitti_root
     )
-    run_kw = weights_kwargs(ns.weights, ns.scenario) if ns.agent != "raw" else {}
+    run_kw = weights_kwargs(ns.weights, ns.scenario, [ns.agent]) if ns.agent != "raw" else {}
     ds = scenario_windows(args)
     train = scenario_windows(args, split="subtrain") if ns.agent != "raw" else None
     result = debug_window(
@@ -307,6 +309,20 @@ def build_parser() -> argparse.ArgumentParser:
         nargs="*",
         default=None,
         help="sequences of the training windows; default: as --sequences",
+    )
+    c.add_argument(
+        "--reference",
+        type=one_name(agent_names, "agent"),
+        default="raw",
+        help="agent the interval table pairs every other with (its difference on the same "
+        "bootstrap-resampled tracks); must be among --agents unless raw (default: raw)",
+    )
+    c.add_argument(
+        "--detector-seeds",
+        type=positive_int,
+        default=1,
+        help="score K independent detector-noise draws of the split (detector seeds seed .. seed+K-1, "
+        "same tracks) and average them; simulated detectors only (default: 1)",
     )
     c.set_defaults(func=_compare)
 

@@ -2,6 +2,11 @@
 
 Every agent is run batched over one :class:`~kalpose_env.windows.WindowsDataset` (the same
 arrays the env streams), so all rows of a table see exactly the same windows and frames.
+
+Beside the table, every run reports each agent's 95 % interval from a bootstrap over the split's
+tracks and the paired difference to a reference agent (``--reference``, default ``raw``) with its
+interval (:mod:`train.intervals`); ``--detector-seeds K`` scores K independent detector-noise
+draws of the same tracks and averages them (simulated detectors only).
 """
 
 from __future__ import annotations
@@ -19,6 +24,7 @@ from kalpose_env.atomic import atomic_write_json
 from kalpose_env.metrics import PROTOCOLS, evaluate
 from kalpose_env.scenarios import SCENARIOS
 from kalpose_env.windows import WindowsDataset
+from train.intervals import N_BOOT
 
 logger = logging.getLogger(__name__)
 
@@ -48,9 +54,72 @@ class CompareArgs:
     train_seed: int | None = None
     """The training seed of the learned agents' shipped weights that :func:`run_compare` scores
     (``--train-seeds S`` without ``--out``); None: seed 0 (each agent's default)."""
+    reference: str | None = "raw"
+    """The agent every other one is paired with in the interval table (``--reference``): the
+    difference of each agent's mean to its, on the same resampled tracks (:mod:`train.intervals`).
+    None, or the default ``raw`` when raw is not among the agents: no paired column."""
+    detector_seeds: int = 1
+    """Independent detector-noise draws of the split scored and averaged (``--detector-seeds K``):
+    detector seeds ``seed, seed + 1, …, seed + K - 1`` on the same tracks (the first is the
+    default draw, so K = 1 is the table as before). Simulated detectors only."""
+    n_boot: int = N_BOOT
+    """Bootstrap resamples of the interval table."""
 
 
-def scenario_windows(args: CompareArgs, split: str | None = None) -> WindowsDataset:
+def check_compare_args(args: CompareArgs) -> None:
+    """Refuse a reference agent that is not scored, and detector draws of a file detector."""
+    if args.detector_seeds < 1:
+        raise ValueError(f"--detector-seeds must be at least 1, got {args.detector_seeds}")
+    if args.detector_seeds > 1 and SCENARIOS[args.scenario].detector == "file":
+        raise ValueError(
+            f"--detector-seeds {args.detector_seeds}: scenario {args.scenario!r} reads detection files, "
+            "which have one draw; drop --detector-seeds"
+        )
+    if args.reference is not None and args.reference != "raw" and args.reference not in args.agents:
+        raise ValueError(
+            f"--reference {args.reference!r} is not among --agents ({', '.join(args.agents)}): add it"
+        )
+
+
+def draw_seeds(args: CompareArgs) -> list[int]:
+    """The detector seeds of the scored draws (:attr:`CompareArgs.detector_seeds`)."""
+    return [args.seed + k for k in range(args.detector_seeds)]
+
+
+def draw_windows(args: CompareArgs) -> list[WindowsDataset]:
+    """The scored windows of every detector-noise draw (the first: :func:`scenario_windows`), each
+    subsampled the same way (``--windows``)."""
+    out = [subsample(scenario_windows(args), args.windows)]
+    for det_seed in draw_seeds(args)[1:]:
+        out.append(subsample(scenario_windows(args, detector_seed=det_seed), args.windows))
+    return out
+
+
+def interval_tables(
+    draws: Sequence[WindowsDataset],
+    estimates: Sequence[dict[str, list[Any]]],
+    args: CompareArgs,
+    protocols: Sequence[str],
+) -> dict[str, Any]:
+    """Per protocol, :func:`train.intervals.bootstrap_table` of the draws' estimates (one dict of
+    agent -> per-seed estimates per draw), with the draws' detector seeds."""
+    from train.intervals import Draw, bootstrap_table
+
+    ref = args.reference if args.reference in args.agents else None
+    rows = [
+        Draw(ds.gt, ds.detected, ds.sequence, ds.track, est) for ds, est in zip(draws, estimates, strict=True)
+    ]
+    out = {}
+    for p in protocols:
+        table = bootstrap_table(rows, p, reference=ref, n_boot=args.n_boot)
+        table["detector_seeds"] = draw_seeds(args)
+        out[p] = table
+    return out
+
+
+def scenario_windows(
+    args: CompareArgs, split: str | None = None, detector_seed: int | None = None
+) -> WindowsDataset:
     """The windows dataset of a scenario and split (default: the scenario's evaluation split).
 
     The training windows (``split="subtrain"``) use ``args.train_sequences`` when given (else
@@ -66,6 +135,8 @@ def scenario_windows(args: CompareArgs, split: str | None = None) -> WindowsData
         options["sequences"] = list(args.train_sequences)
     elif args.sequences:
         options["sequences"] = list(args.sequences)
+    if detector_seed is not None:
+        options["detector_seed"] = detector_seed
     detections = args.detections
     if training and SCENARIOS[args.scenario].detections is not None:
         detections = None  # the scenario's own directory
@@ -79,13 +150,14 @@ def scenario_windows(args: CompareArgs, split: str | None = None) -> WindowsData
     )
 
 
-def weights_kwargs(run: str | Path | None, scenario: str) -> dict[str, Any]:
+def weights_kwargs(run: str | Path | None, scenario: str, agents: Sequence[str] = ()) -> dict[str, Any]:
     """The agent keyword arguments that load learned weights and noise fits from a run directory
     ``run`` (``--weights RUN``): ``checkpoint=RUN`` and, when ``RUN/kf_tuned.json`` exists,
     ``params_path`` to it. Empty when ``run`` is None.
 
     Raises:
-        FileNotFoundError: ``run`` is not a directory.
+        FileNotFoundError: ``run`` is not a directory, or one of ``agents`` reads KF noise fits and
+            ``RUN/kf_tuned.json`` is missing (:func:`train.cli_args.check_run_fits`).
         ValueError: its ``kf_tuned.json`` holds no fit of ``scenario`` (a tuned agent would
             otherwise fit on the fly, or use another scenario's noise, without saying so).
     """
@@ -96,6 +168,9 @@ def weights_kwargs(run: str | Path | None, scenario: str) -> dict[str, Any]:
     d = Path(run)
     if not d.is_dir():
         raise FileNotFoundError(f"--weights run directory not found: {d}")
+    from train.cli_args import check_run_fits
+
+    check_run_fits(d, agents, scenario)
     kw: dict[str, Any] = {"checkpoint": str(d)}
     fits = d / "kf_tuned.json"
     if fits.is_file():
@@ -123,13 +198,16 @@ def run_compare(args: CompareArgs) -> dict[str, Any]:
     unknown = [a for a in args.agents if a not in agent_names()]
     if unknown:
         raise ValueError(f"unknown agent(s) {', '.join(unknown)}; valid agents: {', '.join(agent_names())}")
-    ds = subsample(scenario_windows(args), args.windows)
+    check_compare_args(args)
+    draws = draw_windows(args)
+    ds = draws[0]
     if "association" in ds.notes:
         logger.info("%s", ds.notes["association"])
     train_split = "subtrain"
     train_ds: WindowsDataset | None = None
-    results: dict[str, Any] = {}
-    run_kw = weights_kwargs(args.weights, args.scenario)
+    per_draw: list[dict[str, Any]] = [{} for _ in draws]
+    estimates: list[dict[str, list[Any]]] = [{} for _ in draws]
+    run_kw = weights_kwargs(args.weights, args.scenario, args.agents)
     for name in args.agents:
         if train_ds is None and name != "raw":
             train_ds = scenario_windows(args, split=train_split)
@@ -144,18 +222,25 @@ def run_compare(args: CompareArgs) -> dict[str, Any]:
             **({} if name == "raw" else run_kw),
             **({} if args.train_seed is None else {"train_seed": args.train_seed}),
         )
-        est = agent.estimate(ds)
+        for k, dk in enumerate(draws):
+            est = agent.estimate(dk)
+            res = evaluate(est, dk.gt, dk.detected, dk.depth, dk.occlusion, args.protocol, dims=dk.dims)
+            res["frame"] = agent.frame
+            per_draw[k][name] = res
+            estimates[k][name] = [est]
         elapsed = time.perf_counter() - t0
-        res = evaluate(est, ds.gt, ds.detected, ds.depth, ds.occlusion, args.protocol, dims=ds.dims)
-        res["seconds"] = elapsed
-        res["frame"] = agent.frame
-        results[name] = res
+        for k in range(len(draws)):
+            per_draw[k][name]["seconds"] = elapsed / len(draws)
+    from train.report import average_draws
+
     return {
         "scenario": args.scenario,
         "protocol": args.protocol,
         "split": args.split or SCENARIOS[args.scenario].split,
         "n_windows": ds.n_windows,
-        "agents": results,
+        "detector_seeds": draw_seeds(args),
+        "agents": average_draws(per_draw),
+        "intervals": interval_tables(draws, estimates, args, [args.protocol])[args.protocol],
     }
 
 
@@ -172,23 +257,37 @@ def run_full_report(
     (:mod:`train.ap_table`, ``result["ap"]``)."""
     from train import report
 
-    ds = subsample(scenario_windows(args), args.windows)
+    check_compare_args(args)
+    draws = draw_windows(args)
+    ds = draws[0]
     train_ds = scenario_windows(args, split="subtrain") if any(a != "raw" for a in args.agents) else None
     kwargs = {"scenario": args.scenario, "train": train_ds, "model": ds.model, "seed": args.seed}
     if args.frame is not None:
         kwargs["frame"] = args.frame
-    kwargs.update(weights_kwargs(args.weights, args.scenario))
+    kwargs.update(weights_kwargs(args.weights, args.scenario, args.agents))
     kwargs.update(agent_kwargs or {})
-    runs = report.run_agents(
-        args.agents, ds, kwargs, train_seeds, progress=lambda n: logger.info("  running %s …", n)
-    )
+    all_runs = []
+    for k, dk in enumerate(draws):
+        if len(draws) > 1:
+            logger.info("  detector draw %d of %d (detector seed %d)", k + 1, len(draws), draw_seeds(args)[k])
+        all_runs.append(
+            report.run_agents(
+                args.agents, dk, kwargs, train_seeds, progress=lambda n: logger.info("  running %s …", n)
+            )
+        )
+    runs = all_runs[0]
+    scored = [report.score_runs(r, dk) for r, dk in zip(all_runs, draws, strict=True)]
     out_dir = Path(out)
     result: dict[str, Any] = {
         "scenario": args.scenario,
         "split": args.split or SCENARIOS[args.scenario].split,
         "n_windows": ds.n_windows,
         "window": ds.window,
-        "protocols": report.score_runs(runs, ds),
+        "detector_seeds": draw_seeds(args),
+        "protocols": {p: report.average_draws([s[p] for s in scored]) for p in scored[0]},
+        "intervals": interval_tables(
+            draws, [{r.name: r.estimates for r in rs} for rs in all_runs], args, list(scored[0])
+        ),
     }
     if figures:
         weights = Path(__file__).resolve().parent.parent / "agents" / "weights"
@@ -220,7 +319,11 @@ def report_table(full: dict[str, Any], protocol: str) -> str:
         f"{full['scenario']} · split {full['split']} · protocol {protocol} · {full['n_windows']} windows"
         " · learned agents: mean ± std over training seeds (as results.md)"
     )
-    return title + "\n\n" + report.table_main(full["protocols"][protocol])
+    text = title + "\n\n" + report.table_main(full["protocols"][protocol])
+    boot = full.get("intervals", {}).get(protocol)
+    if boot:
+        text += "\n" + report.table_intervals(boot)
+    return text
 
 
 def report_result(full: dict[str, Any], protocol: str) -> dict[str, Any]:
@@ -276,8 +379,11 @@ HEADLINE = (
 
 def format_table(result: dict[str, Any]) -> str:
     """A Markdown table of the headline metrics, one row per agent (with ``rts-oracle`` among
-    them, each agent's ARED × the oracle's in a last column)."""
-    oracle = result["agents"].get("rts-oracle")  # the mono scenarios' bound: each agent's ARED × it
+    them, each agent's ARED × the oracle's in a last column), then the interval table
+    (:func:`train.report.table_intervals`) when the result has one."""
+    from train import report
+
+    oracle = result["agents"].get("rts-oracle")  # knows the detector's hidden states: ARED × it
     head = "| agent | " + " | ".join(h for h, _, _ in HEADLINE) + " |"
     if oracle:
         head += " ARED ×rts-oracle |"
@@ -290,7 +396,7 @@ def format_table(result: dict[str, Any]) -> str:
             cells.append(fmt.format(int(v)) if key == "n_frames" else fmt.format(float(v)))
         if oracle:
             cells.append(f"{float(res['ared_pct']) / float(oracle['ared_pct']):.3f}")
-        rows.append(f"| {name} | " + " | ".join(cells) + " |")
+        rows.append(f"| {report.agent_label(name)} | " + " | ".join(cells) + " |")
     title = (
         f"{result['scenario']} · split {result['split']} · protocol {result['protocol']} · "
         f"{result['n_windows']} windows"
@@ -298,7 +404,15 @@ def format_table(result: dict[str, Any]) -> str:
     frames = sorted({str(r["frame"]) for r in result["agents"].values() if "frame" in r})
     if frames:
         title += f" · frame {', '.join(frames)}"
-    return title + "\n\n" + "\n".join(rows) + "\n"
+    seeds = result.get("detector_seeds") or []
+    if len(seeds) > 1:
+        title += f" · mean of {len(seeds)} detector draws"
+    text = title + "\n\n" + "\n".join(rows) + "\n"
+    if any(n in report.SCORE_READERS for n in result["agents"]):
+        text += "\n" + report.SCORE_NOTE + "\n"
+    if result.get("intervals"):
+        text += "\n" + report.table_intervals(result["intervals"])
+    return text
 
 
 def write_result(result: dict[str, Any], path: str | Path) -> Path:

@@ -57,8 +57,18 @@ COLUMN_TITLES = {
 }
 OCCLUSION_NAMES = {"0": "0 visible", "1": "1 partly", "2": "2 largely", "3": "3 fully/unknown"}
 TUNED_KF = "kf-cv-tuned"
-#: The mono scenarios' bound (:mod:`agents.kalman.oracle`): agents' gap to it is reported.
+#: The smoother that knows the simulated detector's hidden states (:mod:`agents.kalman.oracle`): a
+#: reference point of the simulator, not an optimum; agents' gap to it is reported.
 ORACLE = "rts-oracle"
+#: Agents that read the detection score, information the oracle does not have (the simulated
+#: detector's score carries its frame's error, :mod:`kalpose_env.simulated_detections`): marked
+#: :data:`SCORE_MARK` in every table, with :data:`SCORE_NOTE` under it.
+SCORE_READERS = frozenset({"hybrid-rts-noise"})
+SCORE_MARK = "†"
+SCORE_NOTE = (
+    f"{SCORE_MARK} reads the detection score, which {ORACLE} does not: on the simulated scenarios "
+    "that score carries information about each frame's error (kalpose calibrate)."
+)
 ABLATION = (
     ("edlkf-forward", "forward", "on"),
     ("edlkf-backward", "backward", "on"),
@@ -208,6 +218,16 @@ def _ratio(r: Mapping[str, Any], ref: Mapping[str, Any], key: str = "ared_pct") 
     return f"{float(a) / float(b):.3f}"
 
 
+def agent_label(name: str) -> str:
+    """The agent's name as tables show it: :data:`SCORE_MARK` after an agent of :data:`SCORE_READERS`."""
+    return name + SCORE_MARK if name in SCORE_READERS else name
+
+
+def _note(names: Sequence[str] | Mapping[str, Any]) -> str:
+    """:data:`SCORE_NOTE` as a paragraph after a table that has a marked agent, else nothing."""
+    return f"\n{SCORE_NOTE}\n" if any(n in SCORE_READERS for n in names) else ""
+
+
 def table_main(rows: Mapping[str, Mapping[str, Any]], keys: Sequence[str] = HEADLINE_KEYS[:4]) -> str:
     """Table 2: every agent with ranks and ratios to raw and to the tuned KF."""
     marks = {k: _ranked(rows, k) for k in keys}
@@ -225,8 +245,8 @@ def table_main(rows: Mapping[str, Mapping[str, Any]], keys: Sequence[str] = HEAD
         cells.append(f"{r['acc_pi6_pct'] - raw['acc_pi6_pct']:+.2f}" if raw else "–")
         if oracle:
             cells.append(_ratio(r, oracle))
-        lines.append(f"| {name} | " + " | ".join(cells) + " |")
-    return "\n".join(lines) + "\n"
+        lines.append(f"| {agent_label(name)} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n" + _note(rows)
 
 
 def table_breakdown(rows: Mapping[str, Mapping[str, Any]], group: str, names: Mapping[str, str]) -> str:
@@ -248,9 +268,9 @@ def table_breakdown(rows: Mapping[str, Mapping[str, Any]], group: str, names: Ma
                 cells.append(_cell(sub[b], name, k, _ranked(sub[b], k)))
         if oracle:
             cells += [_ratio(sub[b][name], sub[b][ORACLE]) for b in bins]
-        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+        lines.append(f"| {agent_label(name)} | " + " | ".join(cells) + " |")
     frames = ", ".join(f"{names[b]}: {next(iter(rows.values()))[group][b]['n_frames']}" for b in bins)
-    return "\n".join(lines) + f"\n\nframes per bin: {frames}\n"
+    return "\n".join(lines) + f"\n\nframes per bin: {frames}\n" + _note(rows)
 
 
 def table_ablation(rows: Mapping[str, Mapping[str, Any]]) -> str | None:
@@ -331,8 +351,8 @@ def oracle_section(rows: Mapping[str, Mapping[str, Any]]) -> str | None:
             _fmt(r, "acc_pi6_pct"),
             diff(r, "acc_pi6_pct"),
         ]
-        lines.append(f"| {name} | " + " | ".join(cells) + " |")
-    return "\n".join(lines) + "\n"
+        lines.append(f"| {agent_label(name)} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n" + _note(rows)
 
 
 def start_of(name: str) -> str | None:
@@ -366,8 +386,99 @@ def table_hits(rows: Mapping[str, Mapping[str, Any]]) -> str:
             a, b = r.get(k), None if ref is None else ref.get(k)
             ok = a is not None and b is not None and math.isfinite(float(a)) and math.isfinite(float(b))
             cells.append(f"{float(a) - float(b):+.2f}" if ok else "–")  # type: ignore[arg-type]
-        lines.append(f"| {name} | " + " | ".join(cells) + " |")
-    return "\n".join(lines) + "\n"
+        lines.append(f"| {agent_label(name)} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n" + _note(rows)
+
+
+def _interval(cell: Sequence[float] | None, signed: bool = False) -> str:
+    """``estimate [low, high]`` to 2 decimals (signed for a difference); "–" where undefined."""
+    if cell is None or not all(math.isfinite(float(v)) for v in cell):
+        return "–"
+    f = "{:+.2f}" if signed else "{:.2f}"
+    est, lo, hi = (f.format(float(v)) for v in cell)
+    return f"{est} [{lo}, {hi}]"
+
+
+def table_intervals(boot: Mapping[str, Any], keys: Sequence[str] = ("ared_pct", "acc_pi6_pct")) -> str:
+    """Every agent's mean with its track-bootstrap interval (:mod:`train.intervals`), and the paired
+    difference to the reference agent with its interval (when the run has a reference).
+
+    ``boot`` is one protocol's :func:`train.intervals.bootstrap_table`. A difference whose interval
+    excludes 0 is marked ``*``. The note under the table says what the interval covers."""
+    ref = boot.get("reference")
+    head = ["agent"]
+    for k in keys:
+        head.append(f"{COLUMN_TITLES[k]} [{100 * boot['level']:.0f} % CI]")
+        if ref:
+            head.append(f"Δ{COLUMN_TITLES[k].split(' ')[0]} vs {ref} [CI]")
+    lines = ["| " + " | ".join(head) + " |", "|---|" + "---:|" * (len(head) - 1)]
+    for name, row in boot["agents"].items():
+        cells = []
+        for k in keys:
+            cells.append(_interval(row.get(k)))
+            if ref:
+                d = row.get("delta_" + k)
+                star = "" if name == ref or d is None else ("*" if _excludes_zero(d) else "")
+                cells.append("–" if name == ref else _interval(d, signed=True) + star)
+        lines.append(f"| {agent_label(name)} | " + " | ".join(cells) + " |")
+    draws = boot.get("detector_seeds") or []
+    what = (
+        f"{len(draws)} detector-noise draws (detector seeds {', '.join(map(str, draws))}) averaged"
+        if len(draws) > 1
+        else "one detector-noise draw"
+    )
+    note = (
+        f"\nPercentile bootstrap over the split's {boot['n_tracks']} tracks ({boot['n_boot']} resamples, "
+        f"seed {boot['seed']}; {what}; learned agents: the mean over their training seeds inside each "
+        "resample): the interval is the data's uncertainty, the ± of the tables above is the "
+        "training seeds' spread. Δ: paired, the same resampled tracks for both agents; * its "
+        "interval excludes 0.\n"
+    )
+    return "\n".join(lines) + "\n" + note + _note(boot["agents"])
+
+
+def _excludes_zero(cell: Sequence[float]) -> bool:
+    from train.intervals import excludes_zero
+
+    return excludes_zero(cell)
+
+
+def average_draws(per_draw: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
+    """One protocol's rows averaged over detector-noise draws (:func:`score_runs` of each draw).
+
+    Every metric is the mean over draws; an agent with several training seeds keeps ``per_seed``
+    (each seed's value averaged over draws) and its ``<key>_std`` is the std over seeds of those
+    averages; in the breakdowns (``by_depth``, ``by_occlusion``) ``<key>_std`` is the mean over
+    draws of each draw's std over seeds. ``n_frames`` is the mean over draws (rounded)."""
+    if len(per_draw) == 1:
+        return dict(per_draw[0])
+
+    def avg(values: Sequence[Any]) -> Any:
+        v0 = values[0]
+        if isinstance(v0, Mapping):
+            return {k: avg([v[k] for v in values]) for k in v0}
+        if isinstance(v0, bool) or not isinstance(v0, int | float):
+            return v0
+        mean = float(np.mean([float(v) for v in values]))
+        return round(mean) if isinstance(v0, int) else mean
+
+    out: dict[str, Any] = {}
+    for name in per_draw[0]:
+        rows = [d[name] for d in per_draw]
+        r = {
+            k: avg([x[k] for x in rows]) for k in rows[0] if k not in ("per_seed", "train_seeds", "training")
+        }
+        for k in ("train_seeds", "training"):
+            if k in rows[0]:
+                r[k] = rows[0][k]
+        r["seconds"] = float(sum(float(x["seconds"]) for x in rows))
+        if "per_seed" in rows[0]:
+            ps = {k: np.mean([x["per_seed"][k] for x in rows], axis=0) for k in rows[0]["per_seed"]}
+            r["per_seed"] = {k: [float(v) for v in vals] for k, vals in ps.items()}
+            for k, vals in ps.items():
+                r[k + "_std"] = float(np.std(vals, ddof=1)) if len(vals) > 1 else 0.0
+        out[name] = r
+    return out
 
 
 def table_training(rows: Mapping[str, Mapping[str, Any]]) -> str | None:
@@ -421,10 +532,13 @@ def format_report(result: Mapping[str, Any]) -> str:
         opt = optimality_section(rows)
         if opt and p == "detected":
             parts.append("\n## Physical limit — MSE against the true-model KF / RTS\n\n" + opt)
+        boot = result.get("intervals", {}).get(p)
+        if boot:
+            parts.append(f"\n## Uncertainty — track-bootstrap intervals, {label}\n\n" + table_intervals(boot))
         gap = oracle_section(rows)
         if gap:
             parts.append(
-                f"\n## Gap to the oracle ({ORACLE}: the smoother told the detector's hidden states), "
+                f"\n## Gap to the oracle ({ORACLE}: knows the simulated detector's hidden states), "
                 f"{label}\n\n" + gap
             )
         if p == "detected":
