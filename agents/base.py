@@ -32,6 +32,7 @@ import numpy.typing as npt
 
 from kalpose_env.checks import check_bool, check_instance, check_int, check_name, check_path, check_pose_array
 from kalpose_env.ego import check_frame
+from kalpose_env.scenarios import refuse_locked
 from kalpose_env.windows import WindowsDataset
 
 FloatArray = npt.NDArray[np.float64]
@@ -496,6 +497,7 @@ def make_agent(name: str, frame: str | None = None, **kwargs: Any) -> Agent:
         check_name("frame", frame, ("camera", "world"))
         check_frame(frame)
     check_agent_keywords(kwargs)
+    refuse_locked(kwargs.get("train"), f"make_agent({name!r}, train=...)")  # the locked test split
     agent = _REGISTRY[name](**kwargs)
     agent.name = name
     if _FRAME_HOOK:

@@ -211,11 +211,20 @@ def fit_robust_cached(
         np.asarray(gt, np.float64),
     ]
     poses = None if T_world_cam is None else np.asarray(T_world_cam, dtype=np.float64)
-    key = fingerprint("robust", *arrays, switches, plain, bool(smoother), poses, code=ROBUST_FIT_CODE)
-    return cached_fit(
-        "robust",
-        key,
-        lambda: fit_robust(
-            meas, detected, gt, switches, plain=plain, smoother=smoother, T_world_cam=T_world_cam
-        ),
-    )
+    from agents.kalman import robust_shipped
+
+    # the shipped layer (agents/params/robust_fits.json) is keyed by the data alone, the disk
+    # cache by the data and the fitting code
+    data_key = fingerprint("robust", *arrays, switches, plain, bool(smoother), poses)
+    model = robust_shipped.shipped_fit(data_key)
+    if model is None:
+        key = fingerprint("robust", *arrays, switches, plain, bool(smoother), poses, code=ROBUST_FIT_CODE)
+        model = cached_fit(
+            "robust",
+            key,
+            lambda: fit_robust(
+                meas, detected, gt, switches, plain=plain, smoother=smoother, T_world_cam=T_world_cam
+            ),
+        )
+    robust_shipped.record(data_key, model)
+    return model

@@ -240,28 +240,19 @@ class WorldFrameAgent(Agent):
         raise ValueError(f"unknown direction {d!r}; valid: forward, backward")
 
     def trace(self, ds: WindowsDataset, direction: Direction = "forward") -> dict[str, npt.NDArray[Any]]:
-        """:meth:`Agent.trace` with the world-frame estimate as ``posterior`` (no filter internals:
-        those of the inner agent live in the world frame). A dataset without ego motion (every
-        pose the identity) is the camera frame: the full trace of the agent run there."""
-        from kalpose_env.metrics import pose_errors
+        """:meth:`Agent.trace` in the world frame (:func:`agents.traces.world_trace`): measurement,
+        prior, innovation, gain, covariance, posterior and ground truth in the world frame of each
+        stream (``coordinates == "world"``), ``posterior_camera`` the camera-frame estimate. A
+        dataset without ego motion (every pose the identity) is the camera frame: the full trace of
+        the agent run there."""
+        from agents.traces import world_trace
 
         if np.array_equal(ds.T_world_cam, np.broadcast_to(np.eye(4), ds.T_world_cam.shape)):
             inner = self.inner
             if isinstance(inner, KalmanAgent) and inner.world_spec is not None:
                 inner = KalmanAgent(inner.world_spec, smoother=inner.smoother)
             return inner.trace(ds, direction)
-        est = self.estimate(ds, direction)
-        order = np.arange(ds.window) if direction == "forward" else np.arange(ds.window)[::-1]
-        gt = np.asarray(ds.gt[:, order])
-        post = est[:, order]
-        return {
-            "measurement": np.asarray(ds.meas[:, order], dtype=np.float64),
-            "detected": np.asarray(ds.detected[:, order], dtype=bool),
-            "posterior": post,
-            "gt": gt,
-            "error": pose_errors(post, gt),
-            "frame": order,
-        }
+        return world_trace(self, ds, direction)
 
     def predict(
         self,

@@ -332,6 +332,10 @@ def bench_kitti_build(repeats: int = 3) -> dict[str, float]:
     return {"kitti_build_s": float(np.median(times)), "kitti_windows": float(ds.n_windows)}
 
 
+#: The sections of ``--only``.
+SECTIONS = ("kf", "env", "fit", "smooth")
+
+
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--out", default="runs/bench/bench.json")
@@ -343,14 +347,37 @@ def main() -> int:
     p.add_argument("--no-fit", action="store_true")
     p.add_argument("--no-smooth", action="store_true")
     p.add_argument("--kitti-build", action="store_true", help="also time building the KITTI windows")
+    p.add_argument(
+        "--quick",
+        action="store_true",
+        help="reduced sizes for a first look (2,000 KF / fit windows, 100 baseline windows, 4,000 env "
+        "steps, one copy of the PointRCNN files); the ratios hold, the absolute times are noisier",
+    )
+    p.add_argument(
+        "--only",
+        default=",".join(SECTIONS),
+        help=f"comma-separated sections to run, of {', '.join(SECTIONS)} (default: all)",
+    )
     ns = p.parse_args()
-    out: dict[str, Any] = {"machine": machine(), "threads": os.environ.get("OMP_NUM_THREADS")}
-    out.update(bench_kf_rts_per_window(ns.kf_windows, ns.baseline_windows))
-    out.update(bench_kf_shared(ns.kf_windows, ns.baseline_windows))
-    out.update(bench_env(ns.steps))
-    if not ns.no_fit:
+    only = {s.strip() for s in ns.only.split(",") if s.strip()}
+    if not only or only - set(SECTIONS):
+        p.error(f"--only: unknown section(s) {sorted(only - set(SECTIONS))}; valid: {', '.join(SECTIONS)}")
+    if ns.quick:
+        ns.kf_windows, ns.baseline_windows, ns.steps = 2_000, 100, 4_000
+        ns.fit_windows, ns.smooth_detections = 2_000, 1
+    out: dict[str, Any] = {
+        "machine": machine(),
+        "threads": os.environ.get("OMP_NUM_THREADS"),
+        "command": " ".join(["python", "benchmarks/bench.py", *sys.argv[1:]]),
+    }
+    if "kf" in only:
+        out.update(bench_kf_rts_per_window(ns.kf_windows, ns.baseline_windows))
+        out.update(bench_kf_shared(ns.kf_windows, ns.baseline_windows))
+    if "env" in only:
+        out.update(bench_env(ns.steps))
+    if not ns.no_fit and "fit" in only:
         out.update(bench_fits(ns.fit_windows))
-    if not ns.no_smooth:
+    if not ns.no_smooth and "smooth" in only:
         try:
             out.update(bench_smooth(ns.smooth_detections))
         except (ImportError, FileNotFoundError, ValueError) as e:  # the data or the CLI is not there

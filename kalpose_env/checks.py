@@ -12,7 +12,7 @@ torch (or, worse, not at all):
 ``ego_pose="no"``                   ``TypeError: ego_pose must be True or False, got 'no' (str)``
 ``seed=float("nan")``               ``TypeError: seed must be an integer, got nan (float)``
 ``score_threshold=float("inf")``    ``ValueError: score_threshold must be finite, got inf``
-``window=1``                        ``ValueError: window must be >= 2, got 1``
+``stride=0``                        ``ValueError: stride must be >= 1, got 0``
 ``dataset="foo"``                   ``TypeError: dataset must be a WindowsDataset, got 'foo' (str)``
 =================================== ================================================================
 

@@ -226,6 +226,8 @@ class KalPoseEnv(gym.Env[ObsType, npt.NDArray[np.float32]]):
         render_mode = check_optional_name("render_mode", render_mode, self.metadata["render_modes"])
         shards = check_int("shards", shards, low=1)
         ego_pose = check_bool("ego_pose", ego_pose)
+        # build_windows calls it ``seed``: checked here so that the message names this keyword
+        data_seed = check_int("data_seed", data_seed, low=0)
         if dataset is not None:
             check_instance("dataset", dataset, WindowsDataset)
             _refuse_ignored_build_args(source, detector, window, stride, split, data_seed, options)

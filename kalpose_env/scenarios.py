@@ -11,6 +11,8 @@
   detections with their own ``subtrain`` / ``heldout`` / ``all`` splits).
 * :func:`scenario_sequences`, :func:`scenario_detections` — a scenario's sequences and detections
   directory.
+* :data:`TEST_SPLIT` — the locked ``test`` split of the simulated scenarios (:func:`locked_test_build`):
+  scored by ``kalpose compare --split test`` and nothing else (:func:`refuse_locked`).
 """
 
 from __future__ import annotations
@@ -28,6 +30,58 @@ SPLITS: Final[tuple[str, ...]] = ("subtrain", "subval", "all")
 #: the synthetic source, whose 21 scenes mirror KITTI's 21 sequences.
 SUBVAL_SEQUENCES: Final[tuple[int, ...]] = (1, 4, 11, 12, 13, 14, 15, 18)
 N_SEQUENCES: Final[int] = 21
+
+
+#: The locked test split: the subval sequences drawn afresh, which no fit, selection or training
+#: reads (:func:`refuse_locked`; a test checks that only the evaluation path names it). Design
+#: decisions are made on ``subval``; ``test`` is scored once they are made.
+TEST_SPLIT: Final[str] = "test"
+#: The scene seed of the synthetic test scenes and of the linear-gaussian test tracks (the subval
+#: scene indices drawn with it: new scenes), offset by ``--seed``. Used nowhere else.
+TEST_SCENE_SEED: Final[int] = 2_718_281
+#: The detector-noise seed of every test draw (offset by ``--seed`` and by the draw index of
+#: ``--detector-seeds``): on ``kitti-mono`` the subval tracks measured afresh. Used nowhere else.
+TEST_DETECTOR_SEED: Final[int] = 3_141_592
+
+
+def locked_test_build(scenario: str, seed: int = 0, detector_seed: int | None = None) -> tuple[str, int, int]:
+    """``(base split, scene seed, detector seed)`` of the locked test split of ``scenario``.
+
+    The test windows are the ``subval`` sequences with scene seed ``TEST_SCENE_SEED + seed`` (the
+    synthetic scenes and linear-gaussian tracks are new; KITTI's labelled tracks are the same) and
+    detector seed ``TEST_DETECTOR_SEED + (detector_seed if given else seed)`` (a fresh noise draw,
+    so ``--detector-seeds K`` on ``test`` draws ``TEST_DETECTOR_SEED + seed + k``).
+
+    Raises:
+        ValueError: a scenario whose detector reads result files (one fixed draw: its held-out
+            split is its test, e.g. ``kitti-pointrcnn``'s ``heldout``).
+    """
+    if scenario not in SCENARIOS:
+        raise ValueError(f"unknown scenario {scenario!r}; valid: {', '.join(SCENARIOS)}")
+    sc = SCENARIOS[scenario]
+    if sc.detector == "file":
+        raise ValueError(
+            f"split {TEST_SPLIT!r} is a fresh simulated draw, and scenario {scenario!r} reads detection "
+            f"files (one draw): score its held-out split ({sc.split!r}) instead"
+        )
+    draw = seed if detector_seed is None else detector_seed
+    return "subval", TEST_SCENE_SEED + seed, TEST_DETECTOR_SEED + draw
+
+
+def is_locked(ds: object) -> bool:
+    """True for a windows dataset of the locked test split (its ``notes["split"]`` is ``test``)."""
+    notes = getattr(ds, "notes", None)
+    return isinstance(notes, dict) and notes.get("split") == TEST_SPLIT
+
+
+def refuse_locked(ds: object, who: str) -> None:
+    """Refuse the locked test split as the data of a fit, a selection or a training run
+    (``ValueError`` naming ``who``); anything else passes."""
+    if is_locked(ds):
+        raise ValueError(
+            f"{who}: the windows are the locked {TEST_SPLIT!r} split, which only evaluation may read "
+            "(kalpose compare --split test); fit, select and train on subtrain"
+        )
 
 
 def check_choice(kind: str, value: str, valid: Sequence[str]) -> None:
@@ -64,9 +118,11 @@ class Scenario:
     splits: tuple[tuple[str, tuple[int, ...]], ...] = ()
 
     def split_names(self) -> tuple[str, ...]:
-        """Every split this scenario understands: its own, then the source's."""
+        """Every split this scenario understands: its own, then the source's, then the locked
+        :data:`TEST_SPLIT` for a simulated detector."""
         own = tuple(name for name, _ in self.splits)
-        return (*own, *(s for s in SPLITS if s not in own))
+        test = () if self.detector == "file" else (TEST_SPLIT,)
+        return (*own, *(s for s in SPLITS if s not in own), *test)
 
     def default_detections(self) -> Path | None:
         """The default detections directory inside the data folder (:func:`kalpose_env.paths.data_root`;
@@ -114,6 +170,9 @@ def scenario_sequences(scenario: str, split: str | None = None) -> list[int] | N
     own = dict(sc.splits)
     if name in own:
         return list(own[name])
+    if name == TEST_SPLIT and name in sc.split_names():
+        base, _, _ = locked_test_build(scenario)
+        return None if sc.source == "linear-gaussian" else split_sequences(base)
     if name not in SPLITS:
         raise ValueError(
             f"unknown split {name!r} of scenario {scenario!r}; valid splits: {', '.join(sc.split_names())}"

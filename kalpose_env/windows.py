@@ -56,7 +56,9 @@ from kalpose_env.scenarios import (
     N_SEQUENCES,
     SCENARIOS,
     SPLITS,
+    TEST_SPLIT,
     check_choice,
+    locked_test_build,
     scenario_detections,
     split_sequences,
 )
@@ -415,6 +417,10 @@ def scenario_windows(
             raise ValueError(f"scenario {scenario!r} needs --detections DIR (KITTI result files)")
         options["detections"] = det_dir
     own = dict(sc.splits)
+    if name == TEST_SPLIT:  # the locked test split: fresh seeds, marked so that no fit can read it
+        base, seed, options["detector_seed"] = locked_test_build(scenario, seed, options.get("detector_seed"))
+        ds = build_windows(sc.source, sc.detector, window, 1, base, seed, **options)
+        return replace(ds, notes={**ds.notes, "split": TEST_SPLIT})
     if name in own:
         if options.get("sequences") is None:
             options["sequences"] = list(own[name])

@@ -193,6 +193,7 @@ def _debug(ns: argparse.Namespace) -> int:
         ns.agent,
         ns.plot,
         direction=ns.direction,
+        frame=ns.frame,
         scenario=ns.scenario,
         train=train,
         model=ds.model,
@@ -239,7 +240,9 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument(
         "--split",
         default=None,
-        help="subtrain, subval or all (kitti-pointrcnn: also heldout); default: the scenario's "
+        help="subtrain, subval or all (kitti-pointrcnn: also heldout), or test: the locked test split "
+        "of the simulated scenarios (subval's sequences with scene and detector seeds used nowhere "
+        "in development), which only compare reads; default: the scenario's "
         "(subval; kitti-pointrcnn: heldout)",
     )
     c.add_argument(
@@ -358,6 +361,13 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="stream direction of a filter that takes either (Kalman filters, raw, RL tuners); "
         "default: the agent's own (forward for those)",
+    )
+    g.add_argument(
+        "--frame",
+        choices=("camera", "world"),
+        default=None,
+        help="filter in the camera or the world frame (ego motion removed; the table's poses, gain "
+        "and covariance are then world-frame, labelled so); default: the agent's own default frame",
     )
     g.add_argument("--split", default=None, help="split of the window; default: the scenario's")
     g.add_argument("--detections", default=None, help="directory of KITTI result files (file scenarios)")

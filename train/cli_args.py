@@ -291,6 +291,27 @@ def agent_names() -> list[str]:
 
 
 # ---------------------------------------------------------------------------- running a command
+#: Agents that read KF noise fits (``params_path``): with ``--weights RUN`` they read ``RUN/kf_tuned.json``.
+KF_FIT_AGENTS: tuple[str, ...] = ("kf-cv-tuned", "rts-cv-tuned")
+
+
+def check_run_fits(run: Path, agents: Iterable[str], scenario: str) -> None:
+    """``--weights RUN`` with an agent that reads KF noise fits needs ``RUN/kf_tuned.json``: without
+    it the agent would quietly run on the shipped fits (or fit on the fly), not on the run's.
+
+    Raises:
+        FileNotFoundError: naming the missing file, the agents and how to make it.
+    """
+    needs = sorted({a for a in agents if a in KF_FIT_AGENTS})
+    fits = Path(run) / "kf_tuned.json"
+    if needs and not fits.is_file():
+        raise FileNotFoundError(
+            f"--weights {run}: {fits} not found, and {', '.join(needs)} "
+            f"{'reads its' if len(needs) == 1 else 'read their'} KF noise fit from it; make it "
+            f"with `kalpose fit-kf {scenario} --out {run}`, or drop --weights to use the shipped fits"
+        )
+
+
 def library_errors() -> tuple[type[BaseException], ...]:
     """What a command may raise for a bad input, answered as one line and exit status 2: a bad value
     (``ValueError``, which includes :class:`~kalpose_env.store.ArtifactError`,

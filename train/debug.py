@@ -28,6 +28,7 @@ from rich.table import Table
 
 from agents import make_agent
 from agents.base import Agent
+from agents.traces import world_trace
 from kalpose_env.cob import CobFn, end_depths
 from kalpose_env.geometry import TRANSLATION, YAW, X, Z
 from kalpose_env.windows import WindowsDataset
@@ -37,12 +38,27 @@ Trace = dict[str, npt.NDArray[Any]]
 
 def branch_traces(agent: Agent, ds: WindowsDataset) -> tuple[Trace, Trace, CobFn]:
     """Traces of the forward and backward branch (stream order) of a bidirectional agent and the
-    COB that combines them; ValueError for an agent without ``debug_branches``."""
+    COB that combines them; ValueError for an agent without ``debug_branches``. A world-frame
+    agent's branches run in the world frame of their own stream (:func:`agents.traces.world_trace`:
+    forward anchored at the first frame, backward at the last), as its estimate does."""
     branches = getattr(agent, "debug_branches", None)
     if not callable(branches):
         raise ValueError(f"{type(agent).__name__} is not bidirectional (no debug_branches)")
     fwd_agent, bwd_agent, cob = branches()
+    if agent.frame == "world":
+        return world_trace(fwd_agent, ds, "forward"), world_trace(bwd_agent, ds, "backward"), cob
     return fwd_agent.trace(ds, "forward"), bwd_agent.trace(ds, "backward"), cob
+
+
+def camera_posterior(tr: Trace) -> npt.NDArray[np.float64]:
+    """The camera-frame estimate of a trace (stream order): ``posterior_camera`` of a world-frame
+    trace, else ``posterior``."""
+    return np.asarray(tr.get("posterior_camera", tr["posterior"]), dtype=np.float64)
+
+
+def trace_frame(tr: Trace) -> str:
+    """``"world"`` for a world-frame trace (:mod:`agents.traces`), else ``"camera"``."""
+    return str(tr["coordinates"]) if "coordinates" in tr else "camera"
 
 
 def agent_direction(agent: Agent, requested: str | None = None) -> str:
@@ -119,9 +135,16 @@ def debug_window(
     agent_name: str,
     plot: str | Path | None = None,
     direction: str | None = None,
+    frame: str | None = None,
     **agent_kwargs: Any,
 ) -> dict[str, Any]:
     """The traces of window ``index`` as ``agent_name`` runs it (module doc), nothing printed.
+
+    ``frame``: ``"camera"`` or ``"world"`` (``make_agent(frame=...)``; None: the agent's default,
+    ``world`` for ``kf-cv-tuned``). In the world frame every pose column of a trace — measurement,
+    prior, innovation, posterior, ground truth — and the gain and covariance are world-frame
+    (:mod:`agents.traces`; ``coordinates == "world"``); ``estimate`` and the errors stay in the
+    camera frame (what is scored).
 
     Returns ``branches`` (name → trace in that branch's stream order), ``estimate`` (1, T, 4) in
     forward time (the COB's combination for a bidirectional agent), ``errors`` (mean translation
@@ -131,16 +154,16 @@ def debug_window(
     if not 0 <= index < ds.n_windows:
         raise ValueError(f"--window must be in [0, {ds.n_windows}), got {index}")
     one = ds.subset([index])
-    agent = make_agent(agent_name, **agent_kwargs)
-    out: dict[str, Any] = {"agent": agent_name}
+    agent = make_agent(agent_name, frame=frame, **agent_kwargs)
+    out: dict[str, Any] = {"agent": agent_name, "frame": agent.frame}
     forward_time: dict[str, npt.NDArray[np.float64]] = {}
     if callable(getattr(agent, "debug_branches", None)):
         if direction is not None:
             raise ValueError(f"{agent_name} runs both directions and combines them; drop --direction")
         fwd, bwd, cob = branch_traces(agent, one)
         out["branches"] = {"forward": fwd, "backward": bwd}
-        forward_time["forward"] = fwd["posterior"]
-        forward_time["backward"] = np.ascontiguousarray(bwd["posterior"][:, ::-1])
+        forward_time["forward"] = camera_posterior(fwd)
+        forward_time["backward"] = np.ascontiguousarray(camera_posterior(bwd)[:, ::-1])
         combined, choice = cob(forward_time["forward"], forward_time["backward"], one.meas, one.detected)
         forward_time["COB"] = combined
         out["choice"] = float(choice[0])
@@ -150,7 +173,8 @@ def debug_window(
         way = agent_direction(agent, direction)
         tr = agent.trace(one, way)  # type: ignore[arg-type]
         out["branches"] = {way: tr}
-        est = tr["posterior"] if way == "forward" else np.ascontiguousarray(tr["posterior"][:, ::-1])
+        post = camera_posterior(tr)
+        est = post if way == "forward" else np.ascontiguousarray(post[:, ::-1])
         forward_time[way] = est
         out["estimate"] = est
     out["errors"] = {
@@ -162,7 +186,7 @@ def debug_window(
         f"{agent_name} on window {index}: {ids['source']} sequence {ids['sequence']} track "
         f"{ids['track']} frames {ids['first_frame']}–{ids['first_frame'] + one.window - 1}, "
         f"{int(one.detected.sum())}/{one.window} detected, "
-        f"depth {one.depth.min():.1f}–{one.depth.max():.1f} m"
+        f"depth {one.depth.min():.1f}–{one.depth.max():.1f} m; filtered in the {agent.frame} frame"
     )
     if plot:
         out["plot"] = plot_window(
@@ -177,6 +201,9 @@ def report(result: dict[str, Any]) -> list[Any]:
     for name, tr in result["branches"].items():
         order = "k = frame" if name == "forward" else "k = T-1-frame"
         title = f"{name} branch ({order})" if "choice" in result else f"{result['agent']}, {name} ({order})"
+        if trace_frame(tr) == "world":
+            first = "first" if name == "forward" else "last"
+            title += f"; world frame: poses, gain and covariance in the camera frame of the {first} frame"
         parts.append(branch_table(tr, title))
     if "cob_reason" in result:
         parts.append(result["cob_reason"])

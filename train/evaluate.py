@@ -22,7 +22,7 @@ from agents import agent_names, make_agent
 from kalpose_env import windows
 from kalpose_env.atomic import atomic_write_json
 from kalpose_env.metrics import PROTOCOLS, evaluate
-from kalpose_env.scenarios import SCENARIOS
+from kalpose_env.scenarios import SCENARIOS, TEST_SPLIT, locked_test_build
 from kalpose_env.windows import WindowsDataset
 from train.intervals import N_BOOT
 
@@ -82,8 +82,12 @@ def check_compare_args(args: CompareArgs) -> None:
 
 
 def draw_seeds(args: CompareArgs) -> list[int]:
-    """The detector seeds of the scored draws (:attr:`CompareArgs.detector_seeds`)."""
-    return [args.seed + k for k in range(args.detector_seeds)]
+    """The detector seeds of the scored draws (:attr:`CompareArgs.detector_seeds`); on the locked
+    test split the seeds its draws use (:func:`kalpose_env.scenarios.locked_test_build`)."""
+    seeds = [args.seed + k for k in range(args.detector_seeds)]
+    if args.split == TEST_SPLIT:
+        return [locked_test_build(args.scenario, args.seed, s)[2] for s in seeds]
+    return seeds
 
 
 def draw_windows(args: CompareArgs) -> list[WindowsDataset]:

@@ -18,6 +18,7 @@ from agents.edlkf import GAINS, INITS, MISSED
 from train.cli_args import (
     KalposeParser,
     existing_dir,
+    int_at_least,
     non_negative_float,
     non_negative_int,
     open_fraction,
@@ -149,8 +150,25 @@ def args_from_namespace(ns: argparse.Namespace) -> TrainArgs:
     )
 
 
+def refuse_existing_run(args: TrainArgs) -> None:
+    """A new training run (no ``--resume``) must not write into a folder that already holds one:
+    its new forward branch would sit beside the old backward branch and COB, a mix no single run
+    made. ``ValueError`` naming the folder and what is in it; ``--resume`` continues such a run."""
+    run = args.run_dir()
+    if args.resume or not run.is_dir():
+        return
+    held = sorted(p.name for p in run.iterdir())
+    if held:
+        shown = ", ".join(held[:5]) + (f", … ({len(held)} entries)" if len(held) > 5 else "")
+        raise ValueError(
+            f"--out {run} is not empty ({shown}): a new run there would mix with what is there; add "
+            "--resume to continue the run in it, or give a new (or empty) --out"
+        )
+
+
 def _train_cmd(ns: argparse.Namespace) -> int:
     args = args_from_namespace(ns)
+    refuse_existing_run(args)
     summary = run_launched(args)
     if distributed()[0] == 0:
         for role, res in summary["roles"].items():
@@ -249,7 +267,9 @@ def add_cli(subparsers: Any) -> None:
         "--weight-decay", type=non_negative_float, default=d.weight_decay, help="Adam weight decay"
     )
     t.add_argument("--clip", type=positive_float, default=d.clip, help="gradient-norm clipping threshold")
-    t.add_argument("--window", type=positive_int, default=d.window, help="frames per window T")
+    t.add_argument(
+        "--window", type=int_at_least(2), default=d.window, help="frames per window T (at least 2)"
+    )
     t.add_argument(
         "--val-fraction", type=open_fraction, default=d.val_fraction, help="share of subtrain tracks held out"
     )

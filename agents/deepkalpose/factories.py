@@ -11,7 +11,7 @@ from typing import Any, Final
 from agents.base import Agent, Direction, register_agent
 from agents.checkpoint import CheckpointError
 from agents.deepkalpose.agent import DeepKalPoseAgent, EDLKFAgent, LoggedTraining
-from agents.deepkalpose.cob import load_cob
+from agents.deepkalpose.cob import LearnedCOB, load_cob
 from agents.deepkalpose.shipped import role_path, shipped_seeds
 from agents.edlkf.checkpoints import load_edlkf
 from agents.edlkf.network import EDLKF
@@ -38,10 +38,23 @@ def check_role(role: str, model: EDLKF, meta: dict[str, Any], path: Path) -> Non
         raise CheckpointError(f"{path}{recorded} is not a {role!r} EDLKF: {'; '.join(wrong)}")
 
 
+def check_scenario(meta: dict[str, Any], scenario: str | None, path: Path) -> None:
+    """Refuse a checkpoint whose recorded ``scenario`` is not the one it is loaded for (a network
+    trained on another detector's noise, with its normalisation, would score without a word)."""
+    have = meta.get("scenario")
+    if scenario is not None and have is not None and have != scenario:
+        raise CheckpointError(
+            f"{path} was trained on scenario {have!r}, but is loaded for {scenario!r}: load it with "
+            f"scenario={have!r} (--scenario {have}), or train one for {scenario!r} (kalpose train "
+            f"--scenario {scenario})"
+        )
+
+
 def _load(role: str, scenario: str | None, checkpoint: str | Path | None, train_seed: int = 0) -> EDLKF:
     path = role_path(role, scenario, checkpoint, train_seed)
     model, meta = load_edlkf(path)
     check_role(role, model, meta, path)
+    check_scenario(meta, scenario, path)
     return model
 
 
@@ -76,7 +89,11 @@ def _pair(suffix: str, learned: bool) -> Any:
         roles = ["forward" + suffix, "backward" + suffix] + (["cob" + suffix] if learned else [])
         fwd = _load(roles[0], scenario, checkpoint, train_seed)
         bwd = _load(roles[1], scenario, checkpoint, train_seed)
-        cob = load_cob(role_path(roles[2], scenario, checkpoint, train_seed))[0] if learned else None
+        cob: LearnedCOB | None = None
+        if learned:
+            cob_path = role_path(roles[2], scenario, checkpoint, train_seed)
+            cob, cob_meta = load_cob(cob_path)
+            check_scenario(cob_meta, scenario, cob_path)
         return _with_seeds(DeepKalPoseAgent(fwd, bwd, cob), scenario, checkpoint, roles, train_seed)
 
     return factory

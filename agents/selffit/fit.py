@@ -73,6 +73,9 @@ GAIN_MIN: Final[float] = 0.02
 CENTRES: Final[tuple[float, ...]] = (5.0, 15.0, 25.0, 35.0, 45.0, 55.0, 70.0, 100.0)
 #: The robust smoother's switches for a self-fit: no bias (not identifiable), one motion prior.
 SELF_SWITCHES: Final[RobustSwitches] = RobustSwitches(bias=False, prior_mix=False)
+#: Smallest AR(1) coefficient handed to the robust smoother (its AR state must stay invertible; an
+#: axis fitted at ρ ≈ 0 has white share ≈ 1, so the AR state carries no weight there anyway).
+RHO_MIN: Final[float] = 0.01
 _NO_TAIL: Final[TailModel] = TailModel(1e-3, 1.5, 0.0)
 
 
@@ -183,7 +186,7 @@ def robust_from(p: AxisParams, tail: TailModel, plain: KFNoise | None = None) ->
         centres=c,
         sigma=sigma,
         bias=np.zeros(len(c)),
-        rho=p.rho.copy(),
+        rho=np.clip(p.rho, RHO_MIN, None),
         q=p.q.copy(),
         init_var=init_var,
         tail=tail,

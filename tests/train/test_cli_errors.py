@@ -69,6 +69,15 @@ def _err_line(capsys: pytest.CaptureFixture[str]) -> str:
         (["smooth", "--detections", "d", "--agent", "raw", "--out", "o", "--window", "1"], "--window", "1"),
         (["detect", "--out", "o", "--sequences", "x"], "--sequences", "x"),
         (["ap", "--detections", "d", "--sequences", "-1"], "--sequences", "-1"),
+        # issue #29: a typo'd scenario smoothed with generic noise; T = 1 crashing in torch late;
+        # debug's frame a checked choice
+        (
+            ["smooth", "--detections", "d", "--agent", "raw", "--out", "o", "--scenario", "kitti-pointrcn"],
+            "--scenario",
+            "kitti-pointrcn",
+        ),
+        (["train", "--window", "1"], "--window", "1"),
+        (["debug", "--frame", "moon"], "--frame", "moon"),
     ],
 )
 def test_bad_option_values_refused_before_work(
@@ -125,7 +134,8 @@ def test_good_output_paths_accepted(tmp_path: Path) -> None:
     target = tmp_path / "new" / "deeper" / "r.json"
     ns = build_parser().parse_args(["compare", "--json", str(target), "--out", str(tmp_path / "o")])
     assert ns.json == target and not target.parent.exists()
-    assert ns.sequences is None and ns.train_seeds == (0, 1, 2) and ns.agents == ("raw",)
+    # --train-seeds: None = the default of the mode (0, 1, 2 with --out; seed 0 without)
+    assert ns.sequences is None and ns.train_seeds is None and ns.agents == ("raw",)
     ns = build_parser().parse_args(["compare", "--sequences", "1,4", "11", "--train-seeds", "3, 4"])
     from train.cli_args import flatten
 

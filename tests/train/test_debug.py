@@ -79,3 +79,60 @@ def test_table_fits_the_terminal_width(
         lines = capsys.readouterr().out.splitlines()
         assert max(len(line) for line in lines) <= width, width  # was a forced 200 columns
         assert any(len(line) >= width - 5 for line in lines)  # and it does use the width
+
+
+def _after_first_update(det: np.ndarray) -> np.ndarray:
+    """Detected frames after each window's first detection (where a filter updates a prior)."""
+    mask = det.copy()
+    mask[np.arange(len(det)), np.argmax(det, axis=1)] = False
+    return mask
+
+
+def test_default_world_frame_agent_shows_world_frame_internals(capsys: pytest.CaptureFixture[str]) -> None:
+    """Issue #29: ``kalpose debug`` on its own default agent (``kf-cv-tuned``, world frame) showed no
+    prior, innovation or gain. Its trace now carries them in the world frame (labelled so), and
+    they are the filter's: posterior = prior + K · innovation there, the estimate the agent's."""
+    ds = build_windows("kitti", "mono", split="subval")
+    one = ds.subset([500])
+    assert not np.allclose(one.T_world_cam, np.eye(4))  # the camera moves in this window
+    res = debug_window(ds, 500, "kf-cv-tuned", scenario="kitti-mono")
+    tr = res["branches"]["forward"]
+    assert res["frame"] == "world" and str(tr["coordinates"]) == "world"
+    assert {"prior", "innovation", "gain", "covariance", "posterior_camera"} <= set(tr)
+    upd = tr["prior"] + np.einsum("ntij,ntj->nti", tr["gain"], tr["innovation"])
+    sel = _after_first_update(tr["detected"])
+    assert sel.sum() > 10
+    np.testing.assert_allclose(upd[sel], tr["posterior"][sel], atol=1e-9)
+    assert np.all(np.linalg.eigvalsh(tr["covariance"][0]) > 0)
+    want = make_agent("kf-cv-tuned", scenario="kitti-mono").estimate(one)
+    np.testing.assert_allclose(res["estimate"], want, atol=1e-9)
+    # the camera frame: another filter (the ego motion stays in), its internals camera-frame
+    cam = debug_window(ds, 500, "kf-cv-tuned", frame="camera", scenario="kitti-mono")
+    assert cam["frame"] == "camera" and "coordinates" not in cam["branches"]["forward"]
+    want_cam = make_agent("kf-cv-tuned", frame="camera", scenario="kitti-mono").estimate(one)
+    np.testing.assert_allclose(cam["estimate"], want_cam, atol=1e-9)
+    assert not np.allclose(cam["estimate"], res["estimate"], atol=1e-3)
+    # a world-frame RTS smoother backward: anchored at the stream's first frame (the last one)
+    back = debug_window(ds, 500, "rts-cv-tuned", direction="backward", scenario="kitti-mono")
+    want_back = make_agent("rts-cv-tuned", scenario="kitti-mono").estimate(one, "backward")
+    np.testing.assert_allclose(back["estimate"], want_back, atol=1e-8)
+    T_ref = back["branches"]["backward"]["T_ref_cam"]
+    np.testing.assert_allclose(T_ref[0, 0], np.eye(4), atol=1e-12)
+    # the command line: --frame is a checked choice; the table says which frame it is in
+    argv = ["debug", "--scenario", "kitti-mono", "--window", "500"]
+    assert main(argv) == 0
+    assert "world frame: poses, gain and covariance" in capsys.readouterr().out.replace("\n", " ")
+    assert main([*argv, "--frame", "camera"]) == 0
+    assert "world frame:" not in capsys.readouterr().out
+    assert main([*argv, "--frame", "moon"]) == 2
+    assert "--frame" in capsys.readouterr().err
+
+
+def test_world_frame_deepkalpose_branches_and_cob() -> None:
+    """A bidirectional agent in the world frame: each branch in the world frame of its own stream,
+    the COB on the camera-frame results: the combination is the agent's own world-frame estimate."""
+    ds = build_windows("kitti", "mono", split="subval")
+    res = debug_window(ds, 500, "deepkalpose", frame="world", scenario="kitti-mono")
+    assert {str(t["coordinates"]) for t in res["branches"].values()} == {"world"}
+    want = make_agent("deepkalpose", frame="world", scenario="kitti-mono").estimate(ds.subset([500]))
+    np.testing.assert_allclose(res["estimate"], want, atol=1e-5)
