@@ -28,6 +28,24 @@ image-based detectors whose depth errors reach 5–15 % of the depth) and ``lida
 of the depth along: LiDAR detectors such as PointRCNN are 5–10× more precise, and wide gates
 there chain false positives onto real cars).
 
+**The id-switch gate.** A tracker may give one id to two cars (an id switch: the id jumps to a car
+53 m away). So every id, the file's or the association's, is gated by its innovation under the
+link's own motion model: its detections, in frame order, run through the α-β filter above, and a
+detection whose normalised innovation
+
+    d² = rᵀ G⁻¹ r,   G = k² diag(g², g², g_z²)   (k = ``switch_gate``, default 3; widened as above
+                                                  for a track seen once)
+
+exceeds 1 — a chi-square gate whose covariance G is k times the association's gate box: a
+tracker's own id is trusted further than a bare proximity match, so only a jump well outside the
+association gate counts (k = 3 splits none of the 21 KITTI label sequences' own tracks, with either
+preset; k = 1 would split 81 under ``lidar``) — is not that track's: it
+continues the nearest other piece of the same id that it does fit (an id that switches back and
+forth), or starts a new piece, i.e. a new track with an id above the file's largest. The number of
+new pieces is :attr:`LinkResult.gate_splits` (``kalpose smooth`` reports it). Ids built by the
+association pass the gate by construction (it matched them under a tighter gate), so the gate
+only ever splits file ids.
+
 Either way, a track becomes the consecutive frames from its first to its last detection, missed
 frames inside it masked (``detected = False``, measurement 0, as in the windows dataset); a gap of
 more than ``max_gap`` missed frames splits it.
@@ -35,8 +53,10 @@ more than ``max_gap`` missed frames splits it.
 
 from __future__ import annotations
 
+import logging
+import math
 from collections import defaultdict
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Final
 
 import numpy as np
@@ -50,6 +70,7 @@ FloatArray = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int64]
 BoolArray = npt.NDArray[np.bool_]
 _NO_MATCH: Final[float] = 1e9
+logger = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -65,6 +86,8 @@ class LinkSettings:
         birth_gate_scale: gate multiplier per frame since the detection of a track seen once.
         alpha: α of the α-β centre filter (weight of the innovation on the centre).
         beta: β of the α-β centre filter (weight of the innovation on the velocity).
+        switch_gate: the id-switch gate as a multiple of the association gate (module docstring);
+            ``inf`` turns the gate off.
     """
 
     max_gap: int = 5
@@ -73,6 +96,7 @@ class LinkSettings:
     birth_gate_scale: float = 2.5
     alpha: float = 0.5
     beta: float = 0.1
+    switch_gate: float = 3.0
 
     def __post_init__(self) -> None:
         if self.max_gap < 0:
@@ -84,6 +108,8 @@ class LinkSettings:
             )
         if not (0.0 < self.alpha <= 1.0 and 0.0 <= self.beta <= 2.0):
             raise ValueError(f"need 0 < alpha <= 1 and 0 <= beta <= 2, got {self.alpha}, {self.beta}")
+        if not self.switch_gate >= 1.0:
+            raise ValueError(f"need switch_gate >= 1, got {self.switch_gate}")
 
 
 @dataclass(frozen=True)
@@ -121,6 +147,33 @@ LINK_PRESETS: Final[dict[str, LinkSettings]] = {
 }
 
 
+def _gate_distance(
+    s: LinkSettings, pred: FloatArray, hits: npt.ArrayLike, dt: FloatArray, z: FloatArray
+) -> FloatArray:
+    """Normalised distances d (tracks, detections) of detections ``z`` (n, 3) to the predicted centres
+    ``pred`` (m, 3) of tracks with ``hits`` detections, ``dt`` (m,) frames since their last one
+    (module docstring: d ≤ 1 passes the gate)."""
+    diff = pred[:, None, :] - z[None, :, :]
+    # a track seen once has no velocity yet: its gate grows with the frames since
+    widen = np.where(np.asarray(hits) == 1, s.birth_gate_scale * dt, 1.0)[:, None]
+    g = s.gate_m * widen
+    gz = np.maximum(s.gate_m, s.gate_rel * np.abs(pred[:, Z]))[:, None] * widen
+    out: FloatArray = np.sqrt((diff[..., X] / g) ** 2 + (diff[..., Y] / g) ** 2 + (diff[..., Z] / gz) ** 2)
+    return out
+
+
+def _ab_update(
+    s: LinkSettings, c: FloatArray, v: FloatArray, hits: int, d: float, z: FloatArray
+) -> tuple[FloatArray, FloatArray]:
+    """The α-β update of centre ``c`` and velocity ``v`` by detection ``z``, ``d`` frames after the
+    last one (a track's second detection sets the velocity directly)."""
+    if hits == 1:
+        return z.copy(), (z - c) / d
+    pred = c + d * v
+    innov = z - pred
+    return pred + s.alpha * innov, v + (s.beta / d) * innov
+
+
 def associate(
     frame: npt.ArrayLike, pose: npt.ArrayLike, settings: LinkSettings | None = None, first_id: int = 0
 ) -> IntArray:
@@ -149,26 +202,14 @@ def associate(
         if t_id:
             dt = fr - np.asarray(t_last, dtype=np.float64)
             pred = np.stack(t_c) + dt[:, None] * np.stack(t_v)
-            diff = pred[:, None, :] - z[None, :, :]
-            # a track seen once has no velocity yet: its gate grows with the frames since
-            widen = np.where(np.asarray(t_hits) == 1, s.birth_gate_scale * dt, 1.0)[:, None]
-            g = s.gate_m * widen
-            gz = np.maximum(s.gate_m, s.gate_rel * np.abs(pred[:, Z]))[:, None] * widen
-            dist = np.sqrt((diff[..., X] / g) ** 2 + (diff[..., Y] / g) ** 2 + (diff[..., Z] / gz) ** 2)
+            dist = _gate_distance(s, pred, t_hits, dt, z)
             cost = np.where(dist <= 1.0, dist, _NO_MATCH)
             for r, c in zip(*linear_sum_assignment(cost), strict=True):
                 if cost[r, c] >= _NO_MATCH:
                     continue
                 matched_det[c] = True
                 ids[group[c]] = t_id[r]
-                d = float(dt[r])
-                if t_hits[r] == 1:
-                    t_v[r] = (z[c] - t_c[r]) / d
-                    t_c[r] = z[c].copy()
-                else:
-                    innov = z[c] - pred[r]
-                    t_c[r] = pred[r] + s.alpha * innov
-                    t_v[r] = t_v[r] + (s.beta / d) * innov
+                t_c[r], t_v[r] = _ab_update(s, t_c[r], t_v[r], t_hits[r], float(dt[r]), z[c])
                 t_last[r] = fr
                 t_hits[r] += 1
         for c in np.flatnonzero(~matched_det):
@@ -193,10 +234,78 @@ def link_ids(obj: KittiObjects, settings: LinkSettings | None = None) -> IntArra
     return ids
 
 
-def link_tracks(
+@dataclass
+class _Piece:
+    """One gated piece of a track id under construction: its rows and α-β state."""
+
+    rows: list[int]
+    c: FloatArray
+    v: FloatArray
+    last: int
+    hits: int = 1
+    by_gate: bool = False
+
+
+def _gate_pieces(obj: KittiObjects, rows: IntArray, s: LinkSettings) -> list[_Piece]:
+    """The rows of one id (in frame order) cut into pieces by the gap rule and the id-switch gate
+    (module docstring): a detection continues the live piece (last seen at most ``max_gap`` missed
+    frames before) whose prediction it fits best with d ≤ 1, or starts a new piece — ``by_gate``
+    when a live piece existed but none fitted."""
+    pieces: list[_Piece] = []
+    k = s.switch_gate
+    gate = replace(s, gate_m=s.gate_m * k, gate_rel=s.gate_rel * k) if math.isfinite(k) else None
+    for r in rows:
+        fr = int(obj.frame[r])
+        z = np.asarray(obj.pose[r, TRANSLATION], dtype=np.float64)
+        live = [q for q in pieces if fr - q.last - 1 <= s.max_gap]
+        best: _Piece | None = None
+        if live and gate is None:
+            best = max(live, key=lambda q: q.last)
+        elif live and gate is not None:
+            dt = np.asarray([fr - q.last for q in live], dtype=np.float64)
+            pred = np.stack([q.c + d * q.v for q, d in zip(live, dt, strict=True)])
+            dist = _gate_distance(gate, pred, [q.hits for q in live], dt, z[None, :])[:, 0]
+            k = int(np.argmin(dist))
+            if dist[k] <= 1.0:
+                best = live[k]
+        if best is None:
+            pieces.append(_Piece([int(r)], z.copy(), np.zeros(3), fr, by_gate=bool(live)))
+            continue
+        best.c, best.v = _ab_update(s, best.c, best.v, best.hits, float(fr - best.last), z)
+        best.rows.append(int(r))
+        best.last = fr
+        best.hits += 1
+    return pieces
+
+
+def _track(obj: KittiObjects, sequence: int, tid: int, piece: IntArray) -> LinkedTrack:
+    """The :class:`LinkedTrack` of rows ``piece`` (frame order) under id ``tid``."""
+    fr = obj.frame[piece]
+    span = np.arange(int(fr[0]), int(fr[-1]) + 1, dtype=np.int64)
+    at = fr - fr[0]
+    full_rows = np.full(len(span), -1, dtype=np.int64)
+    full_rows[at] = piece
+    meas = np.zeros((len(span), POSE_DIM))
+    meas[at] = obj.pose[piece]
+    score = np.zeros(len(span))
+    score[at] = obj.score[piece]
+    return LinkedTrack(int(sequence), tid, span, full_rows, meas, full_rows >= 0, score)
+
+
+@dataclass(frozen=True)
+class LinkResult:
+    """The tracks of one sequence and how many new tracks the id-switch gate started (module
+    docstring)."""
+
+    tracks: list[LinkedTrack]
+    gate_splits: int = 0
+
+
+def link_tracks_stats(
     obj: KittiObjects, sequence: int, settings: LinkSettings | None = None, source: str = "detections"
-) -> list[LinkedTrack]:
-    """Tracks of one sequence's rows (module docstring), ordered by id then first frame.
+) -> LinkResult:
+    """Tracks of one sequence's rows (module docstring), ordered by id then first frame, and the
+    number of id-switch gate splits (each split piece gets a new id above every other).
 
     Raises:
         KittiFormatError: two rows of one file track id in one frame (``source`` names the file).
@@ -207,6 +316,8 @@ def link_tracks(
     for row, tid in enumerate(ids):
         by_id[int(tid)].append(row)
     tracks: list[LinkedTrack] = []
+    next_id = int(ids.max(initial=-1)) + 1
+    splits = 0
     for tid in sorted(by_id):
         rows = np.asarray(by_id[tid], dtype=np.int64)
         rows = rows[np.argsort(obj.frame[rows], kind="stable")]
@@ -216,32 +327,28 @@ def link_tracks(
             raise KittiFormatError(
                 f"{source}: track id {tid} has two detections in frame {int(frames[dup[0]])}"
             )
-        breaks = np.flatnonzero(np.diff(frames) - 1 > s.max_gap) + 1
-        for piece in np.split(rows, breaks):
-            fr = obj.frame[piece]
-            span = np.arange(int(fr[0]), int(fr[-1]) + 1, dtype=np.int64)
-            at = fr - fr[0]
-            full_rows = np.full(len(span), -1, dtype=np.int64)
-            full_rows[at] = piece
-            meas = np.zeros((len(span), POSE_DIM))
-            meas[at] = obj.pose[piece]
-            score = np.zeros(len(span))
-            score[at] = obj.score[piece]
-            detected = full_rows >= 0
-            tracks.append(LinkedTrack(int(sequence), tid, span, full_rows, meas, detected, score))
-    return tracks
+        for piece in _gate_pieces(obj, rows, s):
+            own = tid
+            if piece.by_gate:
+                own, next_id, splits = next_id, next_id + 1, splits + 1
+            tracks.append(_track(obj, sequence, own, np.asarray(piece.rows, dtype=np.int64)))
+    tracks.sort(key=lambda t: (t.track_id, int(t.frames[0])))
+    if splits:
+        logger.info(
+            "%s: the id-switch gate split %d track(s) (a detection far from its track's prediction)",
+            source,
+            splits,
+        )
+    return LinkResult(tracks, splits)
 
 
-@dataclass(frozen=True)
-class LinkResult:
-    """The tracks of one sequence and how many times the link gate split a file track id."""
-
-    tracks: list[LinkedTrack]
-    gate_splits: int = 0
-
-
-def link_tracks_stats(
+def link_tracks(
     obj: KittiObjects, sequence: int, settings: LinkSettings | None = None, source: str = "detections"
-) -> LinkResult:
-    """:func:`link_tracks` with the number of gate splits."""
-    return LinkResult(link_tracks(obj, sequence, settings, source), 0)
+) -> list[LinkedTrack]:
+    """Tracks of one sequence's rows (module docstring), ordered by id then first frame: the tracks
+    of :func:`link_tracks_stats`.
+
+    Raises:
+        KittiFormatError: two rows of one file track id in one frame (``source`` names the file).
+    """
+    return link_tracks_stats(obj, sequence, settings, source).tracks

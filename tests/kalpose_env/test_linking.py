@@ -9,7 +9,14 @@ import numpy as np
 import pytest
 
 from kalpose_env.kitti import KittiFormatError, KittiObjects, parse_kitti_file
-from kalpose_env.linking import LINK_PRESETS, LinkSettings, associate, link_ids, link_tracks
+from kalpose_env.linking import (
+    LINK_PRESETS,
+    LinkSettings,
+    associate,
+    link_ids,
+    link_tracks,
+    link_tracks_stats,
+)
 from kalpose_env.paths import data_root
 
 #: Label sequences whose every Car track piece the association recovers exactly. Over all 21
@@ -96,3 +103,93 @@ def test_lidar_gates_are_tighter() -> None:
     assert LINK_PRESETS["lidar"].gate_m < LINK_PRESETS["mono"].gate_m
     assert len(lidar) > len(mono)  # fewer false positives chained onto cars
     assert sum(int(t.detected.sum()) for t in lidar) == sum(int(t.detected.sum()) for t in mono) == len(det)
+
+
+# issue #29 item 3: a tracker id switch is gated, not smoothed across
+
+
+def test_id_switch_gate_splits_a_jump_and_follows_an_id_that_switches_back() -> None:
+    """Car A (id 7, 20 m ahead) and car B 53 m to its side. The tracker gives B's detections id 7
+    at frames 10-13, then A's again from 14 on: the gate keeps A as one track (the back-switch,
+    within ``max_gap``, continues A's piece, its frames 10-13 missed) and starts one new track, B,
+    with a fresh id above every other."""
+    t = np.arange(30)
+    a = np.stack([0.5 * t, np.full(30, 1.6), 20 + 0.3 * t, np.zeros(30)], 1)
+    b = a + np.array([53.0, 0.0, 0.0, 0.0])
+    pose = np.where(((t >= 10) & (t < 14))[:, None], b, a)
+    obj = _objects(list(t), pose, [7] * 30)
+    res = link_tracks_stats(obj, 0)
+    assert res.gate_splits == 1
+    by_id = {tr.track_id: tr for tr in res.tracks}
+    assert sorted(by_id) == [7, 8]
+    np.testing.assert_array_equal(by_id[7].rows[by_id[7].detected], [*range(10), *range(14, 30)])
+    np.testing.assert_array_equal(by_id[7].frames, t)
+    np.testing.assert_array_equal(by_id[8].rows, np.arange(10, 14))
+    # without the gate (switch_gate = inf) id 7 stays one track over both cars: what smooth used to do
+    off = link_tracks_stats(obj, 0, LinkSettings(switch_gate=float("inf")))
+    assert off.gate_splits == 0 and len(off.tracks) == 1
+    # the association's own ids pass the gate by construction
+    free = _objects(list(t) + list(t), np.concatenate([a, b]))
+    assert link_tracks_stats(free, 0).gate_splits == 0
+    with pytest.raises(ValueError, match="switch_gate"):
+        LinkSettings(switch_gate=0.5)
+
+
+def test_id_switch_gate_keeps_every_label_track_whole(kitti_root: Path) -> None:
+    """The gate is no false alarm: the 21 KITTI label sequences' own ids (exact positions, cars at
+    the border of a turning ego car included) split nowhere, under either preset."""
+    for seq in range(21):
+        lab = parse_kitti_file(kitti_root / "label_02" / f"{seq:04d}.txt", with_score=False)
+        for preset in LINK_PRESETS.values():
+            assert link_tracks_stats(lab, seq, preset).gate_splits == 0, seq
+
+
+def test_smoothing_an_id_switch_equals_smoothing_the_true_ids(tmp_path: Path, kitti_root: Path) -> None:
+    """The issue's case end to end: a label track's id reused by another car far away. Smoothing
+    the switched file (rts-cv, camera frame) must give every row the pose that smoothing the file
+    with the true ids gives; without the gate rows move by metres."""
+    from agents import make_agent
+    from kalpose_env.detection_files import format_result_lines, read_result_file
+    from train.smooth import SmoothSettings, smooth_file
+
+    # two cars seen together for >= 20 frames, >= 20 m apart across the view at the switch frame
+    pick = None
+    for seq in (6, 5, 7, 8, 9, 10, 11, 13, 15, 16, 19, 20):
+        lab = parse_kitti_file(kitti_root / "label_02" / f"{seq:04d}.txt", with_score=False)
+        ids = lab.track_id
+        for ia, ib in ((i, j) for i in np.unique(ids) for j in np.unique(ids) if i != j):
+            both = np.intersect1d(lab.frame[ids == ia], lab.frame[ids == ib])
+            if len(both) < 20:
+                continue
+            f = int(both[len(both) // 2])
+            pa = lab.pose[(ids == ia) & (lab.frame == f)][0]
+            pb = lab.pose[(ids == ib) & (lab.frame == f + 1)][0]
+            if abs(pa[0] - pb[0]) > 20:
+                pick = (int(ia), int(ib), f)
+                break
+        if pick:
+            break
+    assert pick is not None
+    ia, ib, f = pick
+    # truth: A up to frame f, B from f + 1 on (each its own id); switched: B's rows carry A's id
+    keep = ((ids == ia) & (lab.frame <= f)) | ((ids == ib) & (lab.frame > f))
+    n = len(lab)
+    truth = replace(
+        lab, **{k: v[keep] for k, v in vars(lab).items() if isinstance(v, np.ndarray) and len(v) == n}
+    )
+    switched = replace(truth, track_id=np.where(truth.track_id == ib, ia, truth.track_id))
+    (tmp_path / "truth.txt").write_text(format_result_lines(truth))
+    (tmp_path / "switched.txt").write_text(format_result_lines(switched))
+    agent = make_agent("rts-cv", frame="camera")
+
+    def poses(name: str, settings: SmoothSettings) -> tuple[np.ndarray, int]:
+        text, stats = smooth_file(agent, tmp_path / name, seq, settings)
+        (tmp_path / f"out_{name}").write_text(text)
+        return read_result_file(tmp_path / f"out_{name}").objects.pose, stats.gate_splits
+
+    want, n0 = poses("truth.txt", SmoothSettings())
+    got, n1 = poses("switched.txt", SmoothSettings())
+    assert (n0, n1) == (0, 1)
+    np.testing.assert_allclose(got, want, atol=1e-6)
+    ungated, _ = poses("switched.txt", SmoothSettings(link=LinkSettings(switch_gate=float("inf"))))
+    assert np.abs(ungated[:, :3] - want[:, :3]).max() > 1.0
