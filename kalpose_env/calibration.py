@@ -14,6 +14,14 @@ fraction of |dyaw| > 90° (flips)    within ±0.02 of the real figure
 
 Run ``python -m kalpose_env.calibration --source kitti --seed 0`` (wired as ``kalpose
 calibrate``) to print the simulated table beside the real one with every check.
+
+With ``--source kitti`` it then prints :func:`score_table`: the score's information about the
+frame's own error (Spearman within depth bins, AUC for the worst 10 %) and the errors' temporal
+structure (frame-to-frame correlation ρ per axis, tail share, persistence of the worst 10 % and of
+the tails) of the simulated detector (its default score and the old ``score_error = 10``) beside the
+two real detectors with scores in ``data/detections/`` (PointRCNN, LiDAR; ``lifted2d_rrc``, a
+camera detector), all on their 13 subtrain sequences, and the simulator's assumed latent values
+(:mod:`kalpose_env.score_calibration` defines every statistic).
 """
 
 from __future__ import annotations
@@ -262,6 +270,91 @@ def load_source_tracks(source: str, seed: int, kitti_root: str | Path | None = N
     raise ValueError(f"unknown calibration source {source!r}; valid: kitti, synthetic")
 
 
+#: The real detectors with scores of ``data/detections/`` (label, directory under the data root).
+REAL_SCORED_DETECTORS: Final[tuple[tuple[str, str], ...]] = (
+    ("PointRCNN (real, LiDAR)", "detections/pointrcnn"),
+    ("lifted2d_rrc (real, camera)", "detections/lifted2d_rrc"),
+)
+
+
+def score_table(kitti_root: str | Path | None = None, seed: int = 0) -> list[dict[str, Any]]:
+    """One row per detector: ``detector``, the score statistics (``spearman``, ``auc_worst10``) and
+    the temporal ones (``rho_x`` … ``worst10_persistence``) of
+    :mod:`kalpose_env.score_calibration`, on the 13 sequences of the real files (the qd-3dt
+    subtrain): the simulated mono detector at its default score and at the old default (seed
+    ``seed``), PointRCNN and lifted2d_rrc (matched to the labels by 2D IoU ≥ 0.5); last the
+    simulator's assumed values (``rho`` as ``rho_*``, ``tail_prob`` as ``tail_share``, the tail
+    chain as ``tail_persistence``)."""
+    from kalpose_env import score_calibration as sc
+    from kalpose_env.paths import data_path
+    from kalpose_env.paths import kitti_root as resolve_root
+    from kalpose_env.scenarios import POINTRCNN_ALL
+    from kalpose_env.simulated_detections import SCORE_PRESETS
+
+    root = resolve_root(kitti_root)
+    seqs = list(POINTRCNN_ALL)
+    sets = [
+        sc.simulated_matches(root, seqs, seed, name="simulated mono, default score"),
+        sc.simulated_matches(
+            root,
+            seqs,
+            seed,
+            score_model=SCORE_PRESETS["old-default"],
+            name="simulated mono, old-default score",
+        ),
+    ]
+    sets += [
+        sc.match_file_detections(data_path(*d.split("/")), root, seqs, name=n)
+        for n, d in REAL_SCORED_DETECTORS
+    ]
+    rows: list[dict[str, Any]] = [
+        {"detector": m.name, "matched": len(m)} | sc.score_informativeness(m) | sc.temporal_structure(m)
+        for m in sets
+    ]
+    a = sc.assumed_values()
+    rows.append(
+        {
+            "detector": "simulator's assumed latent values",
+            **{f"rho_{k}": a["rho"] for k in ("x", "y", "z", "rel_depth")},
+            "tail_share": a["tail_prob"],
+            "tail_persistence": a["tail_persistence"],
+        }
+    )
+    return rows
+
+
+#: Columns of :func:`format_score_table`: (key, header).
+SCORE_COLUMNS: Final[tuple[tuple[str, str], ...]] = (
+    ("spearman", "Spearman(score, rel. err) in depth bins"),
+    ("auc_worst10", "AUC(−score, worst 10 %)"),
+    ("rho_x", "ρ dx"),
+    ("rho_y", "ρ dy"),
+    ("rho_z", "ρ dz"),
+    ("rho_rel_depth", "ρ dz/z"),
+    ("tail_share", "tail share"),
+    ("tail_persistence", "P(tail → tail)"),
+    ("worst10_persistence", "P(worst 10 % → worst 10 %)"),
+)
+
+
+def format_score_table(rows: Sequence[dict[str, Any]]) -> str:
+    """A Markdown table of :func:`score_table` (``–`` where a row has no such value)."""
+    lines = [
+        "Score and temporal structure of the errors, 13 subtrain sequences (kalpose_env.score_calibration):",
+        "ρ = frame-to-frame Spearman correlation of the depth-standardised errors (a Gaussian AR(1) with",
+        "coefficient 0.7 has 0.683); tail = |standardised dz/z| > 3; worst 10 % = relative error per",
+        "depth bin. The assumed row is the simulator's latent AR(1) coefficient, tail fraction and chain.",
+        "",
+        "| detector | matched | " + " | ".join(h for _, h in SCORE_COLUMNS) + " |",
+        "|---|---:|" + "---:|" * len(SCORE_COLUMNS),
+    ]
+    for r in rows:
+        cells = [str(r["detector"]), str(int(r["matched"])) if "matched" in r else "–"]
+        cells += [f"{float(r[k]):.3f}" if k in r and np.isfinite(r[k]) else "–" for k, _ in SCORE_COLUMNS]
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
 def main(argv: list[str] | None = None) -> int:
     """``kalpose calibrate``: print the ``mono`` calibration table beside the real one.
 
@@ -286,6 +379,9 @@ def main(argv: list[str] | None = None) -> int:
     n_frames = sum(len(t) for t in tracks)
     print(f"mono detector on {args.source}: {len(tracks)} tracks, {n_frames} frames, seed {args.seed}")
     print(format_calibration(sim, REAL_TABLE))
+    if args.source == "kitti":
+        print()
+        print(format_score_table(score_table(args.kitti_root, args.seed)))
     failed = [c for c in compare_to_target(sim, REAL_TABLE) if not c["passed"]]
     return 1 if (args.strict and failed) else 0
 

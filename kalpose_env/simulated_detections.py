@@ -44,9 +44,23 @@ information about its localisation quality)::
     score_t = σ(score_bias − score_depth · z_t − score_occlusion · o_t − score_truncation · τ_t
                − score_error · ‖t̂_t − t_t‖ / ‖t_t‖ + score_noise · n_t),   n_t ~ N(0, 1)
 
-(``z, o, τ`` of the ground truth; at the defaults a visible car scores ≈ 0.88 at 10 m, ≈ 0.64 at
-40 m, ≈ 0.40 at 30 m when largely occluded). :func:`track_scores` draws it; the windows dataset
-carries the same score per frame (``score``), as a detector user has it.
+(``z, o, τ`` of the ground truth; at the defaults the median score of a visible car is ≈ 0.86 at
+10 m, ≈ 0.58 at 40 m, ≈ 0.34 at 30 m when largely occluded, on the 21 KITTI sequences, seed 0).
+:func:`track_scores` draws it; the windows dataset carries the same score per frame (``score``),
+as a detector user has it.
+
+The error term is what makes the score informative, and a score that tells a filter more about a
+frame's error than a real detector's does is a leak of the simulation's hidden truth. The default
+``score_error`` = :data:`DEFAULT_SCORE_ERROR` (5) is calibrated (:mod:`kalpose_env.score_calibration`,
+``kalpose calibrate``) to the more informative of the two real detectors with scores in
+``data/detections/``: on the 13 subtrain sequences the Spearman correlation of score and relative
+position error within depth bins is −0.33 for PointRCNN and −0.32 to −0.34 for the simulated
+detector (seeds 0–2); the lifted RRC camera detector's score is uninformative (+0.06). The value
+before the calibration, :data:`OLD_DEFAULT_SCORE_ERROR` (10: Spearman −0.46), is kept as the named
+setting :data:`SCORE_PRESETS` ``["old-default"]`` for sensitivity studies
+(``score_model=SCORE_PRESETS["old-default"]``). The score is drawn from its own generator, after the
+size errors, so ``score_error`` (any score field) changes the scores only: the measurements, misses
+and flips of a seed are the same, bit for bit, at every score setting.
 
 **False positives** (assumed: the stats file gives recall but no precision) — per frame of every
 sequence (frame count from ``splits/training.seqmap``, else the last label frame + 1) a Poisson
@@ -82,6 +96,20 @@ from kalpose_env.tracks import Track
 
 FloatArray = npt.NDArray[np.float64]
 
+#: Default logit lost per unit of relative position error: calibrated to PointRCNN's score (module
+#: docstring, :mod:`kalpose_env.score_calibration`).
+DEFAULT_SCORE_ERROR: Final[float] = 5.0
+#: The default before the calibration (issue #25): a score more informative than any real detector's.
+OLD_DEFAULT_SCORE_ERROR: Final[float] = 10.0
+#: Named score settings (``score_model`` overrides of :class:`MonoFileModel`) for sensitivity studies:
+#: ``default`` (calibrated), ``old-default`` (score_error 10), ``no-error-term`` (score_error 0: the
+#: score still falls with depth, occlusion and truncation).
+SCORE_PRESETS: Final[dict[str, dict[str, float]]] = {
+    "default": {"score_error": DEFAULT_SCORE_ERROR},
+    "old-default": {"score_error": OLD_DEFAULT_SCORE_ERROR},
+    "no-error-term": {"score_error": 0.0},
+}
+
 #: Mean KITTI Car size [h, w, l], metres (false positives).
 MEAN_CAR_DIMS: Final[tuple[float, float, float]] = (1.53, 1.63, 3.88)
 #: Height of the KITTI camera above the road, metres (false positives' bottom y).
@@ -100,7 +128,8 @@ class MonoFileModel:
         score_depth: logit lost per metre of depth.
         score_occlusion: logit lost per KITTI occlusion level.
         score_truncation: logit lost per unit of truncation.
-        score_error: logit lost per unit of relative position error ‖t̂ − t‖ / ‖t‖.
+        score_error: logit lost per unit of relative position error ‖t̂ − t‖ / ‖t‖ (default
+            :data:`DEFAULT_SCORE_ERROR`, calibrated; :data:`OLD_DEFAULT_SCORE_ERROR` before).
         score_noise: 1σ of the logit noise.
         fp_per_frame: mean number of false positives per frame (Poisson).
         fp_depth_m: (near, far) range of the false positives' depth, metres.
@@ -114,7 +143,7 @@ class MonoFileModel:
     score_depth: float = 0.05
     score_occlusion: float = 0.7
     score_truncation: float = 2.0
-    score_error: float = 10.0
+    score_error: float = DEFAULT_SCORE_ERROR
     score_noise: float = 0.5
     fp_per_frame: float = 0.3
     fp_depth_m: tuple[float, float] = (5.0, 60.0)

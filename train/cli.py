@@ -341,7 +341,11 @@ def build_parser() -> argparse.ArgumentParser:
     w.add_argument("--kitti-root", default=None, help="KITTI tracking root; default: $KALPOSE_KITTI_ROOT")
     w.set_defaults(func=_windows)
 
-    k = sub.add_parser("calibrate", help="simulated mono detector errors beside the real table")
+    k = sub.add_parser(
+        "calibrate",
+        help="simulated mono detector errors beside the real table; its score and error correlation beside "
+        "the real PointRCNN and lifted2d_rrc detectors'",
+    )
     k.add_argument("--source", default="kitti", choices=("kitti", "synthetic"), help="tracks to detect")
     k.add_argument("--seed", type=non_negative_int, default=0, help="detector (and scene) seed")
     k.add_argument("--kitti-root", default=None, help="KITTI tracking root; default: $KALPOSE_KITTI_ROOT")
