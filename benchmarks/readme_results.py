@@ -1,6 +1,7 @@
 """Regenerate (or check) the results tables of README.md and docs/*.md from the commands they cite.
 
-Each table sits between ``<!-- results scenario=S agents=a,b,c -->`` and ``<!-- /results -->``, in
+Each table sits between ``<!-- results scenario=S agents=a,b,c -->`` (or ``scenario=S split=P
+agents=a,b,c``: ``--split P``, both protocols and intervals) and ``<!-- /results -->``, in
 the README (its headline table) or in a ``docs/*.md`` file (``docs/results.md`` holds the rest). This
 script runs exactly ``kalpose compare --scenario S --agents a,b,c --out runs/S`` (tables only) and
 writes the Table 2 of that run (detected-frames protocol, plus the physical-limit table on
@@ -29,20 +30,38 @@ from train import report  # noqa: E402
 from train.evaluate import CompareArgs, run_full_report  # noqa: E402
 
 MARKER = re.compile(
-    r"<!-- results scenario=(?P<scenario>[\w-]+) agents=(?P<agents>[\w,-]+) -->\n"
+    r"<!-- results scenario=(?P<scenario>[\w-]+)(?: split=(?P<split>[\w-]+))?"
+    r" agents=(?P<agents>[\w,-]+) -->\n"
     r"(?P<body>.*?)<!-- /results -->",
     re.S,
 )
 
 
-def render(scenario: str, agents: tuple[str, ...], out: Path | None = None) -> str:
-    """The Markdown the README shows for one scenario (what ``--out`` writes in results.md)."""
-    out_dir = out or ROOT / "runs" / scenario
-    result = run_full_report(CompareArgs(scenario=scenario, agents=agents), out_dir, figures=False)
-    rows = result["protocols"]["detected"]
-    text = f"{result['n_windows']} windows ({result['split']}), detected frames:\n\n" + report.table_main(
-        rows
+def render(scenario: str, agents: tuple[str, ...], out: Path | None = None, split: str | None = None) -> str:
+    """The Markdown the README shows for one scenario (what ``--out`` writes in results.md).
+
+    Without ``split``: Table 2 of the scenario's default split (detected frames). With ``split``
+    (the README's headline, ``split=test``: the locked test split): both protocols side by side,
+    then each agent's track-bootstrap 95 % interval and its paired difference to raw."""
+    out_dir = out or ROOT / "runs" / (scenario if split is None else f"{scenario}-{split}")
+    result = run_full_report(
+        CompareArgs(scenario=scenario, agents=agents, split=split), out_dir, figures=False
     )
+    rows = result["protocols"]["detected"]
+    if split is None:
+        text = f"{result['n_windows']} windows ({result['split']}), detected frames:\n\n" + report.table_main(
+            rows
+        )
+    else:
+        text = (
+            f"{result['n_windows']} windows ({result['split']}); detected frames (the paper's protocol):\n\n"
+        )
+        text += report.table_main(rows)
+        text += "\nall frames (missed frames scored too):\n\n" + report.table_main(result["protocols"]["all"])
+        text += (
+            "\nTrack-bootstrap 95 % intervals (detected frames), and the paired difference to raw:\n\n"
+            + report.table_intervals(result["intervals"]["detected"])
+        )
     opt = report.optimality_section(rows)
     if opt:
         text += "\n" + opt
@@ -74,7 +93,7 @@ def update(text: str, only: str | None = None) -> tuple[str, list[str]]:
         agents = tuple(m["agents"].split(","))
         if only and not re.search(only, f"{m['scenario']} {m['agents']}"):
             continue
-        body = render(m["scenario"], agents)
+        body = render(m["scenario"], agents, split=m["split"])
         if body != m["body"]:
             stale.append(f"{m['scenario']} ({m['agents']})")
         parts += [text[pos : m.start("body")], body]

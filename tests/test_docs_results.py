@@ -44,7 +44,8 @@ def test_result_tables_sit_beside_their_commands() -> None:
     for path, blocks in by_file.items():
         text = path.read_text(encoding="utf-8")
         for m in blocks:
-            assert f"kalpose compare --scenario {m['scenario']} --agents {m['agents']}" in text, (
+            split = f" --split {m['split']}" if m["split"] else ""
+            assert f"kalpose compare --scenario {m['scenario']}{split} --agents {m['agents']}" in text, (
                 f"{path.name}: the block of {m['scenario']} {m['agents']} lacks its command"
             )
             assert m["body"].strip() and "| agent |" in m["body"], f"{path.name}: empty block"
@@ -58,7 +59,7 @@ def test_update_rewrites_only_the_matching_blocks(monkeypatch: pytest.MonkeyPatc
         "intro\n<!-- results scenario=a agents=x,y -->\nold a\n<!-- /results -->\nmiddle\n"
         "<!-- results scenario=b agents=z -->\nfresh b\n<!-- /results -->\nend\n"
     )
-    monkeypatch.setattr(mod, "render", lambda scenario, agents: f"fresh {scenario}\n")
+    monkeypatch.setattr(mod, "render", lambda scenario, agents, split=None: f"fresh {scenario}\n")
     new, stale = mod.update(text)
     assert new == text.replace("old a", "fresh a") and stale == ["a (x,y)"]
     new_b, stale_b = mod.update(text, only="^b ")
@@ -72,7 +73,7 @@ def test_docs_tables_match_commands(tmp_path: Path) -> None:
     for path, blocks in _blocks_by_file(mod).items():
         for m in blocks:
             out = tmp_path / f"{path.stem}-{m['scenario']}-{m.start()}"
-            body = mod.render(m["scenario"], tuple(m["agents"].split(",")), out=out)
+            body = mod.render(m["scenario"], tuple(m["agents"].split(",")), out=out, split=m["split"])
             assert body == m["body"], (
                 f"{path.relative_to(ROOT)}: the table of {m['scenario']} ({m['agents']}) is stale: "
                 "run python benchmarks/readme_results.py"

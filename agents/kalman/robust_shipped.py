@@ -47,10 +47,10 @@ SHIPPED_ENV: Final = "KALPOSE_SHIPPED_FITS"
 FORMAT: Final = 1
 
 #: What :func:`main` ships by default: (agent, scenario, frame) as the demo and the documented
-#: ``smooth`` commands make them.
+#: ``smooth`` commands make them (``hybrid-rts`` runs on its base's fit: the same data key as
+#: ``rts-robust-tuned`` of its scenario and frame, so it needs no entry of its own).
 DEFAULT_ENTRIES: Final[tuple[tuple[str, str, str], ...]] = (
     ("rts-robust-tuned", "synthetic-mono", "world"),
-    ("hybrid-rts", "synthetic-mono", "world"),
     ("rts-robust-tuned", "kitti-pointrcnn", "camera"),
     ("rts-robust-tuned", "kitti-mono", "world"),
 )
@@ -147,13 +147,17 @@ def ship(entries: Sequence[tuple[str, str, str]], path: Path = SHIPPED_PATH) -> 
     """Fit (never read from the shipped file) every ``(agent, scenario, frame)`` as ``make_agent``
     makes it and write the fits to ``path`` atomically; returns data key -> label."""
     from agents import make_agent
+
+    # the fits are recorded by the imported module (under ``python -m`` this one is ``__main__``)
+    from agents.kalman import robust_shipped as this
     from agents.kalman.robust_agent import RobustAgent
 
+    seen = this._SEEN
     os.environ[SHIPPED_ENV] = "off"
     fits: dict[str, Any] = {}
     labels: dict[str, str] = {}
     for agent_name, scenario, frame in entries:
-        _SEEN.clear()
+        seen.clear()
         agent = make_agent(agent_name, scenario=scenario, frame=frame)
         robust: Any = agent
         while not isinstance(robust, RobustAgent):  # a frame wrapper's inner, a hybrid's base
@@ -162,7 +166,7 @@ def ship(entries: Sequence[tuple[str, str, str]], path: Path = SHIPPED_PATH) -> 
                 raise ValueError(f"{agent_name} has no robust smoother to ship")
             robust = nxt
         _ = robust.world_model if frame == "world" else robust.model
-        for key, model in _SEEN.items():
+        for key, model in seen.items():
             label = f"{agent_name} {scenario} {frame}"
             fits[key] = {"label": label, "model": model_to_dict(model)}
             labels[key] = label
