@@ -29,17 +29,20 @@ of the depth along: LiDAR detectors such as PointRCNN are 5–10× more precise,
 there chain false positives onto real cars).
 
 **The id-switch gate.** A tracker may give one id to two cars (an id switch: the id jumps to a car
-53 m away). So every id, the file's or the association's, is gated by its innovation under the
-link's own motion model: its detections, in frame order, run through the α-β filter above, and a
-detection whose normalised innovation
+53 m away). So every id, the file's or the association's, is gated by its innovation: its
+detections, in frame order, run through the α-β filter above, and a detection is that track's
+when its normalised innovation
 
-    d² = rᵀ G⁻¹ r,   G = k² diag(g², g², g_z²)   (k = ``switch_gate``, default 3; widened as above
-                                                  for a track seen once)
+    d² = rᵀ G⁻¹ r ≤ 1,   G = k² diag(g², g², g_z²)   (k = ``switch_gate``, default 3)
 
-exceeds 1 — a chi-square gate whose covariance G is k times the association's gate box: a
-tracker's own id is trusted further than a bare proximity match, so only a jump well outside the
-association gate counts (k = 3 splits none of the 21 KITTI label sequences' own tracks, with either
-preset; k = 1 would split 81 under ``lidar``) — is not that track's: it
+under the link's motion model (r from the α-β prediction; G widened as above for a track seen
+once), or under the constant-position model (r from the track's last detection, G × Δ² for Δ
+frames since; the α-β state then restarts at the detection — a velocity from two noisy mono
+detections can be metres per frame off). G is k times the association's gate box: a tracker's
+own id is trusted further than a bare proximity match, so only a jump well outside the
+association gate counts (k = 3 splits none of the 21 KITTI label sequences' own tracks, with
+either preset, nor any track of the 21 sequences' simulated mono detections, seed 0, with the
+labels' ids; k = 1 would split 81 label tracks under ``lidar``). A detection that fails
 continues the nearest other piece of the same id that it does fit (an id that switches back and
 forth), or starts a new piece, i.e. a new track with an id above the file's largest. The number of
 new pieces is :attr:`LinkResult.gate_splits` (``kalpose smooth`` reports it). Ids built by the
@@ -249,8 +252,9 @@ class _Piece:
 def _gate_pieces(obj: KittiObjects, rows: IntArray, s: LinkSettings) -> list[_Piece]:
     """The rows of one id (in frame order) cut into pieces by the gap rule and the id-switch gate
     (module docstring): a detection continues the live piece (last seen at most ``max_gap`` missed
-    frames before) whose prediction it fits best with d ≤ 1, or starts a new piece — ``by_gate``
-    when a live piece existed but none fitted."""
+    frames before) it fits best — d ≤ 1 from the α-β prediction, or from the piece's last detection
+    under the constant-position model (gate × Δ frames; the α-β state then restarts there) — or
+    starts a new piece, ``by_gate`` when a live piece existed but none fitted."""
     pieces: list[_Piece] = []
     k = s.switch_gate
     gate = replace(s, gate_m=s.gate_m * k, gate_rel=s.gate_rel * k) if math.isfinite(k) else None
@@ -259,22 +263,29 @@ def _gate_pieces(obj: KittiObjects, rows: IntArray, s: LinkSettings) -> list[_Pi
         z = np.asarray(obj.pose[r, TRANSLATION], dtype=np.float64)
         live = [q for q in pieces if fr - q.last - 1 <= s.max_gap]
         best: _Piece | None = None
+        restart = False
         if live and gate is None:
             best = max(live, key=lambda q: q.last)
         elif live and gate is not None:
             dt = np.asarray([fr - q.last for q in live], dtype=np.float64)
             pred = np.stack([q.c + d * q.v for q, d in zip(live, dt, strict=True)])
-            dist = _gate_distance(gate, pred, [q.hits for q in live], dt, z[None, :])[:, 0]
-            k = int(np.argmin(dist))
-            if dist[k] <= 1.0:
-                best = live[k]
+            d_pred = _gate_distance(gate, pred, [q.hits for q in live], dt, z[None, :])[:, 0]
+            last = np.stack([obj.pose[q.rows[-1], TRANSLATION] for q in live]).astype(np.float64)
+            d_last = _gate_distance(gate, last, np.zeros(len(live)), dt, z[None, :])[:, 0] / dt
+            dist = np.minimum(d_pred, d_last)
+            j = int(np.argmin(dist))
+            if dist[j] <= 1.0:
+                best, restart = live[j], bool(d_pred[j] > 1.0)
         if best is None:
             pieces.append(_Piece([int(r)], z.copy(), np.zeros(3), fr, by_gate=bool(live)))
             continue
-        best.c, best.v = _ab_update(s, best.c, best.v, best.hits, float(fr - best.last), z)
+        if restart:  # the prediction was off (a velocity from noisy detections): restart the filter
+            best.c, best.v, best.hits = z.copy(), np.zeros(3), 1
+        else:
+            best.c, best.v = _ab_update(s, best.c, best.v, best.hits, float(fr - best.last), z)
+            best.hits += 1
         best.rows.append(int(r))
         best.last = fr
-        best.hits += 1
     return pieces
 
 

@@ -144,6 +144,20 @@ def test_id_switch_gate_keeps_every_label_track_whole(kitti_root: Path) -> None:
             assert link_tracks_stats(lab, seq, preset).gate_splits == 0, seq
 
 
+def test_id_switch_gate_keeps_noisy_mono_tracks_whole(tmp_path: Path, kitti_root: Path) -> None:
+    """Nor on noisy detections: the simulated mono detector's files with the labels' ids (depth
+    errors of metres at the first detections, which make the alpha-beta velocity metres per frame
+    off: the constant-position gate catches these) split nowhere."""
+    from kalpose_env.detection_files import read_result_file
+    from kalpose_env.simulated_detections import MonoFileModel, write_mono_detections
+
+    seqs = [4, 7, 18]  # a turning ego car, and the sequences whose first detections are worst
+    write_mono_detections(tmp_path, kitti_root, seqs, 0, model=MonoFileModel(write_track_ids=True))
+    for seq in seqs:
+        obj = read_result_file(tmp_path / f"{seq:04d}.txt").objects
+        assert link_tracks_stats(obj, seq).gate_splits == 0, seq
+
+
 def test_smoothing_an_id_switch_equals_smoothing_the_true_ids(tmp_path: Path, kitti_root: Path) -> None:
     """The issue's case end to end: a label track's id reused by another car far away. Smoothing
     the switched file (rts-cv, camera frame) must give every row the pose that smoothing the file
