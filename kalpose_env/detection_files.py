@@ -23,6 +23,9 @@ survives a write/read round trip to 5e-7.
 
 from __future__ import annotations
 
+import errno
+import logging
+import os
 import re
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
@@ -35,6 +38,8 @@ import numpy.typing as npt
 from kalpose_env.atomic import atomic_write_bytes
 from kalpose_env.geometry import POSE_DIM, YAW, Z, wrap_angle
 from kalpose_env.kitti import CAR, KittiFormatError, KittiObjects, parse_kitti_file
+
+logger = logging.getLogger(__name__)
 
 FloatArray = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int64]
@@ -177,13 +182,48 @@ def format_result_lines(obj: KittiObjects) -> str:
     return "".join(lines)
 
 
-def sequence_files(directory: str | Path) -> dict[int, Path]:
+#: A name that looks like a result file but is not ``NNNN.txt`` (``6.txt``, ``00006.txt``, ``0006.TXT``).
+LOOKS_LIKE_RESULT: Final[re.Pattern[str]] = re.compile(r"\d+\.txt", re.IGNORECASE)
+
+
+def sequence_files(directory: str | Path, strict: bool = True) -> dict[int, Path]:
     """The per-sequence result files ``NNNN.txt`` of a directory, by sequence number.
 
+    Nothing is skipped without a word: a file that looks like a result file but is not named
+    ``NNNN.txt`` (``6.txt``, ``00006.txt``, ``0006.TXT``), a broken symbolic link and a symlink loop
+    are errors naming them (``strict=False``: one warning each, and they are left out). Other
+    names (``README.md``, ``notes.txt``) are not result files and are ignored.
+
     Raises:
-        FileNotFoundError: the directory does not exist.
+        FileNotFoundError: the directory does not exist; a broken link or a symlink loop.
+        ValueError: a misnamed result file.
     """
     d = Path(directory)
     if not d.is_dir():
         raise FileNotFoundError(f"detections directory not found: {d}")
-    return {int(f.stem): f for f in sorted(d.iterdir()) if f.is_file() and SEQUENCE_FILE.fullmatch(f.name)}
+    out: dict[int, Path] = {}
+    problems: list[tuple[type[Exception], str]] = []
+    for f in sorted(d.iterdir()):
+        if f.is_symlink():
+            try:
+                f.stat()
+            except OSError as exc:  # ELOOP: a loop; ENOENT: the target is gone
+                what = "a symlink loop" if exc.errno == errno.ELOOP else "a broken link"
+                problems.append((FileNotFoundError, f"{f} is {what} (to {os.readlink(f)})"))
+                continue
+        if SEQUENCE_FILE.fullmatch(f.name):
+            if f.is_file():
+                out[int(f.stem)] = f
+            else:
+                problems.append((ValueError, f"{f} is not a file"))
+        elif LOOKS_LIKE_RESULT.fullmatch(f.name):
+            problems.append(
+                (ValueError, f"{f} looks like a result file but is not named NNNN.txt (four digits)")
+            )
+    if problems and strict:
+        kind = problems[0][0]
+        lines = "; ".join(text for _, text in problems)
+        raise kind(f"detections directory {d}: {lines}; rename, remove or fix these (or pass strict=False)")
+    for _, text in problems:
+        logger.warning("%s: left out", text)
+    return out

@@ -32,7 +32,7 @@ from __future__ import annotations
 import logging
 import re
 from collections import defaultdict
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Final
@@ -240,6 +240,28 @@ def parse_ego_poses(path: Path) -> FloatArray:
     return poses
 
 
+#: Where a KITTI tracking root lists each sequence's frame count (``seq empty first count``).
+SEQMAP: Final[str] = "splits/training.seqmap"
+
+
+def seqmap_frame_counts(root: Path) -> dict[int, int]:
+    """Frame count per sequence from ``root/splits/training.seqmap`` (its last column); {} when
+    the root has none (a partial root: only the checks that need no count then run)."""
+    path = root / SEQMAP
+    if not path.is_file():
+        return {}
+    out: dict[int, int] = {}
+    for lineno, line in enumerate(path.read_text(encoding="utf-8").splitlines(), start=1):
+        parts = line.split()
+        if not parts:
+            continue
+        try:
+            out[int(parts[0])] = int(parts[3])
+        except (IndexError, ValueError):
+            raise KittiFormatError(f"{path}:{lineno}: expected 'seq empty first count': {line!r}") from None
+    return out
+
+
 def load_kitti_tracks(root: Path, sequences: Sequence[int]) -> list[Track]:
     """Car tracks of the given sequences from ``root/label_02``, split at gaps, with the ego poses
     of ``root/ego_poses`` (identity, with a warning, when that folder does not exist).
@@ -248,7 +270,9 @@ def load_kitti_tracks(root: Path, sequences: Sequence[int]) -> list[Track]:
         FileNotFoundError: naming the path tried and ``KALPOSE_KITTI_ROOT`` when the root or a
             label file is missing, or an ego-pose file is missing from an existing ``ego_poses/``.
         KittiFormatError: ``file:line`` on a malformed label or ego-pose line; naming the ego-pose
-            file when it has fewer lines than the labels have frames.
+            file when it has fewer lines than the labels have frames, or (where the root's
+            ``splits/training.seqmap`` gives the sequence's frame count) not exactly one line per
+            frame: ego poses of another sequence would silently move every world-frame estimate.
     """
     if not (root / "label_02").is_dir():
         raise FileNotFoundError(
@@ -259,6 +283,7 @@ def load_kitti_tracks(root: Path, sequences: Sequence[int]) -> list[Track]:
     if not with_ego:
         log.warning("no ego poses at %s: tracks get the identity T_world_cam", root / "ego_poses")
     tracks: list[Track] = []
+    counts = seqmap_frame_counts(root)
     for seq in sequences:
         path = label_path(root, seq)
         if not path.is_file():
@@ -276,6 +301,12 @@ def load_kitti_tracks(root: Path, sequences: Sequence[int]) -> list[Track]:
             if len(obj.frame) and int(obj.frame.max()) >= len(poses):
                 raise KittiFormatError(
                     f"{ppath}: {len(poses)} poses, but {path} labels frame {int(obj.frame.max())}"
+                )
+            n_frames = counts.get(int(seq))
+            if n_frames is not None and len(poses) != n_frames:
+                raise KittiFormatError(
+                    f"{ppath}: {len(poses)} poses, but sequence {int(seq):04d} has {n_frames} frames "
+                    f"({root / SEQMAP}): one pose per frame is needed; are these another sequence's?"
                 )
         for tid in np.unique(obj.track_id):
             sel = obj.track_id == tid
@@ -324,6 +355,11 @@ class AssociationStats:
         )
 
 
+#: A sequence's association recall is checked (``FileDetector(min_recall=...)``) from this many
+#: ground-truth car frames on (fewer: the recall of a few far cars says little).
+RECALL_MIN_FRAMES: Final[int] = 100
+
+
 class FileDetector:
     """Real detections from per-sequence KITTI tracking result files (``DIR/0000.txt`` ...)."""
 
@@ -336,10 +372,17 @@ class FileDetector:
         gate_m: float = 3.0,
         gate_rel: float = 0.15,
         types: Sequence[str] = (CAR,),
+        min_recall: float = 0.2,
+        frame_counts: Mapping[int, int] | None = None,
     ) -> None:
+        if not 0.0 <= min_recall <= 1.0:
+            raise ValueError(f"min_recall must be in [0, 1], got {min_recall}")
         if not directory.is_dir():
             raise FileNotFoundError(f"detections directory not found: {directory}")
-        if not any(_RESULT_FILE.fullmatch(f.name) for f in directory.iterdir() if f.is_file()):
+        from kalpose_env.detection_files import sequence_files  # (imports this module)
+
+        # misnamed result files, broken links and symlink loops are errors naming them
+        if not sequence_files(directory):
             raise FileNotFoundError(
                 f"no KITTI tracking result files (NNNN.txt) in the detections directory {directory}"
             )
@@ -348,6 +391,8 @@ class FileDetector:
         self.gate_m = float(gate_m)
         self.gate_rel = float(gate_rel)
         self.types = tuple(types)
+        self.min_recall = float(min_recall)
+        self.frame_counts = dict(frame_counts or {})
         self.stats = AssociationStats()
         #: After :meth:`detect`: the score of the row matched to every frame (0 where missed).
         self.scores: list[FloatArray] = []
@@ -361,7 +406,12 @@ class FileDetector:
                 and the files it has (a silent all-missed sequence would score as NaN, train on
                 nothing, or fit noise to missed frames).
             ValueError: no detection matched any ground-truth car frame (wrong directory, wrong
-                frame, wrong type); a sequence file without detections is only a warning.
+                frame, wrong type); a sequence's association recall (GT car frames matched) is
+                below ``min_recall`` (default 0.2; sequences with at least
+                :data:`RECALL_MIN_FRAMES` car frames) — the real detectors here reach 0.48-0.97
+                per sequence, the files of the wrong sequences 0.04-0.10 —; a detection in a frame
+                beyond the sequence's ``frame_counts`` (another sequence's file). A sequence file
+                without detections is only a warning.
         """
         del seed
         self.stats = AssociationStats()
@@ -370,6 +420,7 @@ class FileDetector:
         ]
         self.scores = [np.zeros(len(t)) for t in tracks]
         by_seq: dict[int, list[int]] = defaultdict(list)
+        per_seq: dict[int, tuple[int, int]] = {}  # matched, GT car frames of each non-empty file
         for i, t in enumerate(tracks):
             by_seq[t.sequence].append(i)
         missing = sorted(seq for seq in by_seq if not (self.directory / f"{seq:04d}.txt").is_file())
@@ -387,6 +438,13 @@ class FileDetector:
                 log.warning(
                     "%s holds no %s detections: every frame of its tracks is missed", path, self.types
                 )
+            n_frames = self.frame_counts.get(int(seq))
+            if n_frames is not None and len(det) and int(det.frame.max()) >= n_frames:
+                raise ValueError(
+                    f"{path}: a detection in frame {int(det.frame.max())}, but sequence {seq:04d} has "
+                    f"{n_frames} frames: the file is likely another sequence's (files swapped or renamed?)"
+                )
+            matched_before, gt_before = self.stats.matched, self.stats.gt_frames
             keep = det.score >= self.score_threshold
             det_frame, det_pose, det_score = det.frame[keep], det.pose[keep], det.score[keep]
             self.stats.detections += int(keep.sum())
@@ -420,11 +478,29 @@ class FileDetector:
                     self.stats.matched += 1
                     self.stats.sum_dist += float(dist[r, c])
             self.stats.unmatched_detections = self.stats.detections - self.stats.matched
+            if len(det):
+                per_seq[seq] = (self.stats.matched - matched_before, self.stats.gt_frames - gt_before)
         if self.stats.gt_frames and not self.stats.matched:
             raise ValueError(
                 f"no detection in {self.directory} matched a ground-truth car of sequence(s) "
                 f"{', '.join(f'{q:04d}' for q in sorted(by_seq))} ({self.stats.detections} detections, "
                 f"{self.stats.gt_frames} car frames): nothing to train, fit or score. Are the files of "
                 "these sequences, in the rectified camera-2 frame, with Car rows?"
+            )
+        low = [
+            (seq, m, g)
+            for seq, (m, g) in sorted(per_seq.items())
+            if g >= RECALL_MIN_FRAMES and m / g < self.min_recall
+        ]
+        if low:
+            shown = "; ".join(
+                f"{seq:04d}.txt: recall {m / g:.3f} ({m} of {g} car frames)" for seq, m, g in low
+            )
+            raise ValueError(
+                f"detections in {self.directory} barely match the labels: {shown}, below min_recall "
+                f"{self.min_recall:g} (real detectors reach 0.48-0.97 per sequence). Likely cause: the "
+                "files of other sequences (swapped or renamed), another coordinate frame or another "
+                "object type; training, fits and scores would read a wrong association. Fix the files, "
+                "or lower min_recall (detector_kwargs={'min_recall': ...}) if the detector is that weak"
             )
         return out

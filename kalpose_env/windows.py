@@ -380,6 +380,10 @@ def make_detector(name: str, source: str, model: LinearGaussianModel | None, **o
     det_dir = options.get("detections")
     if det_dir is None:
         raise ValueError("the 'file' detector needs a detections directory (detections=DIR)")
+    from kalpose_env.kitti import seqmap_frame_counts
+
+    # a detection beyond its sequence's frames (another sequence's file) is refused by the detector
+    kwargs.setdefault("frame_counts", seqmap_frame_counts(kitti_root(options.get("kitti_root"))))
     return FileDetector(
         Path(det_dir),
         score_threshold=float(options.get("score_threshold", 0.0)),

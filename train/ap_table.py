@@ -43,6 +43,7 @@ from kalpose_env.linking import LINK_PRESETS
 from kalpose_env.paths import kitti_root
 from kalpose_env.scenarios import SCENARIOS, scenario_detections, scenario_sequences
 from kalpose_env.simulated_detections import write_mono_detections
+from train.report import pick_train_seeds
 from train.smooth import SmoothSettings, smooth_directory
 
 logger = logging.getLogger(__name__)
@@ -143,7 +144,7 @@ def ap_results(
                 logger.info("Table 1: %s cannot smooth detection files; left out", name)
                 continue
             available = list(agent.train_seeds)
-            seeds = ([s for s in train_seeds if s in available] or available[:1]) if available else []
+            seeds = pick_train_seeds(name, train_seeds, available) if available else []
             per_seed, dirs, smoothed = [], [], []
             runs: list[int | None] = list(seeds) if seeds else [None]
             for s in runs:
@@ -154,7 +155,7 @@ def ap_results(
                 )
                 d = out / "detections" / name / (f"seed{s}" if s is not None and len(seeds) > 1 else "")
                 ego = root / "ego_poses" if isinstance(a, WorldFrameAgent) else None
-                stats = smooth_directory(a, raw_dir, d, sequences, settings, ego_poses=ego)
+                stats = smooth_directory(a, raw_dir, d, sequences, settings, ego_poses=ego, overwrite=True)
                 per_seed.append(evaluate_kitti_ap(root, d, sequences).to_dict())
                 dirs.append(str(d))
                 smoothed.append(stats.smoothed / max(stats.detections, 1))

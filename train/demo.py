@@ -115,7 +115,13 @@ def smooth_and_score(out: Path, agent_name: str = FILES_AGENT) -> dict[str, Any]
     t0 = time.perf_counter()
     agent = make_agent(agent_name, scenario=FILES_SCENARIO, frame="camera")
     stats = smooth_directory(
-        agent, detections, smoothed, sequences, SmoothSettings(link=LINK_PRESETS["lidar"]), None
+        agent,
+        detections,
+        smoothed,
+        sequences,
+        SmoothSettings(link=LINK_PRESETS["lidar"]),
+        None,
+        overwrite=True,
     )
     seconds = time.perf_counter() - t0
     logger.info("part 2: AP of the input and the smoothed files …")

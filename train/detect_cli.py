@@ -1,6 +1,6 @@
 """``kalpose detect``: write the simulated monocular detector's KITTI tracking result files.
 
-    kalpose detect --out DIR [--split subval | --sequences 1 4] [--seed 0] [--track-ids]
+    kalpose detect --out DIR [--split subval | --sequences 1 4] [--seed 0] [--track-ids] [--overwrite]
                    [--fp-per-frame 0.3] [--kitti-root ROOT]
 
 One ``DIR/NNNN.txt`` per sequence, one line per detection (``frame track_id Car -1 -1 alpha x1 y1
@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 from typing import Any
 
+from kalpose_env.atomic import staged_folder
 from kalpose_env.paths import kitti_root
 from kalpose_env.scenarios import SPLITS, split_sequences
 from kalpose_env.simulated_detections import MonoFileModel, write_mono_detections
@@ -48,6 +49,12 @@ def add_detect_parser(subparsers: Any) -> argparse.ArgumentParser:
         help="false positives per frame",
     )
     p.add_argument("--kitti-root", default=None, help="KITTI tracking root (or KALPOSE_KITTI_ROOT)")
+    p.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="replace a non-empty --out whole (without it a non-empty --out is refused); written into a "
+        "temporary folder beside --out, renamed into place when every file is written",
+    )
     p.set_defaults(func=run_detect)
     return p
 
@@ -56,7 +63,8 @@ def run_detect(ns: argparse.Namespace) -> int:
     """Handler of ``kalpose detect``."""
     sequences = ns.sequences or split_sequences(ns.split)
     model = MonoFileModel(fp_per_frame=ns.fp_per_frame, write_track_ids=ns.track_ids)
-    paths = write_mono_detections(ns.out, kitti_root(ns.kitti_root), sequences, seed=ns.seed, model=model)
-    lines = sum(len(p.read_text().splitlines()) for p in paths)
-    print(f"wrote {len(paths)} result files ({lines} detections) to {ns.out}")
+    with staged_folder(ns.out, ns.overwrite) as stage:  # all or nothing; a non-empty --out refused
+        staged = write_mono_detections(stage, kitti_root(ns.kitti_root), sequences, seed=ns.seed, model=model)
+        lines = sum(len(p.read_text().splitlines()) for p in staged)
+    print(f"wrote {len(staged)} result files ({lines} detections) to {ns.out}")
     return 0

@@ -21,6 +21,7 @@ Writes ``DIR/results.json`` and ``DIR/results.md`` (and PNG figures) with:
 
 from __future__ import annotations
 
+import logging
 import math
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
@@ -34,6 +35,8 @@ from agents import agent_names, make_agent
 from kalpose_env.atomic import atomic_write_json, atomic_write_text
 from kalpose_env.metrics import HIT_KEYS, PROTOCOLS, evaluate
 from kalpose_env.windows import WindowsDataset
+
+logger = logging.getLogger(__name__)
 
 FloatArray = npt.NDArray[np.float64]
 HEADLINE_KEYS = ("ared_pct", "acc_pi6_pct", "acc_pi18_pct", "mederr_deg", "mse_db")
@@ -90,6 +93,48 @@ class AgentRun:
     extra: dict[str, Any] = field(default_factory=dict)
 
 
+def check_trained_window(agent: Any, window: int, option: str = "--window") -> None:
+    """Refuse to run a network on windows of another length than it was trained on
+    (``agent.trained_window``, read from its checkpoint; None: not recorded, not checked).
+
+    Raises:
+        ValueError: ``window`` differs from the trained T, naming both and the fix.
+    """
+    trained = getattr(agent, "trained_window", None)
+    if trained is not None and int(trained) != int(window):
+        raise ValueError(
+            f"{getattr(agent, 'name', 'the agent')} was trained on windows of T = {trained} frames, but "
+            f"{option} is {window}: pass {option} {trained}, or train it for T = {window} "
+            f"(kalpose train --window {window})"
+        )
+
+
+def pick_train_seeds(name: str, requested: Sequence[int], available: Sequence[int]) -> list[int]:
+    """The training seeds of ``requested`` that agent ``name`` has (``available``), in order.
+
+    None of them: an error naming both (``--train-seeds 7`` used to score seed 0 silently); some
+    missing: one log line naming the ones left out.
+
+    Raises:
+        ValueError: no requested seed is available.
+    """
+    chosen = [s for s in requested if s in available]
+    if not chosen:
+        raise ValueError(
+            f"{name}: no training seed of --train-seeds {','.join(map(str, requested))} is shipped "
+            f"(it has {','.join(map(str, available))}); pass those, or --weights RUN for a run of your own"
+        )
+    missing = [s for s in requested if s not in available]
+    if missing:
+        logger.info(
+            "%s: training seed(s) %s not shipped; scoring %s",
+            name,
+            ",".join(map(str, missing)),
+            ",".join(map(str, chosen)),
+        )
+    return chosen
+
+
 def run_agents(
     names: Sequence[str],
     ds: WindowsDataset,
@@ -109,9 +154,10 @@ def run_agents(
             progress(name)
         t0 = time.perf_counter()
         agent = make_agent(name, **make_kwargs)
+        check_trained_window(agent, ds.window)
         available = list(agent.train_seeds)
         if available:
-            seeds = [s for s in train_seeds if s in available] or available[:1]
+            seeds = pick_train_seeds(name, train_seeds, available)
             ests, costs = [], []
             for s in seeds:
                 a = agent if s == agent.train_seed else make_agent(name, **make_kwargs, train_seed=s)

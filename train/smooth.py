@@ -93,6 +93,7 @@ from agents.base import Agent
 from agents.frame import WorldFrameAgent
 from agents.kalman.agent import KalmanAgent
 from agents.raw import RawAgent
+from kalpose_env.atomic import check_output_folder, staged_folder
 from kalpose_env.detection_files import read_result_file, sequence_files, write_text
 from kalpose_env.geometry import Z
 from kalpose_env.kitti import KittiFormatError, parse_ego_poses
@@ -559,15 +560,22 @@ def smooth_directory(
     sequences: Sequence[int] | None = None,
     settings: SmoothSettings | None = None,
     ego_poses: str | Path | None = None,
+    overwrite: bool = False,
 ) -> SmoothStats:
     """Smooth every ``NNNN.txt`` of ``detections`` (or those of ``sequences``) into ``out``;
     ``ego_poses``: the folder of per-sequence ego-pose files a world-frame agent reads.
+
+    All or nothing (:func:`kalpose_env.atomic.staged_folder`): the files are written into a
+    temporary folder beside ``out``, renamed into place only when every file succeeded; a
+    non-empty ``out`` is refused unless ``overwrite`` (which replaces it whole, so no file of an
+    earlier run is kept and scored with the new ones).
 
     Raises:
         FileNotFoundError: the directory is missing, holds no ``NNNN.txt`` file, or lacks the file
             of a requested sequence; an ego-pose file is missing.
         ValueError: ``out`` is the detections directory itself; a world-frame agent without
             ``ego_poses``.
+        FileExistsError: ``out`` is not empty and ``overwrite`` is False.
     """
     t0 = time.perf_counter()
     det_dir, out_dir = Path(detections), Path(out)
@@ -594,17 +602,21 @@ def smooth_directory(
             "a world-frame agent needs the ego poses: pass --ego-poses DIR "
             "(e.g. data/kitti_tracking/ego_poses) or filter in the camera frame"
         )
+    pose_paths: dict[int, Path] = {}
+    if world and ego_poses is not None:
+        for seq in files:  # every ego-pose file checked before the first file is smoothed
+            pose_paths[seq] = Path(ego_poses) / f"{seq:04d}.txt"
+            if not pose_paths[seq].is_file():
+                raise FileNotFoundError(f"ego-pose file not found for sequence {seq:04d}: {pose_paths[seq]}")
     total = SmoothStats()
-    for seq, path in files.items():
-        T_wc = None
-        if world and ego_poses is not None:
-            pose_path = Path(ego_poses) / f"{seq:04d}.txt"
-            if not pose_path.is_file():
-                raise FileNotFoundError(f"ego-pose file not found for sequence {seq:04d}: {pose_path}")
-            T_wc = parse_ego_poses(pose_path)
-        text, st = smooth_file(agent, path, seq, settings, T_wc)
-        write_text(out_dir / path.name, text)
-        total.add(st)
+    with staged_folder(out_dir, overwrite) as stage:
+        for k, (seq, path) in enumerate(files.items()):
+            T_wc = parse_ego_poses(pose_paths[seq]) if seq in pose_paths else None
+            text, st = smooth_file(agent, path, seq, settings, T_wc)
+            write_text(stage / path.name, text)
+            total.add(st)
+            if len(files) > 5:
+                logger.info("smoothed %s (%d of %d files)", path.name, k + 1, len(files))
     total.seconds = time.perf_counter() - t0
     return total
 
@@ -680,6 +692,12 @@ def add_smooth_parser(subparsers: Any) -> argparse.ArgumentParser:
         "(the camera frame without --ego-poses)",
     )
     p.add_argument("--ego-poses", type=Path, default=None, help="folder of NNNN.txt ego poses (T_world_cam)")
+    p.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="replace a non-empty --out whole (without it a non-empty --out is refused); the files are "
+        "written into a temporary folder beside --out and renamed into place only when all succeeded",
+    )
     from train.smooth_engine import add_engine_arguments
 
     add_engine_arguments(p)  # --jobs, --engine, --ray-address (train/smooth_engine.py)
@@ -692,6 +710,8 @@ def run_smooth(ns: argparse.Namespace) -> int:
     from train.smooth_engine import smooth_with_engine, uses_engine
 
     engine = uses_engine(ns)  # --jobs N / --engine ray (options checked before any agent is made)
+    if Path(ns.out).resolve() != Path(ns.detections).resolve():  # (that one: "must differ" below)
+        check_output_folder(ns.out, ns.overwrite)  # a non-empty --out: refused before any work
     kwargs: dict[str, Any] = {"scenario": ns.scenario, **weights_kwargs(ns.weights, ns.agent, ns.scenario)}
     if ns.train_seed:
         kwargs["train_seed"] = ns.train_seed
@@ -699,6 +719,9 @@ def run_smooth(ns: argparse.Namespace) -> int:
     if frame is None and ns.ego_poses is None:  # no ego poses: a world-default agent smooths in the camera
         frame = "camera"
     agent = make_agent(ns.agent, frame=frame, **kwargs)
+    from train.report import check_trained_window
+
+    check_trained_window(agent, ns.window)  # a network trained on another T: refused
     link = replace(LINK_PRESETS[ns.link], max_gap=ns.max_gap)
     fallback = None
     if needs_fallback(agent):
@@ -716,7 +739,9 @@ def run_smooth(ns: argparse.Namespace) -> int:
     if engine:  # the same smooth_file per file, spread over workers (train/smooth_engine.py)
         stats = smooth_with_engine(ns, agent, frame, kwargs, settings)
     else:
-        stats = smooth_directory(agent, ns.detections, ns.out, ns.sequences, settings, ns.ego_poses)
+        stats = smooth_directory(
+            agent, ns.detections, ns.out, ns.sequences, settings, ns.ego_poses, overwrite=ns.overwrite
+        )
     print(stats.summary())
     print(f"wrote {stats.files} files to {ns.out}")
     return 0

@@ -53,6 +53,7 @@ from agents import make_agent
 from agents.base import Agent
 from agents.fit_cache import install_entries, used_entries
 from agents.frame import WorldFrameAgent
+from kalpose_env.atomic import staged_folder
 from kalpose_env.detection_files import sequence_files, write_text
 from kalpose_env.kitti import parse_ego_poses
 from train.cli_args import positive_int
@@ -391,6 +392,9 @@ def smooth_with_engine(
     spec = AgentSpec(ns.agent, frame, dict(kwargs))
     world = isinstance(agent, WorldFrameAgent)
     tasks = plan_tasks(ns.detections, ns.out, ns.sequences, world, ns.ego_poses)
-    if ns.engine == "ray":
-        return smooth_ray(agent, spec, settings, tasks, ns.jobs, ns.ray_address)
-    return smooth_local(agent, spec, settings, tasks, ns.jobs)
+    # all or nothing, as smooth_directory: written beside --out, renamed into place when all succeeded
+    with staged_folder(ns.out, bool(getattr(ns, "overwrite", False))) as stage:
+        tasks = [replace(t, out=str(stage / Path(t.out).name)) for t in tasks]
+        if ns.engine == "ray":
+            return smooth_ray(agent, spec, settings, tasks, ns.jobs, ns.ray_address)
+        return smooth_local(agent, spec, settings, tasks, ns.jobs)

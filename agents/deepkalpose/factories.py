@@ -55,16 +55,27 @@ def _load(role: str, scenario: str | None, checkpoint: str | Path | None, train_
     model, meta = load_edlkf(path)
     check_role(role, model, meta, path)
     check_scenario(meta, scenario, path)
+    window = (meta.get("training") or {}).get("window")
+    # the window T it was trained on (its checkpoint's training.window), read by _with_seeds
+    setattr(model, "trained_window", int(window) if isinstance(window, int) else None)  # noqa: B010
     return model
 
 
 def _with_seeds(
-    agent: LoggedTraining, scenario: str | None, checkpoint: Any, roles: Sequence[str], seed: int
+    agent: LoggedTraining,
+    scenario: str | None,
+    checkpoint: Any,
+    roles: Sequence[str],
+    seed: int,
+    models: Sequence[EDLKF] = (),
 ) -> Agent:
     """Record which training seed this is, which seeds are shipped (for mean ± std tables) and
     which checkpoints' logs tell what training cost (:func:`~agents.deepkalpose.shipped.training_cost`)."""
     agent.train_seed = seed
     agent.train_seeds = [] if checkpoint is not None else shipped_seeds(scenario, roles)
+    # the window T the networks were trained on: kalpose smooth / compare refuse another --window
+    window = next((w for w in (getattr(m, "trained_window", None) for m in models) if w), None)
+    setattr(agent, "trained_window", window)  # noqa: B010
     agent.cost_paths = [role_path(r, scenario, checkpoint, seed) for r in roles]
     return agent
 
@@ -76,7 +87,7 @@ def _single(role: str, branch: Direction) -> Any:
         path = role_path(role, scenario, checkpoint, train_seed)
         model = _load(role, scenario, checkpoint, train_seed)
         return _with_seeds(
-            EDLKFAgent(model, branch, source=str(path)), scenario, checkpoint, [role], train_seed
+            EDLKFAgent(model, branch, source=str(path)), scenario, checkpoint, [role], train_seed, [model]
         )
 
     return factory
@@ -94,7 +105,9 @@ def _pair(suffix: str, learned: bool) -> Any:
             cob_path = role_path(roles[2], scenario, checkpoint, train_seed)
             cob, cob_meta = load_cob(cob_path)
             check_scenario(cob_meta, scenario, cob_path)
-        return _with_seeds(DeepKalPoseAgent(fwd, bwd, cob), scenario, checkpoint, roles, train_seed)
+        return _with_seeds(
+            DeepKalPoseAgent(fwd, bwd, cob), scenario, checkpoint, roles, train_seed, [fwd, bwd]
+        )
 
     return factory
 
