@@ -48,6 +48,7 @@ from agents.base import (
     register_agent,
 )
 from agents.inputs import first_valid
+from agents.kalman.axis_step import AxisState, AxisStepper
 from agents.kalman.estimate import estimate_poses, pose_fallback
 from agents.kalman.filter import FilterResult, kf_filter, spec_step
 from agents.kalman.models import FIXED_NOISE, MONO_NOISE, KFNoise, spec_from_linear_gaussian
@@ -60,6 +61,7 @@ from agents.kalman.params import (
     load_tuned,
     spec_for,
 )
+from agents.kalman.peraxis import axis_blocks
 from agents.kalman.smoother import SmoothResult, rts_smooth
 from agents.kalman.spec import KFSpec, KFState
 from kalpose_env.geometry import POSE_DIM
@@ -134,8 +136,12 @@ class KalmanAgent(Agent):
     ) -> tuple[npt.NDArray[np.float32], Any]:
         """One KF step per call: predict, update with ``measurement`` where ``detected``.
 
-        ``state`` is the :class:`KFState` returned by the previous call (None: start new
-        tracks); the tracks of envs whose observation has ``step`` 0 or whose ``episode_start``
+        The step is the per-axis one (:class:`~agents.kalman.axis_step.AxisStepper`, the
+        arithmetic of :meth:`estimate_arrays` frame by frame; one env in plain floats) when the
+        spec splits per axis, else the dense :func:`~agents.kalman.filter.spec_step`.
+        ``state`` is the :class:`~agents.kalman.axis_step.AxisState` (or :class:`KFState`)
+        returned by the previous call (None: start new tracks); the tracks of envs whose
+        observation has ``step`` 0 or whose ``episode_start``
         (n_envs,) is set restart (both autoreset modes, :mod:`agents.base`). Returns the
         filtered pose (4,) or (n_envs, 4), float32, and the new state.
         """
@@ -152,6 +158,9 @@ class KalmanAgent(Agent):
             else None
         )
         start = episode_starts(observation_steps(observation, n, t), episode_start, n)
+        stepper = self._stepper()
+        if stepper is not None:
+            return self._predict_per_axis(stepper, observation, state, z, det, start, single)
         spec = self.spec
         if not isinstance(state, KFState) or len(state.x) != n or len(state.P) != n:
             st = spec.reset(n)
@@ -162,6 +171,52 @@ class KalmanAgent(Agent):
         pose = spec.pose(st.x)
         if not st.started.all():
             pose[~st.started] = self._pre_start(observation, n)[~st.started]
+        out = pose.astype(np.float32)
+        return (out[0] if single else out), st
+
+    def _stepper(self) -> AxisStepper | None:
+        """The per-axis one-frame filter of the spec (None: it does not split; built once)."""
+        cached = self.__dict__.get("_axis_stepper", False)
+        if cached is False:
+            blocks = axis_blocks(self.spec)
+            cached = None if blocks is None else AxisStepper(self.spec, blocks)
+            self.__dict__["_axis_stepper"] = cached
+        return cached  # type: ignore[no-any-return]
+
+    def _predict_per_axis(
+        self,
+        stepper: AxisStepper,
+        observation: ObsDict,
+        state: Any,
+        z: FloatArray,
+        det: BoolArray,
+        start: BoolArray,
+        single: bool,
+    ) -> tuple[npt.NDArray[np.float32], Any]:
+        """:meth:`predict` on the per-axis filter (:mod:`agents.kalman.axis_step`): the step of
+        ``estimate_arrays`` frame by frame, one track in floats when ``n == 1``, else batched."""
+        n = len(z)
+        ok = det & np.all(np.isfinite(z), axis=-1)
+        one = n == 1
+        want = None if one else n
+        if not isinstance(state, AxisState) or state.n != want:
+            st = stepper.reset(want)
+        else:
+            st = state.copy()
+            stepper.reset_where(st, bool(start[0]) if one else start)
+        if one:
+            d0 = bool(ok[0])
+            zl = z[0].tolist() if d0 else [0.0] * POSE_DIM
+            probe = stepper.probe(st, zl, d0)
+            pose = np.asarray([stepper.step(st, probe)], dtype=np.float64)
+            started = np.array([bool(st.started)])
+        else:
+            zz = np.where(ok[:, None], z, 0.0)
+            probe = stepper.probe(st, [zz[:, a] for a in range(POSE_DIM)], ok)
+            pose = np.stack(stepper.step(st, probe), axis=1)
+            started = np.asarray(st.started, dtype=bool)
+        if not started.all():
+            pose[~started] = self._pre_start(observation, n)[~started]
         out = pose.astype(np.float32)
         return (out[0] if single else out), st
 

@@ -47,7 +47,8 @@ from agents.base import (
     register_agent,
 )
 from agents.inputs import check_windows, first_valid
-from agents.kalman.spec import KFSpec, KFState
+from agents.kalman.axis_step import AxisState
+from agents.kalman.spec import KFSpec
 from agents.rl_tuned.policies import (
     ALGOS,
     MODELS_DIR,
@@ -64,9 +65,10 @@ from kalpose_env.geometry import POSE_DIM
 
 @dataclass
 class RLState:
-    """Step-by-step state of n envs: the filter's :class:`KFState` and the policy's state."""
+    """Step-by-step state of n envs: the filter's :class:`~agents.kalman.axis_step.AxisState` and
+    the policy's state."""
 
-    kf: KFState
+    kf: AxisState
     policy: Any
 
 
@@ -153,15 +155,14 @@ class RLTunedAgent(Agent):
         if steps is None:
             raise ValueError(f"the observation has no {OBS_STEP!r} entry (KalPose-v0 observations do)")
         k = steps.astype(np.float64)
-        fresh = not isinstance(state, RLState) or len(state.kf.x) != n
+        fresh = not isinstance(state, RLState) or state.kf.n != n
         start = _starts(episode_start, n, fresh, steps == 0)
         if fresh:
             kf, pstate = self.tuner.reset(n), None
         else:
             assert isinstance(state, RLState)
-            old = state.kf
-            kf = KFState(old.x.copy(), old.P.copy(), old.started.copy(), old.fresh.copy())
-            kf.reset_where(start, self.tuner.spec)
+            kf = state.kf.copy()
+            self.tuner.reset_where(kf, start)
             pstate = state.policy
         probe = self.tuner.probe(kf, z, det)
         obs = self.tuner.features(kf, probe, k, t)

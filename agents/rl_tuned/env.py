@@ -11,7 +11,8 @@ from gymnasium import spaces
 
 from agents.base import OBS_DETECTED, OBS_MEASUREMENT, OBS_STEP, OBS_WINDOW, OBS_WINDOW_MASK
 from agents.inputs import first_valid
-from agents.kalman.spec import KFSpec, KFState
+from agents.kalman.axis_step import AxisState
+from agents.kalman.spec import KFSpec
 from agents.rl_tuned.tuner import OBS_CLIP, OBS_DIM, NoiseTuner, Probe, TunerConfig, tuned_base_spec
 from kalpose_env.env import KalPoseEnv, ObsType
 from kalpose_env.geometry import POSE_DIM
@@ -126,9 +127,10 @@ class KalPoseTuningEnv(gym.Env[TuningObs, npt.NDArray[np.float32]]):
             if scenario not in SCENARIOS:
                 raise ValueError(f"unknown scenario {scenario!r}; valid: {', '.join(SCENARIOS)}")
             sc = SCENARIOS[scenario]
-            kwargs.setdefault("source", sc.source)
-            kwargs.setdefault("detector", sc.detector)
-            kwargs.setdefault("split", "subtrain")
+            if kwargs.get("dataset") is None:  # a given dataset carries its own source and detector
+                kwargs.setdefault("source", sc.source)
+                kwargs.setdefault("detector", sc.detector)
+                kwargs.setdefault("split", "subtrain")
             env = KalPoseEnv(reward=reward, **kwargs)
         self.env = env
         base = env.unwrapped
@@ -148,44 +150,45 @@ class KalPoseTuningEnv(gym.Env[TuningObs, npt.NDArray[np.float32]]):
         self.action_space = spaces.Box(-1.0, 1.0, (cfg.action_dim,), np.float32)
         self.observation_space = spaces.Box(-OBS_CLIP, OBS_CLIP, (OBS_DIM,), np.float32)
         self.relative_reward = relative_reward
-        self._kf: KFState = self.tuner.reset(1)
-        self._shadow: KFState = self.tuner.reset(1)
+        # one window: the tuner's one-track state in plain floats (agents.kalman.axis_step)
+        self._kf: AxisState = self.tuner.reset(None)
+        self._shadow: AxisState = self.tuner.reset(None)
         self._probe: Probe | None = None
         self._base_obs: ObsType | None = None
 
     def _observe(self, obs: ObsType) -> TuningObs:
         self._base_obs = obs
-        self._probe = self.tuner.probe(self._kf, obs[OBS_MEASUREMENT][None], obs[OBS_DETECTED] > 0.5)
+        self._probe = self.tuner.probe(self._kf, obs[OBS_MEASUREMENT], obs[OBS_DETECTED][0] > 0.5)
         k = float(obs[OBS_STEP][0])
-        return self.tuner.features(self._kf, self._probe, k, self.base_env.T)[0]
+        return self.tuner.features(self._kf, self._probe, k, self.base_env.T)
 
     def reset(
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
     ) -> tuple[TuningObs, dict[str, Any]]:
         super().reset(seed=seed)
         obs, info = self.env.reset(seed=seed, options=options)
-        self._kf = self.tuner.reset(1)
-        self._shadow = self.tuner.reset(1)
+        self._kf = self.tuner.reset(None)
+        self._shadow = self.tuner.reset(None)
         return self._observe(obs), info
 
     def step(self, action: npt.ArrayLike) -> tuple[TuningObs, SupportsFloat, bool, bool, dict[str, Any]]:
         if self._probe is None or self._base_obs is None:
             raise RuntimeError("call reset() before step()")
-        a = np.asarray(action, dtype=np.float64).reshape(1, -1)
-        if a.shape[1] != self.tuner.action_dim or not np.all(np.isfinite(a)):
+        a = np.asarray(action, dtype=np.float64).reshape(-1)
+        if a.shape[0] != self.tuner.action_dim or not np.isfinite(a).all():
             raise ValueError(f"action must be {self.tuner.action_dim} finite values, got {np.shape(action)}")
-        pose = self.tuner.step(self._kf, self._probe, a)[0]
-        if not self._kf.started[0]:
+        pose = self.tuner.step(self._kf, self._probe, a)
+        if not self._kf.started:
             pose = _first_valid_of(self._base_obs)
         base_pose = None
         if self.relative_reward:
             bo = self._base_obs
-            probe = self.tuner.probe(self._shadow, bo[OBS_MEASUREMENT][None], bo[OBS_DETECTED] > 0.5)
-            base_pose = self.tuner.step(self._shadow, probe, np.zeros_like(a))[0]
-            if not self._shadow.started[0]:
+            probe = self.tuner.probe(self._shadow, bo[OBS_MEASUREMENT], bo[OBS_DETECTED][0] > 0.5)
+            base_pose = self.tuner.step(self._shadow, probe, np.zeros_like(a))
+            if not self._shadow.started:
                 base_pose = _first_valid_of(bo)
         obs, reward, terminated, truncated, info = self.env.step(pose.astype(np.float32))
-        info["kf_action"] = np.clip(a[0], -1.0, 1.0)
+        info["kf_action"] = np.clip(a, -1.0, 1.0)
         if base_pose is not None:
             dims = self.base_env.dataset.dims[info["index"], info["frame"]]
             est = base_pose.astype(np.float32).astype(np.float64)[None]

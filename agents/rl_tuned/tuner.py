@@ -14,14 +14,17 @@ action      meaning (each component in [-1, 1], times ``action_scale`` = a log-s
 =========== ========================================================================================
 
 Action 0 gives scale 1 everywhere and gate π/2: exactly the base filter (bit for bit — the scaled
-step below performs the same floating-point operations as :func:`agents.kalman.filter.spec_step`).
+step performs the floating-point operations of :func:`agents.kalman.peraxis.axis_filter`, the
+filter ``kf-cv-tuned`` runs).
 
-One frame of the scaled filter (N tracks, state d, measurement m = 4)::
+The filter is per axis (:mod:`agents.kalman.axis_step`): F, Q are block-diagonal over the pose
+axes and R is diagonal, so each axis a (its position and derivatives) is its own small filter with
+a scalar update. One frame of axis a (translation axes scaled by ``q_trans`` / ``r_trans``, the yaw
+axis by ``q_yaw`` / ``r_yaw``; ``e_q = e^{s_q}``, ``e_r = e^{s_r}``)::
 
-    x⁻ = F x                              (N, d)   independent of the action
-    P⁻ = F P Fᵀ + Q ⊙ (σ_q σ_qᵀ)          (N, d, d) σ_q (N, d): per-state std multipliers
-    R  = R(x⁻_z) ⊙ (σ_r σ_rᵀ)             (N, m, m)
-    S, K, x, P: the usual update (yaw innovation wrapped, heading flip gated)
+    x⁻ = F_a x                      P⁻ = F_a P F_aᵀ + e_q² Q_a       (independent of the action: F P Fᵀ)
+    S  = P⁻_00 + e_r² r_a(x⁻_z)     K = P⁻_{:,0} / S                 r_a(z) = (√R_aa + r_depth_a max(z, 0))²
+    x  = x⁻ + K y                   P = P⁻ − K P⁻_{0,:}              (yaw innovation wrapped, flip gated)
 
 The *observation* of frame k is computed before the action is chosen, from the measurement z_k
 and the filter state after frame k−1, with the **base** noise (so it does not depend on the action
@@ -33,6 +36,7 @@ ground truth.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Any, Final
 
@@ -40,10 +44,10 @@ import numpy as np
 import numpy.typing as npt
 
 from agents.kalman.agent import make_tuned
-from agents.kalman.equations import kf_gain, kf_mean_update
-from agents.kalman.flip import correct_heading_flip
-from agents.kalman.spec import KFSpec, KFState
-from kalpose_env.geometry import POSE_DIM, YAW, Z, angle_diff, wrap_angle
+from agents.kalman.axis_step import AxisProbe, AxisState, AxisStepper, wrap
+from agents.kalman.peraxis import axis_blocks
+from agents.kalman.spec import KFSpec
+from kalpose_env.geometry import POSE_DIM, YAW, Z
 from kalpose_env.serial import config_from_dict, config_to_dict
 
 FloatArray = npt.NDArray[np.float64]
@@ -167,23 +171,23 @@ def state_axes(spec: KFSpec) -> npt.NDArray[np.intp]:
 # the tuner
 # --------------------------------------------------------------------------------------------
 
-
-@dataclass(frozen=True)
-class Probe:
-    """Frame k before the action: the action-independent part of predict for N tracks."""
-
-    z: FloatArray  # (N, m) measurement (0 where missed)
-    det: BoolArray  # (N,) valid detection
-    xp: FloatArray  # (N, d) predicted mean F x (x where no prediction happens)
-    FPF: FloatArray  # (N, d, d) F P Fᵀ (P where no prediction happens)
-    pm: BoolArray  # (N,) a prediction happens (track started)
+#: What :meth:`NoiseTuner.probe` returns: frame k before the action (the per-axis prediction).
+Probe = AxisProbe
 
 
 class NoiseTuner:
-    """A batched KF over ``spec`` whose Q and R are scaled per track and frame by an action.
+    """A KF over ``spec`` whose Q and R are scaled per track and frame by an action.
 
     Use: ``state = tuner.reset(n)``; per frame ``probe = tuner.probe(state, z, det)``,
     ``obs = tuner.features(state, probe, k, T)``, ``pose = tuner.step(state, probe, action)``.
+
+    The filter is the exact per-axis one (:class:`~agents.kalman.axis_step.AxisStepper`: four
+    independent blocks with a scalar update each), so the base spec must split per axis (every
+    KalPose motion model does; ``ValueError`` otherwise). ``reset(n)`` with an integer batches n
+    tracks ((N, …) arrays in and out); ``reset(None)`` is one track in plain floats, the
+    single-window step of ``KalPoseTuning-v0`` (``z`` (m,), a bool ``detected``, observation
+    (OBS_DIM,), action (A,), pose (m,)). An all-zero action is bit for bit the per-axis filter
+    of ``kf-cv-tuned`` (:func:`agents.kalman.peraxis.axis_filter`), both ways.
     """
 
     def __init__(self, spec: KFSpec, config: TunerConfig | None = None) -> None:
@@ -193,120 +197,119 @@ class NoiseTuner:
             raise ValueError(f"the tuner measures the pose ({POSE_DIM},), H has {spec.meas_dim} rows")
         self.spec = spec
         self.config = config or TunerConfig()
+        blocks = axis_blocks(spec)
+        if blocks is None:
+            raise ValueError(
+                "the tuner's base filter must split into independent per-axis blocks (block-diagonal "
+                "F, Q, diagonal R: agents.kalman.peraxis.axis_blocks)"
+            )
         axes = state_axes(spec)
-        self._yaw_state = axes == spec.yaw_index  # (d,) states scaled by the yaw components
-        self._yaw_meas = np.arange(spec.meas_dim) == spec.yaw_index
+        if any(set(axes[blocks.index[a][blocks.index[a] >= 0]]) != {a} for a in range(blocks.axes)):
+            raise ValueError("the per-axis blocks of the tuner's base filter do not match its pose axes")
+        self.stepper = AxisStepper(spec, blocks)
+        #: Action component scaling each axis's Q (q_trans / q_yaw) and R (r_trans / r_yaw).
+        self._q_comp = [1 if a == spec.yaw_index else 0 for a in range(POSE_DIM)]
+        self._r_comp = [3 if a == spec.yaw_index else 2 for a in range(POSE_DIM)]
 
     @property
     def action_dim(self) -> int:
         return self.config.action_dim
 
-    def reset(self, n: int) -> KFState:
-        """The filter state of ``n`` tracks before their first frame."""
-        return self.spec.reset(n)
+    def reset(self, n: int | None) -> AxisState:
+        """The filter state of ``n`` tracks (None: one track in floats) before their first frame."""
+        return self.stepper.reset(n)
 
-    def probe(self, state: KFState, z: npt.ArrayLike, detected: npt.ArrayLike) -> Probe:
-        """Predict the means of frame k and ``F P Fᵀ`` (no noise yet) for measurements z (N, m)."""
-        spec = self.spec
+    def reset_where(self, state: AxisState, mask: BoolArray) -> None:
+        """Restart the tracks of ``state`` selected by ``mask`` (N,)."""
+        self.stepper.reset_where(state, mask)
+
+    def probe(self, state: AxisState, z: npt.ArrayLike, detected: npt.ArrayLike) -> Probe:
+        """Predict the means of frame k and ``F P Fᵀ`` (no noise yet) for measurements z (N, m)
+        (one track: (m,) and a bool); a non-finite measurement counts as missed."""
         zz = np.asarray(z, dtype=np.float64)
-        det = np.asarray(detected, dtype=bool).reshape(len(zz)) & np.all(np.isfinite(zz), axis=-1)
-        zz = np.where(det[:, None], zz, 0.0)
-        pm = state.started & ~state.fresh
-        xp = state.x @ spec.F.T
-        if spec.wrap_yaw:
-            xp[:, spec.yaw_index] = wrap_angle(xp[:, spec.yaw_index])
-        FPF = spec.F @ state.P @ spec.F.T
-        if not pm.all():
-            xp = np.where(pm[:, None], xp, state.x)
-            FPF = np.where(pm[:, None, None], FPF, state.P)
-        return Probe(zz, det, xp, FPF, pm)
+        if state.n is None:
+            flat = zz.reshape(-1)
+            det = bool(np.asarray(detected).reshape(-1)[0]) and bool(np.isfinite(flat).all())
+            zl = flat.tolist() if det else [0.0] * POSE_DIM
+            return self.stepper.probe(state, zl, det)
+        det_a = np.asarray(detected, dtype=bool).reshape(len(zz)) & np.all(np.isfinite(zz), axis=-1)
+        zz = np.where(det_a[:, None], zz, 0.0)
+        return self.stepper.probe(state, [zz[:, a] for a in range(POSE_DIM)], det_a)
 
-    def features(self, state: KFState, probe: Probe, k: npt.ArrayLike, t: int) -> npt.NDArray[np.float32]:
-        """Observation (N, OBS_DIM) float32 of frame ``k`` (scalar or (N,)) of ``t`` (module doc)."""
-        spec = self.spec
-        m = spec.meas_dim
-        n = len(probe.z)
-        started = state.started
-        Pp = np.where(probe.pm[:, None, None], probe.FPF + spec.Q, probe.FPF)
-        s_diag = np.diagonal(Pp[:, :m, :m], axis1=-2, axis2=-1) + np.diagonal(
-            spec.R_at(probe.xp[:, spec.depth_index]), axis1=-2, axis2=-1
-        )
-        s_diag = np.maximum(s_diag, 1e-12)
-        y = probe.z - probe.xp[:, :m]
-        y[:, spec.yaw_index] = angle_diff(probe.z[:, spec.yaw_index], probe.xp[:, spec.yaw_index])
-        have = probe.det & started
-        nu = np.where(have[:, None], y / np.sqrt(s_diag), 0.0)
-        logstd = np.where(started[:, None], 0.5 * np.log(s_diag), 0.0)
-        depth = np.where(probe.det, probe.z[:, Z], np.where(started, probe.xp[:, Z], 0.0))
-        frac = np.broadcast_to(np.asarray(k, dtype=np.float64), (n,)) / max(t - 1, 1)
-        cos_y = np.where(have, np.cos(y[:, YAW]), 1.0)
+    def features(self, state: AxisState, probe: Probe, k: npt.ArrayLike, t: int) -> npt.NDArray[np.float32]:
+        """Observation (N, OBS_DIM) float32 of frame ``k`` (scalar or (N,)) of ``t`` (module doc);
+        (OBS_DIM,) for a one-track state."""
+        started, det = state.started, probe.det
+        var = self.stepper.base_variances(probe)
+        y = [probe.z[a] - probe.xp[a][0] for a in range(POSE_DIM)]
+        y[YAW] = wrap(probe.z[YAW] - probe.xp[YAW][0])
+        frac_den = max(t - 1, 1)
+        if state.n is None:
+            # one track: floats, numpy only for log and cos (the batched path's functions)
+            s = [max(v, 1e-12) for v in var]
+            have = det and started
+            nu = [y[a] / math.sqrt(s[a]) for a in range(POSE_DIM)] if have else [0.0] * POSE_DIM
+            logstd = (0.5 * np.log(s)).tolist() if started else [0.0] * POSE_DIM
+            dz = probe.z[Z] if det else (probe.xp[Z][0] if started else 0.0)
+            cos_y = float(np.cos(y[YAW])) if have else 1.0
+            kk = float(np.asarray(k, dtype=np.float64).reshape(-1)[0])
+            row = [*nu, *logstd, dz / DEPTH_SCALE, float(det), float(started), kk / frac_den, cos_y]
+            lo, hi = -OBS_CLIP, OBS_CLIP
+            return np.array([lo if v < lo else hi if v > hi else v for v in row], dtype=np.float32)
+        s = [np.maximum(v, 1e-12) for v in var]
+        n = len(det)
+        have = det & started
+        S = np.stack(s, axis=1)
+        Y = np.stack(y, axis=1)
+        nu_a = np.where(have[:, None], Y / np.sqrt(S), 0.0)
+        logstd_a = np.where(started[:, None], 0.5 * np.log(S), 0.0)
+        dz_a = np.where(det, probe.z[Z], np.where(started, probe.xp[Z][0], 0.0))
+        frac = np.broadcast_to(np.asarray(k, dtype=np.float64), (n,)) / frac_den
+        cos_a = np.where(have, np.cos(Y[:, YAW]), 1.0)
         out = np.concatenate(
             [
-                nu,
-                logstd,
-                (depth / DEPTH_SCALE)[:, None],
-                probe.det[:, None].astype(np.float64),
+                nu_a,
+                logstd_a,
+                (dz_a / DEPTH_SCALE)[:, None],
+                det[:, None].astype(np.float64),
                 started[:, None].astype(np.float64),
                 frac[:, None],
-                cos_y[:, None],
+                cos_a[:, None],
             ],
             axis=1,
         )
         return np.clip(out, -OBS_CLIP, OBS_CLIP).astype(np.float32)
 
-    def scales(self, action: npt.ArrayLike, n: int) -> tuple[FloatArray, FloatArray, FloatArray]:
-        """Per-state Q std multipliers (N, d), per-measurement R std multipliers (N, m) and the
-        flip gates (N,) of an action (N, A) (clipped to [-1, 1])."""
-        a = np.clip(np.asarray(action, dtype=np.float64).reshape(n, -1), -1.0, 1.0)
-        if a.shape[1] != self.action_dim:
-            raise ValueError(f"action must have {self.action_dim} components, got {a.shape[1]}")
-        s = self.config.action_scale
-        e = np.exp(s * a[:, :N_NOISE_ACTIONS])  # exp(0.0) == 1.0 exactly
-        q = np.where(self._yaw_state[None, :], e[:, 1:2], e[:, 0:1])
-        r = np.where(self._yaw_meas[None, :], e[:, 3:4], e[:, 2:3])
-        gate = np.pi / 2 * (1.0 + a[:, N_NOISE_ACTIONS]) if self.config.flip_gate else np.full(n, np.pi / 2)
+    def scales(self, action: npt.ArrayLike, n: int | None) -> tuple[list[Any] | None, list[Any] | None, Any]:
+        """Per-axis multipliers of the Q variances and of the R variances (``e^{2 s a}``, floats or
+        (N,) arrays) and the flip gate (None: π/2) of an action (N, A) or (A,) (clipped to [-1, 1]);
+        for one track an all-zero noise action gives None, None (no multiplier: the same bits)."""
+        raw = np.asarray(action, dtype=np.float64).reshape(1 if n is None else n, -1)
+        if raw.shape[1] != self.action_dim:
+            raise ValueError(f"action must have {self.action_dim} components, got {raw.shape[1]}")
+        a = np.minimum(np.maximum(raw, -1.0), 1.0)
+        if n is None and not a[0, :N_NOISE_ACTIONS].any() and not self.config.flip_gate:
+            return None, None, None  # exp(0) == 1: the base noise itself, no multiplier
+        e = np.exp(self.config.action_scale * a[:, :N_NOISE_ACTIONS])  # exp(0.0) == 1.0 exactly
+        ee = e * e
+        cols: list[Any] = ee[0].tolist() if n is None else [ee[:, c] for c in range(N_NOISE_ACTIONS)]
+        q = [cols[c] for c in self._q_comp]
+        r = [cols[c] for c in self._r_comp]
+        gate: Any = None
+        if self.config.flip_gate:
+            g = np.pi / 2 * (1.0 + a[:, N_NOISE_ACTIONS])
+            gate = float(g[0]) if n is None else g
         return q, r, gate
 
-    def step(self, state: KFState, probe: Probe, action: npt.ArrayLike) -> FloatArray:
-        """Finish frame k in place with the noise set by ``action`` (N, A); returns H x (N, m).
+    def step(self, state: AxisState, probe: Probe, action: npt.ArrayLike) -> Any:
+        """Finish frame k in place with the noise set by ``action`` (N, A); returns H x (N, m)
+        ((m,) for a one-track state).
 
         Tracks not started yet (no valid measurement so far) return zeros; the callers substitute
         the first valid measurement of the window (as :class:`~agents.kalman.KalmanAgent` does).
         """
-        spec = self.spec
-        n = len(probe.z)
-        qs, rs, gate = self.scales(action, n)
-        z, det, pm = probe.z, probe.det, probe.pm
-        started = state.started
-        upd = det & started
-        init = det & ~started
-        Pp = probe.FPF + spec.Q * (qs[:, :, None] * qs[:, None, :])
-        if not pm.all():
-            Pp = np.where(pm[:, None, None], Pp, state.P)
-        rr = rs[:, :, None] * rs[:, None, :]
-        R = (spec.R if spec.r_depth is None else spec.R_at(probe.xp[:, spec.depth_index])) * rr
-        g = kf_gain(Pp, spec.H, R)
-        xp = probe.xp
-        yi = spec.yaw_index
-        if spec.heading_flip:
-            xp, z, _ = correct_heading_flip(xp, z, upd, flip_mode=spec.flip_mode, gate=gate, yaw_index=yi)
-        xn, x_prior, _, _, _ = kf_mean_update(
-            xp, z, upd, spec.H, g, wrap_yaw=spec.wrap_yaw, heading_flip=False, yaw_index=yi
-        )
-        if upd.all():
-            x, P = xn, g.P
-        else:
-            x = np.where(upd[:, None], xn, x_prior)
-            P = np.where(upd[:, None, None], g.P, Pp)
-        if init.any():
-            xi, Pi = spec.init_from(z[init])
-            if spec.wrap_yaw:
-                xi[:, yi] = wrap_angle(xi[:, yi])
-            m = spec.meas_dim
-            Pi[:, :m, :m] = Pi[:, :m, :m] * rr[init]
-            x[init] = xi
-            P[init] = Pi
-        state.x, state.P = x, P
-        state.started = started | init
-        state.fresh = np.zeros_like(state.fresh)
-        return np.where(state.started[:, None], spec.pose(x), 0.0)
+        q, r, gate = self.scales(action, state.n)
+        pose = self.stepper.step(state, probe, q, r, gate)
+        if state.n is None:
+            return np.asarray(pose)
+        return np.stack(pose, axis=1)

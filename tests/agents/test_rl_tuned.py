@@ -242,7 +242,7 @@ def test_shipped_models_are_small():
 def test_agent_factory_errors():
     with pytest.raises(ValueError, match="scenario"):
         make_agent("rl-ppo")
-    with pytest.raises(FileNotFoundError, match="tune-rl"):
+    with pytest.raises(FileNotFoundError, match="model_dir='/nonexistent' does not exist"):
         make_agent("rl-ppo", scenario="synthetic-mono", model_dir="/nonexistent")
     assert set(ALGO_NAMES) == set(ALGOS)
     with pytest.raises(ValueError, match="algo"):
