@@ -17,7 +17,8 @@ Commands ('kalpose COMMAND --help' lists each one's options with their choices a
              finetune-rl  fine-tune a supervised EDLKF branch with torchrl PPO on the env's reward
              finetune-rl-hybrid  hybrid-rts fine-tuned by PPO on a hit-or-miss reward (3D IoU > 0.7)
   files      detect       write the simulated mono detector's KITTI tracking result files
-             smooth       smooth KITTI tracking result files with any agent (no ground truth)
+             fit          fit a smoother's noise to a detector from its result files alone (no labels)
+             smooth       smooth KITTI tracking result files (self-fitted by default; no ground truth)
              ap           KITTI AP (Car, 2D / BEV / 3D) of a folder of detection files
 
 Errors (a bad option value, a missing file, a corrupt checkpoint, a malformed KITTI line) are one
@@ -426,9 +427,11 @@ def build_parser() -> argparse.ArgumentParser:
     add_rl_hybrid_cli(sub)
     from train.ap_cli import add_ap_parser
     from train.detect_cli import add_detect_parser
+    from train.fit_cli import add_fit_parser
     from train.smooth import add_smooth_parser
 
     add_detect_parser(sub)
+    add_fit_parser(sub)
     add_smooth_parser(sub)
     add_ap_parser(sub)
     return p

@@ -656,13 +656,25 @@ def add_smooth_parser(subparsers: Any) -> argparse.ArgumentParser:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("--detections", type=Path, required=True, help="folder of NNNN.txt result files")
-    p.add_argument("--agent", required=True, help="agent name (see kalpose compare), e.g. rts-cv-tuned")
+    p.add_argument(
+        "--agent",
+        default=None,
+        help="agent name (see kalpose compare), e.g. rts-robust-tuned; default: the self-fitted robust "
+        "smoother (self-fit) without --scenario / --weights, rts-robust-tuned with them",
+    )
+    p.add_argument(
+        "--fit",
+        type=Path,
+        default=None,
+        help="a stored self-fit (kalpose fit --out RUN) instead of fitting on the input files",
+    )
     p.add_argument("--out", type=output_dir, required=True, help="folder for the smoothed NNNN.txt files")
     p.add_argument(
         "--scenario",
-        default="kitti-mono",
+        default=None,
         choices=_scenario_choices(),
-        help="whose shipped weights / noise fits to use (default kitti-mono)",
+        help="whose shipped weights / noise fits to use (default: none, the noise is fitted on the input "
+        "files; with --agent alone: kitti-mono, said in one log line)",
     )
     p.add_argument("--weights", type=Path, default=None, help="training-run directory with weights and fits")
     p.add_argument("--sequences", type=non_negative_int, nargs="+", default=None, help="only these sequences")
@@ -671,9 +683,10 @@ def add_smooth_parser(subparsers: Any) -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--link",
-        choices=sorted(LINK_PRESETS),
-        default="mono",
-        help="association gates: mono (image-based detectors, default) or lidar (tighter)",
+        choices=("auto", *sorted(LINK_PRESETS)),
+        default="auto",
+        help="association gates: auto (chosen from the files' depth jitter, default), mono (image-based "
+        "detectors) or lidar (tighter)",
     )
     p.add_argument(
         "--max-gap",
@@ -712,6 +725,28 @@ def run_smooth(ns: argparse.Namespace) -> int:
     engine = uses_engine(ns)  # --jobs N / --engine ray (options checked before any agent is made)
     if Path(ns.out).resolve() != Path(ns.detections).resolve():  # (that one: "must differ" below)
         check_output_folder(ns.out, ns.overwrite)  # a non-empty --out: refused before any work
+    if not Path(ns.detections).is_dir():
+        raise FileNotFoundError(f"detections directory not found: {ns.detections}")
+    link_name = ns.link if ns.link != "auto" else None
+    if link_name is None:
+        from agents.selffit.data import choose_link
+
+        link_name = choose_link(ns.detections, ns.sequences)
+        logger.info("--link auto: %s gates (from the files' depth jitter)", link_name)
+    if self_fit_mode(ns):
+        return _smooth_self_fit(ns, engine, link_name)
+    if ns.fit is not None:
+        raise ValueError(f"smooth: --fit has no effect with --agent {ns.agent}; drop it (or drop --agent)")
+    if ns.agent is None:
+        ns.agent = RECOMMENDED_AGENT
+    if ns.scenario is None:
+        ns.scenario = DEFAULT_SCENARIO
+        logger.info(
+            "%s: no --scenario: the %s fits and weights are used (these files' own noise: drop --agent, "
+            "or kalpose fit)",
+            ns.agent,
+            DEFAULT_SCENARIO,
+        )
     kwargs: dict[str, Any] = {"scenario": ns.scenario, **weights_kwargs(ns.weights, ns.agent, ns.scenario)}
     if ns.train_seed:
         kwargs["train_seed"] = ns.train_seed
@@ -722,7 +757,7 @@ def run_smooth(ns: argparse.Namespace) -> int:
     from train.report import check_trained_window
 
     check_trained_window(agent, ns.window)  # a network trained on another T: refused
-    link = replace(LINK_PRESETS[ns.link], max_gap=ns.max_gap)
+    link = replace(LINK_PRESETS[link_name], max_gap=ns.max_gap)
     fallback = None
     if needs_fallback(agent):
         fallback = make_agent(FALLBACK_AGENT, frame=agent.frame, **kwargs)
@@ -744,4 +779,63 @@ def run_smooth(ns: argparse.Namespace) -> int:
         )
     print(stats.summary())
     print(f"wrote {stats.files} files to {ns.out}")
+    return 0
+
+
+#: The agent ``smooth`` runs without ``--agent`` when it uses shipped or stored fits.
+RECOMMENDED_AGENT: Final[str] = "rts-robust-tuned"
+#: The scenario of ``--agent`` without ``--scenario`` / ``--weights`` (one log line says so).
+DEFAULT_SCENARIO: Final[str] = "kitti-mono"
+#: ``--agent`` names of the self-fitted smoothers (:class:`agents.selffit.SelfFitAgent`).
+SELF_FIT_AGENTS: Final[dict[str, str]] = {"self-fit": "robust", "self-fit-cv": "cv"}
+
+
+def self_fit_mode(ns: argparse.Namespace) -> bool:
+    """Whether ``smooth`` runs a self-fitted smoother: ``--agent self-fit[-cv]``, or no ``--agent``,
+    ``--scenario`` and ``--weights`` (then the files' own noise is fitted first), or ``--fit RUN``
+    without ``--agent``."""
+    if ns.agent in SELF_FIT_AGENTS:
+        return True
+    return ns.agent is None and ((ns.scenario is None and ns.weights is None) or ns.fit is not None)
+
+
+def _smooth_self_fit(ns: argparse.Namespace, engine: bool, link_name: str) -> int:
+    """``smooth`` with a self-fit: fitted on the input files (one progress line with the fitted
+    noise), or read from ``--fit RUN`` and checked against the files' fingerprint."""
+    from agents.selffit import SelfFitAgent, check_fingerprint, link_directory, read_fit, self_fit_files
+
+    for option, given in (
+        ("--scenario", ns.scenario is not None),
+        ("--weights", ns.weights is not None),
+        ("--frame world", ns.frame == "world"),
+        ("--ego-poses", ns.ego_poses is not None),
+        ("--jobs / --engine", engine),
+        ("--train-seed", bool(ns.train_seed)),
+    ):
+        if given:
+            raise ValueError(
+                f"smooth: {option} has no effect with the self-fitted smoother (camera frame, one "
+                "process); drop it, or name an --agent"
+            )
+    kind = SELF_FIT_AGENTS.get(ns.agent or "self-fit", "robust")
+    t0 = time.perf_counter()
+    if ns.fit is not None:
+        fit = read_fit(ns.fit)
+        tracks, scores = link_directory(ns.detections, link_name, ns.sequences)
+        warnings = check_fingerprint(fit, tracks, scores)
+        for w in warnings:
+            logger.warning("--fit %s: %s", ns.fit, w)
+        logger.info("using the self-fit of %s: %s", ns.fit, fit.summary())
+    else:
+        logger.info("no --scenario / --fit: fitting the noise of these files first (no labels) …")
+        fit, line = self_fit_files(ns.detections, link=link_name, sequences=ns.sequences)
+        logger.info("%s (%.0f s)", line, time.perf_counter() - t0)
+    agent = SelfFitAgent(fit, kind)
+    link = replace(LINK_PRESETS[link_name], max_gap=ns.max_gap)
+    settings = SmoothSettings(window=ns.window, link=link, fallback=None)
+    stats = smooth_directory(
+        agent, ns.detections, ns.out, ns.sequences, settings, None, overwrite=ns.overwrite
+    )
+    print(stats.summary())
+    print(f"wrote {stats.files} files to {ns.out} ({agent.name}: {fit.summary()})")
     return 0

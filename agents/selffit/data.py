@@ -10,7 +10,8 @@ prepares per chunk:
   smoother's own clean-up (:func:`~agents.kalman.robust.clean_yaw`: consistency with the
   neighbouring frames) and continuous along time; ``valid`` (N, T, 4): detected, and for the yaw
   not an outlier;
-* ``depth`` (N, T): the measured depth carried over missed frames (the noise's depth argument);
+* ``depth`` (N, T): the noise's depth argument, a straight line through the chunk's measured
+  depths (:func:`depth_argument`);
 * the raw ``meas`` / ``detected`` (what a smoother is handed) and the detection ``score``.
 
 It also counts what the fit reports without modelling it: flips and yaw outliers found by the
@@ -44,6 +45,8 @@ NO_HEADING_STD: Final[float] = 1e-6
 #: Median relative second difference of the depth (|z_t − 2 z_{t−1} + z_{t−2}| / z, three
 #: consecutive detections) below which a detector gets the LiDAR association gates.
 LIDAR_SECOND_DIFF: Final[float] = 0.015
+#: Smallest depth argument (m) of the noise std.
+MIN_DEPTH: Final[float] = 0.5
 
 
 @dataclass(frozen=True)
@@ -135,14 +138,21 @@ def choose_link(detections: str | Path, sequences: Sequence[int] | None = None) 
     return "lidar" if np.isfinite(jitter) and jitter < LIDAR_SECOND_DIFF else "mono"
 
 
-def _ffill_depth(z: FloatArray, det: BoolArray) -> FloatArray:
-    """The measured depth carried forward over missed frames (and back before the first)."""
-    t = len(z)
-    idx = np.where(det, np.arange(t), 0)
-    idx = np.maximum.accumulate(idx)
-    first = int(np.argmax(det)) if det.any() else 0
-    idx[:first] = first
-    return np.asarray(z[idx], dtype=np.float64)
+def depth_argument(z: FloatArray, det: BoolArray) -> FloatArray:
+    """The depth the noise std ``σ(d) = s + b d`` of a chunk is evaluated at: the least-squares line
+    through the chunk's measured depths (at every frame, missed ones included), at least
+    :data:`MIN_DEPTH`; the measured depth itself if fewer than two frames are detected.
+
+    Not the per-frame measured depth: that carries the frame's own depth error, so a far-reading
+    error would widen its own σ and the fit would under-estimate the depth noise's correlation
+    (on the simulator at ρ = 0.7 the per-frame argument fits ρ_z at the 0.9 cap and the depth
+    noise 30 % too high; the line recovers both, ``tests/agents/test_selffit.py``)."""
+    t = np.arange(len(z), dtype=np.float64)
+    ok = np.asarray(det, dtype=bool)
+    if ok.sum() < 2:
+        return np.full(len(z), max(float(z[ok][0]) if ok.any() else 20.0, MIN_DEPTH))
+    slope, icpt = np.polyfit(t[ok], z[ok], 1)
+    return np.asarray(np.maximum(icpt + slope * t, MIN_DEPTH), dtype=np.float64)
 
 
 def chunk_arrays(
@@ -210,7 +220,7 @@ def fit_data(
         valid[..., YAW] = good
         n_flip = int(flipped.sum())
         n_out = int((d & ~good).sum())
-    depth = np.stack([_ffill_depth(m[i, :, Z], d[i]) for i in range(len(m))])
+    depth = np.stack([depth_argument(m[i, :, Z], d[i]) for i in range(len(m))])
     sc = np.zeros(0) if scores is None else np.asarray(scores, dtype=np.float64)
     return FitData(
         z=z,

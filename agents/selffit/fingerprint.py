@@ -38,8 +38,9 @@ if TYPE_CHECKING:
 FloatArray = npt.NDArray[np.float64]
 #: Depth-bin edges (m) of the innovation scales.
 FP_EDGES: Final[tuple[float, ...]] = (0.0, 10.0, 20.0, 30.0, 40.0, 60.0, 1000.0)
-#: Innovation-scale ratio beyond which a bin is a mismatch.
-SCALE_FACTOR: Final[float] = 2.0
+#: Innovation-scale ratio beyond which a bin is a mismatch (3: sequences differ by up to 2× for one
+#: detector — PointRCNN on sequences 5, 10 reads 0.47-0.49× its fit on 5, 7, 10, 19 in x).
+SCALE_FACTOR: Final[float] = 3.0
 #: Frames a bin needs (in the fit and in the new files) to be compared.
 MIN_FRAMES: Final[int] = 50
 #: Absolute miss-rate difference that is a mismatch.

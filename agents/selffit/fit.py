@@ -36,7 +36,14 @@ lifted 2D detector) keep the yaw raw.
   trajectory both wander slowly; the likelihood cannot tell which one moved. The fit caps
   ρ at :data:`~agents.selffit.likelihood.RHO_MAX` (0.9, a stated default): beyond it the smoother
   would start "correcting" real manoeuvres. A detector whose errors are slower than that is
-  smoothed as if they were ρ = 0.9 (under-corrected, never over-corrected).
+  smoothed as if they were ρ = 0.9 (under-corrected, never over-corrected) — and, by the safety
+  rule, an axis whose fitted ρ reaches :data:`RHO_CAP_SHARE` of the cap is kept raw: there the
+  likelihood has found errors as slow as the motion itself, and smoothing would move real motion.
+  Measured on the held-out PointRCNN files (sequences 5, 7, 10, 19, no labels read): the height
+  axis y fits ρ = 0.90; smoothing it anyway drops AP_3D@0.7 (moderate) from raw 86.74 to 79.07,
+  keeping it raw gives 87.11. An axis whose fitted noise std is at the floor (twice
+  :data:`~agents.selffit.likelihood.STD_FLOOR` up to 40 m: a detector as exact as the fit can
+  tell) is kept raw too.
 """
 
 from __future__ import annotations
@@ -56,6 +63,7 @@ from agents.kalman.robust_model import RobustModel, RobustSwitches, estimate_rob
 from agents.kalman.tail_hmm import fit_tail_chain
 from agents.selffit.data import FitData
 from agents.selffit.likelihood import (
+    RHO_MAX,
     STD_FLOOR,
     AxisParams,
     as_tensors,
@@ -69,6 +77,9 @@ FloatArray = npt.NDArray[np.float64]
 LOG = logging.getLogger(__name__)
 #: Held-out predictive gain (nats per frame) an axis's fitted model needs over the raw model.
 GAIN_MIN: Final[float] = 0.02
+#: Share of the ρ cap (:data:`~agents.selffit.likelihood.RHO_MAX`) from which an axis counts as not
+#: identified and is kept raw by the safety rule (module docstring).
+RHO_CAP_SHARE: Final[float] = 0.98
 #: Depth-bin centres (m) of the robust model's error profile.
 CENTRES: Final[tuple[float, ...]] = (5.0, 15.0, 25.0, 35.0, 45.0, 55.0, 70.0, 100.0)
 #: The robust smoother's switches for a self-fit: no bias (not identifiable), one motion prior.
@@ -312,7 +323,14 @@ def self_fit(
     pw, llw = ml_fit(data, ar=False, init=replace(p, rho=np.zeros(POSE_DIM)), maxiter=maxiter)
     tl = fit_tail_from_residuals(data, p) if tail else _NO_TAIL
     gain = heldout_gain(data, p) if safety else np.full(POSE_DIM, np.inf)
-    raw = [bool(g <= GAIN_MIN) for g in gain]
+    # ρ at its cap: the axis's errors cannot be told from its motion (module docstring), keep it raw
+    at_cap = np.asarray(p.rho, dtype=np.float64) >= RHO_CAP_SHARE * RHO_MAX
+    # noise at the std floor up to 40 m: the measurements are exact as far as the fit can tell
+    at_floor = np.all(p.sigma(np.array([0.0, 40.0])) <= 2.0 * STD_FLOOR, axis=0)
+    raw = [
+        bool(g <= GAIN_MIN) or (safety and bool(c or f))
+        for g, c, f in zip(gain, at_cap, at_floor, strict=True)
+    ]
     if not data.has_heading:
         raw[YAW] = True
     d = data.detected
@@ -332,6 +350,7 @@ def self_fit(
             "loglik_ar1": ll.tolist(),
             "loglik_white": llw.tolist(),
             "n_chunks": data.n_chunks,
+            "rho_at_cap": [bool(c) for c in at_cap],
             "frames_per_axis": data.valid.sum(axis=(0, 1)).tolist(),
             "dt": DT,
         },
