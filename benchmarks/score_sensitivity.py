@@ -1,27 +1,35 @@
-"""How much of ``hybrid-rts-noise``'s gain rests on the simulated detector's score model? (issue #11)
+"""How much of ``hybrid-rts-noise``'s gain rests on the simulated detector's score model? (issues #11, #25)
 
 ``hybrid-rts-noise`` reads the detector's confidence (``ds.score``). The simulated mono detector's
 score is an assumption (:mod:`kalpose_env.simulated_detections`): its logit falls by
-``score_error`` = 10 per unit of relative position error, so it tells the network part of the
-frame's own error. This script measures that assumption against a real detector and retrains the
-agent with weaker score models:
+``score_error`` per unit of relative position error, so it tells the network part of the frame's
+own error. The default ``score_error`` = 5 is calibrated to the real PointRCNN score (issue #25);
+the shipped networks were trained under the old default 10 (``old-default``). This script measures
+the assumption against the real detectors and scores and retrains the agent under other score models:
 
-1. **Calibration.** The Spearman correlation of the score with the relative position error
-   ``‖t̂ − t‖ / ‖t‖`` of the detected frames, within 10 m depth bins (depth lowers both, so the
-   pooled correlation would mostly measure depth), averaged over the bins; and with the KITTI
-   occlusion level. Rows: the real PointRCNN detections (``kitti-pointrcnn``, a LiDAR detector:
-   the one real detector with scores we have) and the mono scenarios at each score model.
-2. **Retraining** (``--train``). For each score model of ``--variants`` (``score_error`` values,
-   or ``none``: the network without the score feature, ``--no-score``; the default model is the
-   shipped agent's), ``hybrid-rts-noise`` is trained as shipped
+1. **Calibration.** :mod:`kalpose_env.score_calibration`: the Spearman correlation of the score
+   with the relative position error ``‖t̂ − t‖ / ‖t‖`` of the detected frames within depth bins,
+   averaged over the bins (depth lowers both, so the pooled correlation would mostly measure
+   depth), and the AUC of ``−score`` for the worst 10 % of errors per bin. Rows: the real
+   detectors (PointRCNN, LiDAR; ``lifted2d_rrc``, a camera detector; matched to the labels by 2D
+   IoU ≥ 0.5) and the simulated mono detector at each score model on the same 13 subtrain KITTI
+   sequences; and synthetic-mono from its subtrain windows (each detected frame once).
+2. **Scoring the shipped agent** (``--compare``). For each score model, ``hybrid-rts-noise`` as
+   shipped (every training seed of ``--seeds``) against its base ``rts-robust-tuned`` on the
+   ``--scenario`` subval windows with that score model (detected frames, each agent's own frame),
+   with the track-bootstrap 95 % interval of each ARED and of the paired difference
+   (:mod:`train.intervals`, as ``kalpose compare --reference rts-robust-tuned``).
+3. **Retraining** (``--train``). For each score model of ``--variants`` (``score_error`` values,
+   ``old-default``, or ``none``: the network without the score feature, ``--no-score``; the old
+   default's is the shipped agent), ``hybrid-rts-noise`` is trained as shipped
    (:func:`train.hybrid_noise.train_noise`, every window set with that score model) for
    ``--seeds`` and scored on subval windows with the same score model (detected frames, world
    frame): ARED % / Mederr ° / Acc(π/6) %.
 
-Prints Markdown tables::
+Variants are the default (calibrated, always first) and ``--variants``. Prints Markdown tables::
 
-    .venv/bin/python benchmarks/score_sensitivity.py [--train] [--scenario synthetic-mono]
-        [--variants 0,5] [--seeds 0] [--out runs/score-sensitivity] [--json F]
+    .venv/bin/python benchmarks/score_sensitivity.py [--compare] [--train] [--scenario kitti-mono]
+        [--variants old-default,0] [--seeds 0,1,2] [--out runs/score-sensitivity] [--json F]
 """
 
 from __future__ import annotations
@@ -36,59 +44,114 @@ from typing import Any
 
 import numpy as np
 import torch
-from scipy.stats import spearmanr
 
 from agents import make_agent
 from kalpose_env.atomic import atomic_write_json
 from kalpose_env.metrics import summarize
+from kalpose_env.paths import data_path, kitti_root
+from kalpose_env.scenarios import POINTRCNN_ALL
+from kalpose_env.score_calibration import (
+    match_file_detections,
+    score_informativeness,
+    simulated_matches,
+    windows_matches,
+)
 from kalpose_env.serial import config_to_dict
+from kalpose_env.simulated_detections import DEFAULT_SCORE_ERROR, SCORE_PRESETS
 from kalpose_env.windows import WindowsDataset, scenario_windows
 from train.hybrid_noise import NoiseTrainConfig, train_noise
+from train.intervals import Draw, bootstrap_table
+from train.report import run_agents
 
 KEYS = ("ared_pct", "mederr_deg", "acc_pi6_pct")
-DEPTH_BINS = (10.0, 20.0, 30.0, 40.0)
-
-
-def score_correlations(ds: WindowsDataset) -> dict[str, float]:
-    """Spearman ρ of the score with the relative position error (mean over depth bins of at least
-    100 detections) and with the occlusion level, over the detected frames."""
-    m = np.asarray(ds.detected, dtype=bool)
-    gt, z = np.asarray(ds.gt)[m], np.asarray(ds.meas)[m]
-    rel = np.linalg.norm(z[:, :3] - gt[:, :3], axis=1) / np.maximum(np.linalg.norm(gt[:, :3], axis=1), 1e-6)
-    s = np.asarray(ds.score, dtype=np.float64)[m]
-    bins = np.digitize(gt[:, 2], DEPTH_BINS)
-    rho = [
-        float(spearmanr(s[bins == b], rel[bins == b])[0]) for b in np.unique(bins) if (bins == b).sum() >= 100
-    ]
-    return {
-        "rho_error_within_depth": float(np.mean(rho)),
-        "rho_occlusion": float(spearmanr(s, np.asarray(ds.occlusion)[m])[0]),
-    }
 
 
 #: ``--variants`` entry for the network without the score feature.
 NO_SCORE = "none"
+#: ``--variants`` entry for the score model before the calibration (the shipped networks').
+OLD = "old-default"
+#: The real detectors with scores (label, directory under the data root).
+REAL = (
+    ("PointRCNN (real, LiDAR)", "detections/pointrcnn"),
+    ("lifted2d_rrc (real, camera)", "detections/lifted2d_rrc"),
+)
 
 
 def score_model(error: float | str | None) -> dict[str, float] | None:
-    return None if error is None or error == NO_SCORE else {"score_error": float(error)}
+    """The ``score_model`` windows option of a variant, always explicit (a training recipe then says
+    which score it read even after a change of default); None for the network without the score."""
+    if error == NO_SCORE:
+        return None
+    if error is None:
+        return dict(SCORE_PRESETS["default"])
+    if error == OLD:
+        return dict(SCORE_PRESETS[OLD])
+    return {"score_error": float(error)}
 
 
 def label(error: float | str | None) -> str:
-    return "10 (default)" if error is None else error if isinstance(error, str) else f"{error:g}"
+    if error is None:
+        return f"{DEFAULT_SCORE_ERROR:g} (default)"
+    if error == OLD:
+        return f"{SCORE_PRESETS[OLD]['score_error']:g} (old-default)"
+    return error if isinstance(error, str) else f"{error:g}"
 
 
 def calibration(variants: list[float | str | None]) -> list[dict[str, Any]]:
-    rows: list[dict[str, Any]] = [
-        {"windows": "kitti-pointrcnn (real PointRCNN, subtrain)"}
-        | score_correlations(scenario_windows("kitti-pointrcnn", "subtrain"))
-    ]
-    for sc in ("kitti-mono", "synthetic-mono"):
-        for e in variants:
-            if e == NO_SCORE:
-                continue
-            ds = scenario_windows(sc, "subtrain", score_model=score_model(e))
-            rows.append({"windows": f"{sc}, score_error {label(e)}"} | score_correlations(ds))
+    root = kitti_root()
+    seqs = list(POINTRCNN_ALL)
+    rows: list[dict[str, Any]] = []
+    for name, d in REAL:
+        rows.append(
+            {"windows": name} | score_informativeness(match_file_detections(data_path(d), root, seqs))
+        )
+    for e in variants:
+        if e == NO_SCORE:
+            continue
+        m = simulated_matches(root, seqs, 0, score_model=score_model(e))
+        rows.append(
+            {"windows": f"kitti-mono (13 subtrain sequences), score_error {label(e)}"}
+            | score_informativeness(m)
+        )
+    for e in variants:
+        if e == NO_SCORE:
+            continue
+        ds = scenario_windows("synthetic-mono", "subtrain", score_model=score_model(e))
+        rows.append(
+            {"windows": f"synthetic-mono subtrain, score_error {label(e)}"}
+            | score_informativeness(windows_matches(ds))
+        )
+    return rows
+
+
+def compare_shipped(
+    scenario: str, variants: list[float | str | None], seeds: list[int]
+) -> list[dict[str, Any]]:
+    """The shipped ``hybrid-rts-noise`` (training seeds ``seeds``) against ``rts-robust-tuned`` on
+    the subval windows of every score model, with the track-bootstrap intervals (module docstring)."""
+    names = ["rts-robust-tuned", "hybrid-rts-noise"]
+    rows = []
+    for e in variants:
+        if e == NO_SCORE:
+            continue
+        ds = scenario_windows(scenario, "subval", score_model=score_model(e))
+        train = scenario_windows(scenario, "subtrain", score_model=score_model(e))
+        kwargs = {"scenario": scenario, "train": train, "model": ds.model, "seed": 0}
+        runs = run_agents(names, ds, kwargs, seeds)
+        draw = Draw(ds.gt, ds.detected, ds.sequence, ds.track, {r.name: r.estimates for r in runs})
+        table = bootstrap_table([draw], "detected", reference="rts-robust-tuned")
+        a = table["agents"]
+        rows.append(
+            {
+                "score_error": label(e),
+                "seeds": runs[1].seeds,
+                "n_tracks": table["n_tracks"],
+                "rts_robust_tuned_ared": a["rts-robust-tuned"]["ared_pct"],
+                "hybrid_rts_noise_ared": a["hybrid-rts-noise"]["ared_pct"],
+                "delta_ared": a["hybrid-rts-noise"]["delta_ared_pct"],
+            }
+        )
+        logging.info("  score_error %s: %s", label(e), rows[-1])
     return rows
 
 
@@ -119,7 +182,7 @@ def retrain(
         per_seed = []
         for s in seeds:
             t0 = time.perf_counter()
-            if e is None:  # the shipped agent
+            if e == OLD:  # the shipped agent: trained under the old default
                 agent = make_agent("hybrid-rts-noise", scenario=scenario, train_seed=s)
             else:
                 cfg = replace(
@@ -143,11 +206,15 @@ def retrain(
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--scenario", default="synthetic-mono", help="scenario of the retraining")
+    p.add_argument("--scenario", default="kitti-mono", help="scenario of --compare and --train")
     p.add_argument(
-        "--variants", default="0,5", help="score_error values besides the default 10, or none (no score)"
+        "--variants",
+        default="old-default,0",
+        help="score models besides the calibrated default: score_error values, old-default (10), "
+        "none (no score)",
     )
-    p.add_argument("--seeds", default="0", help="training seeds of the retraining, comma-separated")
+    p.add_argument("--seeds", default="0", help="training seeds of --compare and --train, comma-separated")
+    p.add_argument("--compare", action="store_true", help="score the shipped agent under each score model")
     p.add_argument("--train", action="store_true", help="also retrain and score (minutes per seed)")
     p.add_argument("--out", default="runs/score-sensitivity", help="run directory of the retraining")
     p.add_argument("--json", default=None, help="also write the numbers here")
@@ -155,13 +222,34 @@ def main() -> None:
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     torch.set_num_threads(1)
     variants: list[float | str | None] = [None]
-    variants += [v if v == NO_SCORE else float(v) for v in ns.variants.split(",") if v]
+    variants += [v if v in (NO_SCORE, OLD) else float(v) for v in ns.variants.split(",") if v]
     result: dict[str, Any] = {"calibration": calibration(variants)}
-    print("| windows | ρ(score, rel. error) within depth bins | ρ(score, occlusion) |\n|---|---:|---:|")
+    print(
+        "| detections | Spearman(score, rel. error) within depth bins | AUC(−score, worst 10 %) |\n"
+        "|---|---:|---:|"
+    )
     for r in result["calibration"]:
-        print(f"| {r['windows']} | {r['rho_error_within_depth']:.3f} | {r['rho_occlusion']:.3f} |")
+        print(f"| {r['windows']} | {r['spearman']:.3f} | {r['auc_worst10']:.3f} |")
+    seeds = [int(s) for s in ns.seeds.split(",")]
+    if ns.compare:
+        result["compare"] = compare_shipped(ns.scenario, variants, seeds)
+        print(
+            f"\n{ns.scenario} subval, detected frames, shipped hybrid-rts-noise (seeds {seeds}) "
+            "vs rts-robust-tuned,"
+        )
+        print("track-bootstrap 95 % intervals (1000 resamples, seed 0)")
+        print(
+            "| score_error | rts-robust-tuned ARED % | hybrid-rts-noise ARED % | Δ ARED [95 % CI] |\n"
+            "|---|---:|---:|---:|"
+        )
+        for r in result["compare"]:
+            cell = [
+                f"{v[0]:.3f} [{v[1]:.3f}, {v[2]:.3f}]"
+                for v in (r["rts_robust_tuned_ared"], r["hybrid_rts_noise_ared"])
+            ]
+            d = r["delta_ared"]
+            print(f"| {r['score_error']} | {cell[0]} | {cell[1]} | {d[0]:+.3f} [{d[1]:+.3f}, {d[2]:+.3f}] |")
     if ns.train:
-        seeds = [int(s) for s in ns.seeds.split(",")]
         result["retrain"] = retrain(ns.scenario, variants, seeds, Path(ns.out))
         print(f"\n{ns.scenario} subval, detected frames, hybrid-rts-noise trained with each score model")
         print("| score_error | ARED % | Mederr ° | Acc(π/6) % |\n|---:|---:|---:|---:|")

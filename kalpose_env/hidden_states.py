@@ -1,11 +1,12 @@
 """The simulated mono detector's hidden per-frame states, cut into the windows of a dataset.
 
 A :class:`~kalpose_env.windows.WindowsDataset` holds only what a detector user sees (and the
-ground truth to score against). The oracle bound ``rts-oracle`` also needs what the simulated
-detector knows about each of its measurements — the heavy-tail state, the frame's error scale,
-the yaw mode and its offset (:class:`~kalpose_env.detectors.MonoHidden`). :func:`hidden_windows`
-rebuilds them from the dataset's own :class:`~kalpose_env.windows.WindowsConfig`: the same
-tracks, the same detector and seed, the draws of
+ground truth to score against). The oracle ``rts-oracle``, which knows the simulated detector's
+hidden states, needs what the simulated detector knows about each of its measurements — the
+heavy-tail state, the frame's error scale, the yaw mode and its offset
+(:class:`~kalpose_env.detectors.MonoHidden`). :func:`hidden_windows` rebuilds them from the
+dataset's own :class:`~kalpose_env.windows.WindowsConfig`: the same tracks, the same detector and
+seed, the draws of
 :meth:`~kalpose_env.detectors.MonoDetector.hidden_track` (one code path with the measurements),
 cut into windows exactly as :func:`~kalpose_env.windows.cut_windows` cuts the tracks, then
 matched to the dataset's windows by ``(sequence, track, first_frame)`` (so a

@@ -12,7 +12,8 @@ rows of a sequence are assigned one to one by the Hungarian method on ``1 − Io
 boxes, a pair kept when ``IoU ≥ min_iou`` (0.5, as the KITTI 2D evaluation and the
 ``lifted2d_rrc`` README's error figures). Image-based, because a camera detector's depth errors
 often exceed any 3D gate (the lifted boxes are biased short by ≈ 1.8 m). The simulated detector
-needs no matching: :func:`simulated_matches` takes its detected frames with their tracks.
+needs no matching: :func:`simulated_matches` takes its detected frames with their tracks, and
+:func:`windows_matches` the detected frames of any windows dataset (synthetic scenes).
 
 With per matched frame the ground-truth centre ``t``, the detection ``t̂`` and the score ``s``, the
 relative position error is ``r = ‖t̂ − t‖ / ‖t‖``, and :data:`DEPTH_BINS` split the frames by
@@ -67,6 +68,7 @@ from scipy.stats import rankdata, spearmanr
 from kalpose_env.detectors import MonoDetector
 from kalpose_env.geometry import TRANSLATION, Z
 from kalpose_env.kitti import CAR, label_path, load_kitti_tracks, parse_kitti_file
+from kalpose_env.windows import WindowsDataset
 
 FloatArray = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int64]
@@ -241,6 +243,29 @@ def simulated_matches(
         parts["score"].append(sc[m])
     cat = {k: np.concatenate(v) for k, v in parts.items()}
     return _sorted(cat["seq"], cat["tid"], cat["frame"], cat["gt"], cat["det"], cat["score"], name)
+
+
+def windows_matches(ds: WindowsDataset, name: str = "") -> Matches:
+    """The detected frames of a windows dataset, each frame once (stride-1 windows repeat a frame in
+    up to T windows; the first window holding it is kept): for scenarios without label files, such
+    as ``synthetic-mono``. The windows' ``score`` is float32, so ties can differ from the files'."""
+    det = np.asarray(ds.detected, dtype=bool)
+    w, t = np.nonzero(det)
+    seq = np.asarray(ds.sequence, dtype=np.int64)[w]
+    tid = np.asarray(ds.track, dtype=np.int64)[w]
+    frame = np.asarray(ds.first_frame, dtype=np.int64)[w] + t
+    _, first = np.unique(np.stack([seq, tid, frame], axis=1), axis=0, return_index=True)
+    w, t = w[first], t[first]
+    gt, meas = np.asarray(ds.gt, dtype=np.float64), np.asarray(ds.meas, dtype=np.float64)
+    return _sorted(
+        seq[first],
+        tid[first],
+        frame[first],
+        gt[w, t][:, TRANSLATION],
+        meas[w, t][:, TRANSLATION],
+        np.asarray(ds.score, dtype=np.float64)[w, t],
+        name,
+    )
 
 
 def depth_bin(depth: FloatArray) -> IntArray:

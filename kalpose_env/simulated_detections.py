@@ -44,19 +44,21 @@ information about its localisation quality)::
     score_t = σ(score_bias − score_depth · z_t − score_occlusion · o_t − score_truncation · τ_t
                − score_error · ‖t̂_t − t_t‖ / ‖t_t‖ + score_noise · n_t),   n_t ~ N(0, 1)
 
-(``z, o, τ`` of the ground truth; at the defaults the median score of a visible car is ≈ 0.86 at
-10 m, ≈ 0.58 at 40 m, ≈ 0.34 at 30 m when largely occluded, on the 21 KITTI sequences, seed 0).
+(``z, o, τ`` of the ground truth; at the defaults the median score of a visible car is ≈ 0.87 at
+10 m, ≈ 0.59 at 40 m, ≈ 0.34 at 30 m when largely occluded, on the 21 KITTI sequences, seed 0).
 :func:`track_scores` draws it; the windows dataset carries the same score per frame (``score``),
 as a detector user has it.
 
 The error term is what makes the score informative, and a score that tells a filter more about a
 frame's error than a real detector's does is a leak of the simulation's hidden truth. The default
-``score_error`` = :data:`DEFAULT_SCORE_ERROR` (5) is calibrated (:mod:`kalpose_env.score_calibration`,
+``score_error`` = :data:`DEFAULT_SCORE_ERROR` (4.5) is calibrated (:mod:`kalpose_env.score_calibration`,
 ``kalpose calibrate``) to the more informative of the two real detectors with scores in
 ``data/detections/``: on the 13 subtrain sequences the Spearman correlation of score and relative
-position error within depth bins is −0.33 for PointRCNN and −0.32 to −0.34 for the simulated
-detector (seeds 0–2); the lifted RRC camera detector's score is uninformative (+0.06). The value
-before the calibration, :data:`OLD_DEFAULT_SCORE_ERROR` (10: Spearman −0.46), is kept as the named
+position error within depth bins is −0.33 for PointRCNN and −0.31 to −0.32 for the simulated
+detector (seeds 0–2; −0.36 on the synthetic-mono subtrain scenes); the lifted RRC camera
+detector's score is uninformative (+0.06). 4.5 keeps both mono scenarios within ±0.05 of
+PointRCNN (5 would leave synthetic-mono at −0.38). The value before the calibration,
+:data:`OLD_DEFAULT_SCORE_ERROR` (10: Spearman −0.46), is kept as the named
 setting :data:`SCORE_PRESETS` ``["old-default"]`` for sensitivity studies
 (``score_model=SCORE_PRESETS["old-default"]``). The score is drawn from its own generator, after the
 size errors, so ``score_error`` (any score field) changes the scores only: the measurements, misses
@@ -98,7 +100,7 @@ FloatArray = npt.NDArray[np.float64]
 
 #: Default logit lost per unit of relative position error: calibrated to PointRCNN's score (module
 #: docstring, :mod:`kalpose_env.score_calibration`).
-DEFAULT_SCORE_ERROR: Final[float] = 5.0
+DEFAULT_SCORE_ERROR: Final[float] = 4.5
 #: The default before the calibration (issue #25): a score more informative than any real detector's.
 OLD_DEFAULT_SCORE_ERROR: Final[float] = 10.0
 #: Named score settings (``score_model`` overrides of :class:`MonoFileModel`) for sensitivity studies:

@@ -24,7 +24,8 @@ The modules, in import order (each imports only the ones above it):
   (the model and its estimates), :mod:`agents.kalman.robust_fit` (fitted on subtrain) and
   :mod:`agents.kalman.robust_agent` — ``rts-robust-tuned``, ``kf-robust-tuned``.
 * :mod:`agents.kalman.oracle` — ``rts-oracle``: the robust smoother given the simulated mono
-  detector's true error model and hidden per-frame states (the mono scenarios' bound).
+  detector's true error model and hidden per-frame states (it knows the simulated detector's
+  hidden states: a reference point of the simulator, not a bound).
 """
 
 from agents.kalman import oracle as _oracle  # noqa: F401  (registers rts-oracle)

@@ -1,4 +1,4 @@
-"""``rts-oracle``: the robust smoother told how the simulated mono detector erred — the mono scenarios' bound.
+"""``rts-oracle``: the robust smoother that knows the simulated detector's hidden states.
 
 On ``linear-gaussian`` the true model makes ``rts-true`` the optimum. The mono scenarios have no
 linear-Gaussian truth, but their detector (:class:`~kalpose_env.detectors.MonoDetector`) is
@@ -17,7 +17,8 @@ unit AR(1) ``u`` (a 10⁻⁴ white share keeps the innovation variances positive
 (constant velocity; ``motion="ca"`` constant acceleration), its process noise q and the mixture
 over its scale are fitted on the training windows (subtrain) exactly as for ``rts-robust-tuned``,
 with the oracle's own error model. What remains is the error no window smoother can tell from
-motion.
+motion. It is a reference point of the simulator, not a bound on what can be done: an agent that
+reads information the oracle does not (the simulated detection score) can pass it.
 
 Like ``rts-robust-tuned`` it smooths in the world frame by default (:data:`agents.frame.DEFAULT_FRAMES`,
 the ego motion removed from the motion prior, the error model kept in the camera frame);

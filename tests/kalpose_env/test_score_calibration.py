@@ -181,6 +181,9 @@ def test_default_score_is_as_informative_as_the_more_informative_real_detector(k
     target = min(real.values(), key=lambda r: r["spearman"])  # the more informative: most negative
     sim = sc.score_informativeness(sc.simulated_matches(kitti_root, seqs, seed=0))
     assert abs(sim["spearman"] - target["spearman"]) <= TOLERANCE, (sim, real)
+    # the same default on the synthetic scenes (their subtrain windows, each frame once)
+    syn = sc.score_informativeness(sc.windows_matches(scenario_windows("synthetic-mono", "subtrain")))
+    assert abs(syn["spearman"] - target["spearman"]) <= TOLERANCE, (syn, real)
     # the old default is more informative than any real detector (the leak the calibration removes)
     old = sc.score_informativeness(
         sc.simulated_matches(kitti_root, seqs, 0, score_model=SCORE_PRESETS["old-default"])
@@ -237,3 +240,20 @@ def test_calibrate_table_has_the_three_detectors_and_the_assumed_values(kitti_ro
     assert rows[0]["rho_z"] == pytest.approx(sc.ar1_spearman(0.7), abs=0.06)
     md = format_score_table(rows)
     assert md.count("\n| ") == len(rows) + 1 and "lifted2d_rrc" in md
+
+
+def test_windows_matches_are_the_simulated_matches_of_the_windowed_tracks(kitti_root: Path) -> None:
+    ds = build_windows("kitti", "mono", 20, 1, "all", 0, sequences=[4, 11])
+    w = sc.windows_matches(ds)
+    m = sc.simulated_matches(kitti_root, [4, 11], seed=0)
+    rows = {
+        (int(a), int(b), int(c)): k
+        for k, (a, b, c) in enumerate(zip(m.sequence, m.track_id, m.frame, strict=True))
+    }
+    idx = np.array(
+        [rows[(int(a), int(b), int(c))] for a, b, c in zip(w.sequence, w.track_id, w.frame, strict=True)]
+    )
+    assert len(set(idx.tolist())) == len(w) > 500  # each frame once
+    np.testing.assert_array_equal(w.det, m.det[idx])
+    np.testing.assert_array_equal(w.gt, m.gt[idx])
+    np.testing.assert_allclose(w.score, m.score[idx], atol=1e-6)  # float32 in the windows
