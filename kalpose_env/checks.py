@@ -166,19 +166,21 @@ def check_pose_array(
         TypeError: not an array of real numbers (e.g. a string, a dict, an object array).
         ValueError: wrong number of dimensions, wrong last axis, or a non-finite entry.
     """
-    if isinstance(value, str | bytes | dict) or value is None:
+    if isinstance(value, np.ndarray):  # the common case (an env's observation): no conversion
+        arr = value
+    elif isinstance(value, str | bytes | dict) or value is None:
         raise TypeError(f"{name} must be an array of numbers, got {_shown(value)}")
-    try:
-        arr = np.asarray(value)
-    except (TypeError, ValueError) as exc:
-        raise TypeError(f"{name} must be an array of numbers: {exc}") from None
+    else:
+        try:
+            arr = np.asarray(value)
+        except (TypeError, ValueError) as exc:
+            raise TypeError(f"{name} must be an array of numbers: {exc}") from None
     if arr.dtype.kind not in "biuf":
         raise TypeError(f"{name} must hold real numbers, got dtype {arr.dtype}")
     if arr.ndim != ndim:
         raise ValueError(f"{name} must have {ndim} dimensions, got shape {arr.shape}")
     if last is not None and arr.shape[-1] != last:
         raise ValueError(f"{name} must have {last} entries on its last axis, got shape {arr.shape}")
-    out = arr.astype(np.float64)
-    if not allow_nan and not np.all(np.isfinite(out)):
+    if not allow_nan and arr.dtype.kind == "f" and not np.isfinite(arr).all():
         raise ValueError(f"{name} must be finite, got a NaN or inf entry")
-    return out
+    return arr.astype(np.float64)

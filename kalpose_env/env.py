@@ -14,7 +14,7 @@ from gymnasium import spaces
 from kalpose_env.checks import check_bool, check_instance, check_int, check_name, check_optional_name
 from kalpose_env.cob import CobFn, empirical_cob
 from kalpose_env.geometry import POSE_DIM, POSE_FIELDS, YAW, X, Y, Z
-from kalpose_env.metrics import REWARDS, check_reward, frame_reward, summarize
+from kalpose_env.metrics import REWARDS, check_reward, frame_reward, iou3d_hit, summarize
 from kalpose_env.render import EpisodeView, ansi_row, birdseye
 from kalpose_env.windows import WindowsDataset, build_windows, check_options
 
@@ -409,9 +409,10 @@ class KalPoseEnv(gym.Env[ObsType, npt.NDArray[np.float32]]):
         if terminated:
             est_fwd = self.estimates()
             info["estimates"] = est_fwd
+            hits = iou3d_hit(est_fwd, ds.gt[i], ds.dims[i])  # once for both protocols
             info["episode_metrics"] = {
-                "detected": summarize(est_fwd, ds.gt[i], ds.detected[i], dims=ds.dims[i]),
-                "all": summarize(est_fwd, ds.gt[i], dims=ds.dims[i]),
+                "detected": summarize(est_fwd, ds.gt[i], ds.detected[i], iou_hits=hits),
+                "all": summarize(est_fwd, ds.gt[i], iou_hits=hits),
             }
         elif self.context == "causal":
             self._reveal(self._k)
