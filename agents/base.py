@@ -176,6 +176,19 @@ def check_observation(observation: Any, *, arrays: bool = False) -> None:
                 )
 
 
+def require_observation_keys(observation: ObsDict, keys: Iterable[str], who: str) -> None:
+    """Refuse (``ValueError`` naming them) an observation without ``keys``, those a step-by-step
+    agent ``who`` reads (:func:`check_observation` needs only one of ``window`` / ``measurement``)."""
+    keys = tuple(keys)
+    missing = [key for key in keys if key not in observation]
+    if missing:
+        raise ValueError(
+            f"observation has no {' / '.join(map(repr, missing))} entry: {who}.predict filters one "
+            f"measurement per step (KalPose-v0 observations have keys {', '.join(map(repr, keys))}); "
+            f"got keys {', '.join(map(str, observation)) or 'none'}"
+        )
+
+
 def _checked_estimate(method: Callable[..., Any]) -> Callable[..., Any]:
     @functools.wraps(method)
     def estimate(self: Agent, ds: Any, direction: Any = None, *args: Any, **kwargs: Any) -> Any:
@@ -399,8 +412,22 @@ def _existing(kind: str | None) -> Callable[[str, Any], Any]:
     return run
 
 
-def _str(key: str, value: Any) -> str:
-    return check_instance(key, value, str, "string")  # type: ignore[no-any-return]
+def _flip_mode(key: str, value: Any) -> str:
+    from agents.kalman.flip import FLIP_MODES
+
+    return check_name(key, value, FLIP_MODES)
+
+
+def _objective(key: str, value: Any) -> str:
+    from agents.kalman.fit import OBJECTIVES
+
+    return check_name(key, value, OBJECTIVES)
+
+
+def _motion(key: str, value: Any) -> str:
+    from agents.kalman.robust_model import MOTIONS
+
+    return check_name(key, value, MOTIONS)
 
 
 #: How :func:`make_agent` checks each keyword it knows (before the factory runs): types, ranges and
@@ -419,10 +446,10 @@ KEYWORD_CHECKS: Final[dict[str, Callable[[str, Any], Any]]] = {
     "wrap_yaw": _optional(check_bool),
     "heading_flip": _optional(check_bool),
     "depth_dependent": _optional(check_bool),
-    "flip_mode": _optional(_str),
-    "objective": _optional(_str),
-    "motion": _optional(_str),
-    "yaw_order": _optional(lambda k, v: check_int(k, v, low=0)),
+    "flip_mode": _optional(_flip_mode),
+    "objective": _optional(_objective),
+    "motion": _optional(_motion),
+    "yaw_order": _optional(lambda k, v: check_int(k, v, low=0, high=2)),  # MotionModel: 0, 1, 2
     "maxiter": _optional(lambda k, v: check_int(k, v, low=1)),
     "max_windows": _optional(lambda k, v: check_int(k, v, low=1)),
     "ar1": _optional(check_bool),
@@ -482,6 +509,11 @@ def make_agent(name: str, frame: str | None = None, **kwargs: Any) -> Agent:
     besides them an agent takes only its own (:func:`agent_keywords`): any other keyword raises
     TypeError naming it.
     """
+    if not isinstance(name, str):  # (a list is not even hashable: no registry lookup)
+        raise TypeError(
+            f"unknown agent {name!r}: name must be a string, got {type(name).__name__}; "
+            f"valid agents: {', '.join(agent_names())}"
+        )
     if name not in _REGISTRY:
         load_lazy_agents()
     if name not in _REGISTRY:

@@ -28,6 +28,9 @@ The rules, the same for every keyword:
 * **Names** (:func:`check_name`): a ``str`` that is one of the valid values, listed in the message.
 * **Paths** (:func:`check_path`): a ``str`` or ``os.PathLike``; optionally one that must exist, as a
   file or a folder.
+* **Keyword dicts** (:func:`check_kwargs`, e.g. ``detector_kwargs``, ``score_model``): a dict whose
+  keys are the target's own keywords and whose values are of each default's kind (a number, a
+  flag, a string, a list of as many numbers), checked by the rules above under ``name[key]``.
 
 Every function returns the value converted to its plain Python type (``np.int64(3)`` → ``3``), so
 callers keep the checked value, not the original.
@@ -37,7 +40,7 @@ from __future__ import annotations
 
 import math
 import os
-from collections.abc import Iterable
+from collections.abc import Iterable, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -184,3 +187,62 @@ def check_pose_array(
     if not allow_nan and arr.dtype.kind == "f" and not np.isfinite(arr).all():
         raise ValueError(f"{name} must be finite, got a NaN or inf entry")
     return arr.astype(np.float64)
+
+
+def check_kwargs(name: str, value: Any, defaults: Mapping[str, Any], what: str) -> dict[str, Any]:
+    """``value`` as a dict of keyword arguments of ``what`` (e.g. ``"the gaussian detector"``), each
+    key one of ``defaults`` and each value of its default's kind, checked as ``name['key']``:
+
+    * a bool default: :func:`check_bool`; a float default: :func:`check_float` (finite); an int
+      default: :func:`check_int`; a str default: a string;
+    * a tuple of numbers: a list / tuple / 1-D array of as many numbers (each finite); a tuple of
+      strings: a non-empty list or tuple of strings;
+    * None or a dict default: a dict (or None); any other default: not checked.
+
+    Returns a new dict with plain values (tuples for the lists), so it can go into a cache key.
+
+    Raises:
+        TypeError: not a dict, a value of the wrong type.
+        ValueError: an unknown key (the message lists the valid ones, as :func:`check_name`), a
+            non-finite number or a list of the wrong length.
+    """
+    if not isinstance(value, Mapping):
+        raise TypeError(f"{name} must be a dict of keyword arguments of {what}, got {_shown(value)}")
+    out: dict[str, Any] = {}
+    for key, v in value.items():
+        if not isinstance(key, str) or key not in defaults:
+            raise ValueError(
+                f"{name}: {what} has no keyword {key!r}; valid {name} keys: {', '.join(defaults)}"
+            )
+        out[key] = _like(f"{name}[{key!r}]", v, defaults[key])
+    return out
+
+
+def _like(label: str, value: Any, default: Any) -> Any:
+    """``value`` checked to be of the kind of ``default`` (:func:`check_kwargs`)."""
+    if isinstance(default, bool):
+        return check_bool(label, value)
+    if isinstance(default, float):
+        return check_float(label, value)
+    if isinstance(default, int):
+        return check_int(label, value)
+    if isinstance(default, str):
+        return check_instance(label, value, str, "string")
+    if isinstance(default, tuple):
+        items = value.tolist() if isinstance(value, np.ndarray) and value.ndim == 1 else value
+        if isinstance(items, str | bytes) or not isinstance(items, list | tuple):
+            raise TypeError(f"{label} must be a list of values, got {_shown(value)}")
+        if default and all(isinstance(d, str) for d in default):
+            if not items:
+                raise ValueError(f"{label} must hold at least one string, got an empty list")
+            return tuple(check_instance(f"{label}[{i}]", x, str, "string") for i, x in enumerate(items))
+        if len(items) != len(default):
+            raise ValueError(f"{label} must have {len(default)} values, got {len(items)}")
+        return tuple(
+            _like(f"{label}[{i}]", x, d) for i, (x, d) in enumerate(zip(items, default, strict=True))
+        )
+    if default is None or isinstance(default, Mapping):
+        if value is not None and not isinstance(value, Mapping):
+            raise TypeError(f"{label} must be a dict, got {_shown(value)}")
+        return value
+    return value

@@ -30,6 +30,8 @@ The named scenarios and their splits live in :mod:`kalpose_env.scenarios`;
 
 from __future__ import annotations
 
+import dataclasses
+import inspect
 import os
 from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
@@ -43,6 +45,7 @@ from kalpose_env.checks import (
     check_float,
     check_instance,
     check_int,
+    check_kwargs,
     check_name,
     check_optional_name,
     check_path,
@@ -115,6 +118,96 @@ def check_build_options(options: dict[str, Any]) -> None:
             raise TypeError(f"{name} must be a dict of keyword arguments, got {type(options[name]).__name__}")
 
 
+def _given(options: dict[str, Any], name: str) -> bool:
+    return options.get(name) is not None
+
+
+def refuse_without_effect(source: str, detector: str, window: int, options: dict[str, Any]) -> None:
+    """Refuse (``ValueError`` naming it) a build option that would do nothing with this source and
+    detector, as ``KalPoseEnv(dataset=...)`` refuses its build arguments: ``kitti_root`` without
+    the kitti source, ``detections`` / ``score_threshold`` without the file detector, ``n_tracks``
+    / ``track_length`` without the linear-gaussian source, ``score_model`` without the mono
+    detector; also a ``track_length`` shorter than ``window`` (no window could be cut) and the
+    file detector without the kitti source or without ``detections``. None is "not given"."""
+
+    def no_effect(name: str, on: str, only: str) -> ValueError:
+        return ValueError(f"{name} has no effect on {on} ({only}); drop it")
+
+    if _given(options, "kitti_root") and source != "kitti":
+        raise no_effect("kitti_root", f"the {source} source", "only source 'kitti' reads KITTI")
+    for name in ("detections", "score_threshold"):
+        if _given(options, name) and detector != "file":
+            raise no_effect(name, f"the {detector} detector", "only detector 'file' reads result files")
+    for name in ("n_tracks", "track_length"):
+        if _given(options, name) and source != "linear-gaussian":
+            raise no_effect(name, f"the {source} source", "only source 'linear-gaussian' draws its tracks")
+    if _given(options, "score_model") and detector != "mono":
+        raise no_effect(
+            "score_model", f"the {detector} detector", "it applies to the simulated mono detector only"
+        )
+    if _given(options, "track_length") and options["track_length"] < window:
+        raise ValueError(
+            f"track_length must be >= window ({window}), got {options['track_length']}: "
+            "no window could be cut from the tracks"
+        )
+    if detector == "file":
+        if source != "kitti":
+            raise ValueError("detector 'file' reads KITTI tracking result files: use source 'kitti'")
+        if not _given(options, "detections"):
+            raise ValueError("detector 'file' needs a detections directory (detections=DIR)")
+
+
+def detector_defaults(detector: str) -> dict[str, Any]:
+    """The keywords ``detector_kwargs`` may set for ``detector``, with their defaults: the fields of
+    :class:`~kalpose_env.detectors.GaussianDetector` / :class:`~kalpose_env.detectors.MonoDetector`
+    (not ``name``), the arguments of :class:`~kalpose_env.kitti.FileDetector` besides ``directory``
+    and ``score_threshold`` (build options of their own)."""
+    if detector == "file":
+        from kalpose_env.kitti import FileDetector
+
+        params = inspect.signature(FileDetector).parameters
+        return {k: p.default for k, p in params.items() if k not in ("directory", "score_threshold")}
+    from kalpose_env.detectors import MonoDetector
+
+    cls = GaussianDetector if detector == "gaussian" else MonoDetector
+    return {f.name: f.default for f in dataclasses.fields(cls) if f.init and f.name != "name"}
+
+
+def checked_detector_kwargs(detector: str, value: Any) -> dict[str, Any]:
+    """``detector_kwargs`` checked against ``detector``'s keywords (:func:`detector_defaults`,
+    :func:`~kalpose_env.checks.check_kwargs`) and, for the simulated detectors, by making the
+    detector (its own range checks), all before any work; a ``ValueError`` / ``TypeError`` names
+    ``detector_kwargs``."""
+    kwargs = check_kwargs("detector_kwargs", value, detector_defaults(detector), f"the {detector} detector")
+    if detector == "gaussian" and "std" in kwargs and min(kwargs["std"]) < 0:
+        raise ValueError(f"detector_kwargs['std'] must be 4 non-negative values, got {kwargs['std']}")
+    if detector == "mono":
+        from kalpose_env.detectors import MonoDetector
+
+        try:
+            MonoDetector(**kwargs)
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"detector_kwargs: {exc}") from None
+    if detector == "file" and "min_recall" in kwargs and not 0.0 <= kwargs["min_recall"] <= 1.0:
+        raise ValueError(f"detector_kwargs['min_recall'] must be in [0, 1], got {kwargs['min_recall']}")
+    return kwargs
+
+
+def checked_score_model(value: Any) -> dict[str, Any]:
+    """``score_model`` checked against the fields of
+    :class:`~kalpose_env.simulated_detections.MonoFileModel` (each finite, of its field's kind) and
+    by making the model (its own range checks), before any work; errors name ``score_model``."""
+    from kalpose_env.simulated_detections import MonoFileModel
+
+    defaults = {f.name: f.default for f in dataclasses.fields(MonoFileModel) if f.init}
+    kwargs = check_kwargs("score_model", value, defaults, "the mono detector's score model")
+    try:
+        MonoFileModel(**kwargs)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"score_model: {exc}") from None
+    return kwargs
+
+
 def check_sequences(source: str, sequences: Any) -> list[int] | None:
     """The ``sequences`` option as a list of distinct non-negative integers (None: not given).
 
@@ -127,17 +220,26 @@ def check_sequences(source: str, sequences: Any) -> list[int] | None:
         return None
     if source == "linear-gaussian":
         raise ValueError("the linear-gaussian source has no sequences; drop the sequences option")
-    if isinstance(sequences, str | bytes) or not isinstance(sequences, Sequence | np.ndarray):
-        raise TypeError(f"sequences must be a list of sequence indices, got {sequences!r}")
+    if (
+        isinstance(sequences, str | bytes)
+        or not isinstance(sequences, Sequence | np.ndarray)
+        or (isinstance(sequences, np.ndarray) and sequences.ndim != 1)
+    ):
+        shown = f"{sequences!r}"[:80]
+        raise TypeError(
+            f"sequences must be a list of sequence indices, got {shown} ({type(sequences).__name__})"
+        )
     out: list[int] = []
     for s in sequences:
         if isinstance(s, bool | np.bool_) or not isinstance(s, int | np.integer):
             raise TypeError(f"sequences: indices must be integers, got {s!r} ({type(s).__name__})")
         if s < 0 or (source == "synthetic" and s >= N_SEQUENCES):
             valid = f"0 … {N_SEQUENCES - 1}" if source == "synthetic" else "non-negative"
-            raise ValueError(f"no sequence {int(s)} in the {source} source (valid indices: {valid})")
+            raise ValueError(
+                f"sequences: no sequence {int(s)} in the {source} source (valid indices: {valid})"
+            )
         if int(s) in out:
-            raise ValueError(f"sequence {int(s)} is listed twice (its windows would count twice)")
+            raise ValueError(f"sequences: sequence {int(s)} is listed twice (its windows would count twice)")
         out.append(int(s))
     if not out:
         raise ValueError("sequences is empty: give at least one sequence index, or none to use the split")
@@ -470,7 +572,9 @@ def build_windows(
             ``detections`` (file detector directory), ``score_threshold``, ``detector_kwargs``
             (dict for the detector), ``n_tracks`` and ``track_length`` (linear-gaussian). Any
             other keyword raises TypeError; ``sequences`` must be distinct indices the source has
-            (:func:`check_sequences`).
+            (:func:`check_sequences`); ``detector_kwargs`` and ``score_model`` are checked key by
+            key (:func:`checked_detector_kwargs`, :func:`checked_score_model`); an option without
+            effect on this source / detector is a ValueError (:func:`refuse_without_effect`).
     """
     check_options(options)
     source = check_name("source", source, SOURCES)
@@ -482,6 +586,14 @@ def build_windows(
     check_build_options(options)
     if detector is None:
         detector = "gaussian" if source == "linear-gaussian" else "mono"
+    refuse_without_effect(source, detector, window, options)
+    options = dict(options)  # the checked values, plain (hashable once frozen): the caller's stay as given
+    if options.get("sequences") is not None:
+        options["sequences"] = check_sequences(source, options["sequences"])
+    if options.get("detector_kwargs") is not None:
+        options["detector_kwargs"] = checked_detector_kwargs(detector, options["detector_kwargs"])
+    if options.get("score_model") is not None:
+        options["score_model"] = checked_score_model(options["score_model"])
     key = WindowsConfig(source, detector, int(window), int(stride), split, int(seed), _freeze(options))
     hit = _CACHE.get(key)
     if hit is not None:

@@ -67,3 +67,11 @@ def test_command_line_counts() -> None:
     parser = build_parser()
     sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
     assert f"| {len(sub.choices) - 1} commands (all but `fit-kf`" in _row("`--help` of every command")
+
+
+def test_python_api_keyword_counts() -> None:
+    import tests.kalpose_env.test_checks as t
+
+    row = _row("**Python API keywords**")
+    keywords = f"{len(t.ENV_VALUES)} + {len(t.BUILD_VALUES)} + {len(t.AGENT_VALUES)} keywords"
+    assert f"{keywords} × {t.EXAMPLES} hypothesis examples, {len(t.UNCHECKED)} single cases" in row

@@ -28,6 +28,7 @@ frames the smoother's backward prediction from the first valid frame.
 from __future__ import annotations
 
 import warnings
+from collections.abc import Mapping
 from dataclasses import replace
 from typing import Any
 
@@ -46,6 +47,7 @@ from agents.base import (
     episode_starts,
     observation_steps,
     register_agent,
+    require_observation_keys,
 )
 from agents.inputs import first_valid
 from agents.kalman.axis_step import AxisState, AxisStepper
@@ -147,6 +149,7 @@ class KalmanAgent(Agent):
         """
         if self.smoother:
             return super().predict(observation, state, episode_start, deterministic)
+        require_observation_keys(observation, (OBS_MEASUREMENT, OBS_DETECTED), self.name)
         z = np.asarray(observation[OBS_MEASUREMENT], dtype=np.float64)
         single = z.ndim == 1
         z = z.reshape(-1, POSE_DIM)
@@ -253,9 +256,21 @@ def resolve_scenario(scenario: str | None = None, train: Any = None, model: Any 
 
 
 def _noise_arg(noise: Any) -> KFNoise | None:
+    """``noise=``: a :class:`KFNoise`, a dict of its fields (every key and value checked:
+    :meth:`KFNoise.from_dict`) or None; anything else, an unknown field or a bad value is refused
+    naming ``noise``."""
     if noise is None or isinstance(noise, KFNoise):
         return noise
-    return KFNoise.from_dict(dict(noise))
+    if not isinstance(noise, Mapping):
+        shown = f"{noise!r}"[:80]
+        raise TypeError(
+            f"noise must be a KFNoise or a dict of its fields, got {shown} ({type(noise).__name__})"
+        )
+    try:
+        return KFNoise.from_dict(dict(noise), source="noise")  # every key and value checked
+    except (TypeError, ValueError) as exc:
+        text = str(exc)
+        raise type(exc)(text if "noise" in text else f"noise: {text}") from None
 
 
 def _settings(scenario: str | None, model_name: str, kw: dict[str, Any]) -> FitSettings:
@@ -324,6 +339,13 @@ def make_tuned(
         )
     if stored is not None:
         nz, s = stored
+        for key in ("yaw_order", "depth_dependent"):  # fixed by the fit (the noise was fitted with them)
+            if kw.get(key) is not None and kw[key] != getattr(s, key):
+                raise ValueError(
+                    f"{key}={kw[key]!r} has no effect: the stored {model_name}/{obj} fit of scenario "
+                    f"{sc!r} was made with {key}={getattr(s, key)!r}, and its settings win (only "
+                    "wrap_yaw, heading_flip and flip_mode may be changed); drop it"
+                )
         agent = KalmanAgent(spec_for(nz, replace(s, **over)), smoother=smoother)  # explicit options win
         assert sc is not None
         agent.fit_cost = fit_cost(sc, model_name, obj, params_path or PARAMS_PATH)

@@ -45,6 +45,7 @@ from agents.base import (
     episode_starts,
     observation_steps,
     register_agent,
+    require_observation_keys,
 )
 from agents.inputs import check_windows, first_valid
 from agents.kalman.axis_step import AxisState
@@ -144,6 +145,7 @@ class RLTunedAgent(Agent):
             start = _starts(episode_start, len(obs2), state is None, first)
             act, new = self.policy.act(obs2, state, start)
             return (act[0] if single else act), new
+        require_observation_keys(observation, (OBS_MEASUREMENT, OBS_DETECTED, OBS_WINDOW), self.name)
         z = np.asarray(observation[OBS_MEASUREMENT], dtype=np.float64)
         single = z.ndim == 1
         z = z.reshape(-1, POSE_DIM)

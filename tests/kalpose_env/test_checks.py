@@ -8,7 +8,8 @@ or value with a ``TypeError`` / ``ValueError`` whose message names the keyword, 
    are refused naming it. The base calls are tiny (4 linear-gaussian tracks of 5 frames: ms each).
 3. ``estimate`` / ``predict`` of three agents refuse what is not a dataset or an observation.
 
-Cases not checked yet are ``xfail(strict=True)``: the day one is fixed, its test says so.
+The cases this file found unchecked (``UNCHECKED``) are checked by the library now; a case found
+later goes there as ``xfail(strict=True)`` until the library checks it (then its test says so).
 """
 
 from __future__ import annotations
@@ -470,62 +471,51 @@ def test_make_agent_keywords_are_refused_by_name(keyword: str, data: st.DataObje
 
 
 @HYPOTHESIS
-@given(name=names(tuple(agent_names()), none_ok=False, listed=False))  # a list: see UNCHECKED
+@given(name=names(tuple(agent_names()), none_ok=False, listed=False))  # a list: in UNCHECKED
 def test_unknown_agent_names_list_the_agents(name: Any) -> None:
     # the positional ``name`` is named "agent" in the message, which lists the valid ones
     _refused(lambda: make_agent(name), "name", name, words=("unknown agent", "valid agents: ", "raw"))
 
 
-#: Keywords that are not checked yet (found by this file): the lead fixes the library, then these pass.
-_NO_EFFECT = (
-    "accepted although it has no effect on this source / detector (KalPoseEnv(dataset=) refuses that)"
-)
+#: The keywords this file found unchecked (accepted silently, or failing inside numpy / torch / a dict
+#: without naming the keyword), now checked by the library: options without effect on the source /
+#: detector refused as ``KalPoseEnv(dataset=)`` refuses its build arguments, ``detector_kwargs`` and
+#: ``score_model`` key by key, ``sequences`` before the cache key, the agents' names and options.
 UNCHECKED = [
     pytest.param(
         build_windows,
         {**TINY, "kitti_root": str(MISSING)},
         "kitti_root",
-        marks=pytest.mark.xfail(strict=True, reason=f"a missing kitti_root {_NO_EFFECT}"),
         id="kitti_root-missing-linear-gaussian",
     ),
     pytest.param(
         build_windows,
         {**TINY, "detections": str(MISSING)},
         "detections",
-        marks=pytest.mark.xfail(strict=True, reason=f"a missing detections folder {_NO_EFFECT}"),
         id="detections-missing-gaussian-detector",
     ),
     pytest.param(
         build_windows,
         {**TINY, "score_threshold": 0.5},
         "score_threshold",
-        marks=pytest.mark.xfail(
-            strict=True, reason=f"score_threshold without the file detector {_NO_EFFECT}"
-        ),
         id="score_threshold-gaussian-detector",
     ),
     pytest.param(
         build_windows,
         {**TINY_SYNTHETIC, "sequences": [0], "n_tracks": 3},
         "n_tracks",
-        marks=pytest.mark.xfail(strict=True, reason=f"n_tracks on the synthetic source {_NO_EFFECT}"),
         id="n_tracks-synthetic",
     ),
     pytest.param(
         build_windows,
         {**TINY_SYNTHETIC, "sequences": [0], "track_length": 30},
         "track_length",
-        marks=pytest.mark.xfail(strict=True, reason=f"track_length on the synthetic source {_NO_EFFECT}"),
         id="track_length-synthetic",
     ),
     pytest.param(
         build_windows,
         {**TINY, "track_length": 2},
         "track_length",
-        marks=pytest.mark.xfail(
-            strict=True,
-            reason="track_length < window: 'no track ... is at least 5 frames long' names neither",
-        ),
         id="track_length-below-window",
     ),
     pytest.param(
@@ -544,16 +534,12 @@ UNCHECKED = [
         build_windows,
         {**TINY, "detector_kwargs": {"foo": 1}},
         "detector_kwargs",
-        marks=pytest.mark.xfail(
-            strict=True, reason="GaussianDetector.__init__() got an unexpected keyword argument 'foo'"
-        ),
         id="detector_kwargs-unknown-key",
     ),
     pytest.param(
         build_windows,
         {**TINY, "detector_kwargs": {"std": "x"}},
         "detector_kwargs",
-        marks=pytest.mark.xfail(strict=True, reason="numpy: could not convert string to float: 'x'"),
         id="detector_kwargs-std-string",
     ),
     pytest.param(
@@ -566,105 +552,110 @@ UNCHECKED = [
             "score_model": {"score_error": NAN},
         },
         "score_model",
-        marks=pytest.mark.xfail(strict=True, reason="a NaN field of score_model is accepted"),
         id="score_model-nan-field",
     ),
     pytest.param(
         build_windows,
         {**TINY_SYNTHETIC, "sequences": [25]},
         "sequences",
-        marks=pytest.mark.xfail(
-            strict=True, reason="'no sequence 25 in the synthetic source' names no keyword"
-        ),
         id="sequences-index-25",
     ),
     pytest.param(
         build_windows,
         {**TINY_SYNTHETIC, "sequences": [-1]},
         "sequences",
-        marks=pytest.mark.xfail(
-            strict=True, reason="'no sequence -1 in the synthetic source' names no keyword"
-        ),
         id="sequences-index-negative",
     ),
     pytest.param(
         build_windows,
         {**TINY_SYNTHETIC, "sequences": [0, 0]},
         "sequences",
-        marks=pytest.mark.xfail(strict=True, reason="'sequence 0 is listed twice' names no keyword"),
         id="sequences-duplicate",
     ),
     pytest.param(
         build_windows,
         {**TINY_SYNTHETIC, "sequences": {0}},
         "sequences",
-        marks=pytest.mark.xfail(
-            strict=True, reason="a set: TypeError unhashable type: 'set' (the cache key)"
-        ),
         id="sequences-set",
     ),
     pytest.param(
         build_windows,
         {**TINY_SYNTHETIC, "sequences": np.array([0.5])},
         "sequences",
-        marks=pytest.mark.xfail(
-            strict=True,
-            reason="a numpy array (which check_sequences takes): TypeError unhashable 'numpy.ndarray'",
-        ),
         id="sequences-numpy-array",
     ),
     pytest.param(
         make_agent,
         {"name": ["raw"]},
         "name",
-        marks=pytest.mark.xfail(strict=True, reason="make_agent(['raw']): TypeError unhashable type: 'list'"),
         id="make_agent-name-list",
     ),
     pytest.param(
         make_agent,
         {"name": "kf-cv", "noise": "foo"},
         "noise",
-        marks=pytest.mark.xfail(
-            strict=True, reason="kf-cv noise='foo': dict() fails, 'dictionary update sequence'"
-        ),
         id="kf-cv-noise-string",
     ),
     pytest.param(
         make_agent,
         {"name": "kf-cv", "noise": 3},
         "noise",
-        marks=pytest.mark.xfail(strict=True, reason="kf-cv noise=3: 'int' object is not iterable"),
         id="kf-cv-noise-int",
     ),
     pytest.param(
         make_agent,
         {"name": "kf-cv", "yaw_order": 3},
         "yaw_order",
-        marks=pytest.mark.xfail(strict=True, reason="'orders must be 0, 1 or 2, got 1, 3' names no keyword"),
         id="kf-cv-yaw_order-3",
     ),
     pytest.param(
         make_agent,
         {"name": "kf-cv-tuned", "scenario": "synthetic-mono", "yaw_order": 3},
         "yaw_order",
-        marks=pytest.mark.xfail(strict=True, reason="yaw_order=3 accepted (the stored fit's settings win)"),
         id="kf-cv-tuned-yaw_order-3",
     ),
     pytest.param(
         make_agent,
         {"name": "kf-cv-tuned", "scenario": "synthetic-mono", "objective": "bogus"},
         "objective",
-        marks=pytest.mark.xfail(
-            strict=True, reason="an unknown objective: a warning, then the generic noise"
-        ),
         id="kf-cv-tuned-objective-unknown",
     ),
     pytest.param(
         make_agent,
         {"name": "rts-robust-tuned", "scenario": "synthetic-mono", "motion": "bogus"},
         "motion",
-        marks=pytest.mark.xfail(strict=True, reason="an unknown motion string is accepted"),
         id="rts-robust-tuned-motion-unknown",
+    ),
+    # checked with the cases above (the same rules), not found unchecked by this file's first run
+    pytest.param(
+        build_windows,
+        {**TINY, "score_model": {"score_error": 1.0}},
+        "score_model",
+        id="score_model-gaussian-detector",
+    ),
+    pytest.param(
+        build_windows,
+        {**TINY_SYNTHETIC, "detector": "mono", "detector_kwargs": {"tail_prob": 2.0}},
+        "detector_kwargs",
+        id="detector_kwargs-mono-out-of-range",
+    ),
+    pytest.param(
+        build_windows,
+        {**TINY, "detector_kwargs": {"std": [0.3, 0.1, 1.0]}},
+        "detector_kwargs",
+        id="detector_kwargs-std-three-values",
+    ),
+    pytest.param(
+        make_agent,
+        {"name": "kf-cv-tuned", "scenario": "synthetic-mono", "yaw_order": 1},
+        "yaw_order",
+        id="kf-cv-tuned-yaw_order-1-stored-fit",
+    ),
+    pytest.param(
+        make_agent,
+        {"name": "kf-cv", "noise": {"q_std": [1.0, 2.0, 3.0]}},
+        "noise",
+        id="kf-cv-noise-three-values",
     ),
 ]
 
@@ -748,11 +739,6 @@ def test_predict_refuses_what_is_not_an_observation(agent: Any, observation: dic
         assert words in str(exc.value), (key, str(exc.value))
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="check_observation takes a dict with 'window' and no 'measurement'; kf-cv-tuned.predict then "
-    "fails with KeyError 'measurement' (raw and rts-cv-tuned estimate from the window)",
-)
 def test_filter_predict_of_a_window_only_observation_names_measurement() -> None:
     obs = {"window": np.zeros((5, 4)), "window_mask": np.ones(5), "step": np.array([1.0])}
     agent = make_agent("kf-cv-tuned", **AGENTS["kf-cv-tuned"])
