@@ -3,7 +3,7 @@
 ``hybrid-rts-noise`` reads the detector's confidence (``ds.score``). The simulated mono detector's
 score is an assumption (:mod:`kalpose_env.simulated_detections`): its logit falls by
 ``score_error`` per unit of relative position error, so it tells the network part of the frame's
-own error. The default ``score_error`` = 5 is calibrated to the real PointRCNN score (issue #25);
+own error. The default ``score_error`` = 4.5 is calibrated to the real PointRCNN score (issue #25);
 the shipped networks were trained under the old default 10 (``old-default``). This script measures
 the assumption against the real detectors and scores and retrains the agent under other score models:
 

@@ -293,15 +293,20 @@ def run_windows(
             inner.smooth(z, valid, c, measured_truncation(z, valid), poses if world else None, sc),
             dtype=np.float64,
         )
-    if stream_direction(agent) == "backward":
-        rev = run_windows(
+    if stream_direction(agent) == "backward":  # the branch runs in reversed time: flip in and out
+        rev = _run_as_fed(
             agent,
             np.ascontiguousarray(meas[:, ::-1]),
             np.ascontiguousarray(detected[:, ::-1]),
             None if poses is None else np.ascontiguousarray(poses[:, ::-1]),
         )
         return np.ascontiguousarray(rev[:, ::-1])
-    if world:
+    return _run_as_fed(agent, meas, detected, poses)
+
+
+def _run_as_fed(agent: Agent, meas: FloatArray, detected: BoolArray, poses: FloatArray | None) -> FloatArray:
+    """The agent on the windows in the time order given (no reversal)."""
+    if isinstance(agent, WorldFrameAgent):
         assert poses is not None
         return np.asarray(_inner_world(agent).estimate_world(meas, detected, poses), dtype=np.float64)
     return np.asarray(agent.estimate_arrays(meas, detected), dtype=np.float64)

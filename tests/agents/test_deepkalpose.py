@@ -130,8 +130,8 @@ def test_factories_load_a_run_directory(ds: Any, tmp_path: Path) -> None:
 
 
 def test_missing_shipped_weights_say_how_to_make_them() -> None:
-    with pytest.raises(CheckpointError, match="kalpose train --scenario nowhere"):
-        make_agent("deepkalpose", scenario="nowhere")
+    with pytest.raises(CheckpointError, match="kalpose train --scenario kitti-file"):
+        make_agent("deepkalpose", scenario="kitti-file")
 
 
 @pytest.mark.parametrize("scenario", ["kitti-mono", "synthetic-mono"])

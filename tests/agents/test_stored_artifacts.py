@@ -39,12 +39,13 @@ def _rl(algo: str) -> Callable[[Path], Any]:
 KINDS: dict[str, tuple[Path, tuple[str, ...], Callable[[Path], Any], str]] = {
     "edlkf": (WEIGHTS_DIR / "synthetic-mono_forward.json", (".safetensors",), load_edlkf, "net"),
     "cob": (WEIGHTS_DIR / "synthetic-mono_cob.json", (".safetensors",), load_cob, "cob"),
-    "sb3": (MODELS_DIR / "ppo-synthetic-mono.json", (".zip",), _rl("ppo"), "ppo-renamed"),
+    # an RL model's name records its algorithm and scenario (a renamed one is refused): copied as is
+    "sb3": (MODELS_DIR / "ppo-synthetic-mono.json", (".zip",), _rl("ppo"), "ppo-synthetic-mono"),
     "torchrl": (
         MODELS_DIR / "torchrl-ppo-synthetic-mono.json",
         (".safetensors",),
         _rl("torchrl-ppo"),
-        "torchrl-ppo-renamed",
+        "torchrl-ppo-synthetic-mono",
     ),
     "kf-fits": (PARAMS_PATH, (), read_params, "fits"),
 }

@@ -265,7 +265,8 @@ def test_smooth_equals_estimate_on_the_windows_of_the_same_tracks(
                 want = est[off + s, np.arange(L) - s]
             else:
                 want = est[off, :L]
-            np.testing.assert_allclose(g, want, rtol=0, atol=1e-9)
+            # the network runs in float32: batches of other sizes round differently (~1e-8 relative)
+            np.testing.assert_allclose(g, want, rtol=1e-6, atol=1e-6)
             checked += L
         off += n_w
     assert off == ds.n_windows and checked > 0.9 * sum(len(t) for t in tracks)
