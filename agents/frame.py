@@ -44,6 +44,10 @@ estimate over the part of the window the observation shows and returns the curre
 estimate (exact, O(T) per step); a DeepKalPose agent runs the branch of the episode's stream
 direction (as :class:`~kalpose_env.env.BidirectionalEpisodes` alternates them).
 
+Its trace (``agent.trace(ds)``, :func:`world_trace`; ``kalpose debug --frame world``) is taken in
+the world frame too: measurement, the filter's internals (:mod:`agents.traces` for a Kalman filter),
+posterior and ground truth there, labelled ``coordinates == "world"``.
+
 Which frame each agent uses by default is :data:`DEFAULT_FRAMES` (measured, see the README);
 ``make_agent(name, frame="world" | "camera")`` overrides it.
 """
@@ -72,6 +76,7 @@ from agents.base import (
 from agents.inputs import check_windows
 from agents.kalman.agent import KalmanAgent
 from agents.kalman.estimate import estimate_poses_world
+from agents.traces import Trace, kalman_internals
 from kalpose_env.ego import (
     FRAMES,
     check_frame,
@@ -240,13 +245,11 @@ class WorldFrameAgent(Agent):
         raise ValueError(f"unknown direction {d!r}; valid: forward, backward")
 
     def trace(self, ds: WindowsDataset, direction: Direction = "forward") -> dict[str, npt.NDArray[Any]]:
-        """:meth:`Agent.trace` in the world frame (:func:`agents.traces.world_trace`): measurement,
+        """:meth:`Agent.trace` in the world frame (:func:`world_trace`): measurement,
         prior, innovation, gain, covariance, posterior and ground truth in the world frame of each
         stream (``coordinates == "world"``), ``posterior_camera`` the camera-frame estimate. A
         dataset without ego motion (every pose the identity) is the camera frame: the full trace of
         the agent run there."""
-        from agents.traces import world_trace
-
         if np.array_equal(ds.T_world_cam, np.broadcast_to(np.eye(4), ds.T_world_cam.shape)):
             inner = self.inner
             if isinstance(inner, KalmanAgent) and inner.world_spec is not None:
@@ -298,6 +301,83 @@ class WorldFrameAgent(Agent):
         return (out[0] if single else out), state
 
 
+def world_trace_arrays(agent: Agent, meas: Any, detected: Any, T_world_cam: Any) -> Trace:
+    """The trace of ``agent`` (a world-frame agent or the agent it wraps) filtering in the world
+    frame, in stream order: ``measurement``, ``detected``, ``posterior`` and the filter's internals
+    in the world frame, ``posterior_camera`` (the camera-frame estimate: what ``agent.estimate``
+    gives), ``T_ref_cam`` (N, T, 4, 4) and ``coordinates`` = ``"world"``.
+
+    The filter internals live in the world frame too, and are returned there: for a Kalman filter
+    or RTS smoother (the default ``kalpose debug`` agent, ``kf-cv-tuned``, is one) those of
+    :func:`agents.traces.kalman_internals` with the noise it runs with there (the world fit
+    ``SCENARIO@world`` when it has one) and R moved into the world by the camera's rotation; the
+    posterior is the estimate in the world frame, ``posterior_camera`` the same moved back. An
+    agent that is not a Kalman filter shows what its own ``trace_arrays`` gives on the moved
+    measurements (an EDLKF: its learned prior and gain there); one with its own world-frame model
+    (the robust smoothers) shows its posterior only. The measurement is moved into the same frame,
+    so every column of one table is in one frame."""
+    inner = agent.inner if isinstance(agent, WorldFrameAgent) else agent
+    z, valid = check_windows(meas, detected)
+    T = np.asarray(T_world_cam, dtype=np.float64)
+    if T.shape != (*z.shape[:2], 4, 4):
+        raise ValueError(f"T_world_cam must have shape {(*z.shape[:2], 4, 4)}, got {T.shape}")
+    T_ref = relative_to_first(T)
+    zw = np.where(valid[..., None], poses_to_world(z, T_ref), 0.0)
+    post_cam = world_estimate(inner, z, valid, T)
+    tr: Trace = {}
+    if isinstance(inner, KalmanAgent):
+        spec = inner.world_spec if inner.world_spec is not None else inner.spec
+        tr.update(kalman_internals(spec, zw, valid, smoother=inner.smoother, T_filter_cam=T_ref))
+    elif getattr(inner, "estimate_world_frame", None) is None and not callable(
+        getattr(inner, "debug_branches", None)
+    ):  # an agent that simply sees the moved measurements: its own internals there
+        own = inner.trace_arrays(zw, valid)
+        tr.update({k: v for k, v in own.items() if k not in ("measurement", "detected", "posterior")})
+    tr.update(
+        {
+            "measurement": np.where(valid[..., None], zw, np.nan),
+            "detected": valid,
+            "posterior": poses_to_world(post_cam, T_ref),
+            "posterior_camera": post_cam,
+            "T_ref_cam": T_ref,
+            "coordinates": np.array("world"),
+        }
+    )
+    return tr
+
+
+def world_trace(agent: Agent, ds: WindowsDataset, direction: Direction = "forward") -> Trace:
+    """:func:`world_trace_arrays` on a dataset's windows (their ``T_world_cam``), in the stream
+    order of ``direction`` (step 0 of ``backward`` is the last frame, and the world is the camera
+    frame of that frame), plus ``gt`` (in the world frame, as every pose column), ``error``
+    (camera-frame posterior − camera-frame gt, yaw wrapped) and ``frame`` (T,) (forward-time index
+    of each step). The error is the camera-frame one (what the metrics score); its translation
+    norm and yaw are the same in either frame (a rigid move)."""
+    from kalpose_env.metrics import pose_errors
+
+    if direction not in ("forward", "backward"):
+        raise ValueError(f"unknown direction {direction!r}; valid: forward, backward")
+    order = np.arange(ds.window) if direction == "forward" else np.arange(ds.window)[::-1]
+    tr = world_trace_arrays(
+        agent,
+        np.ascontiguousarray(ds.meas[:, order]),
+        np.ascontiguousarray(ds.detected[:, order]),
+        np.ascontiguousarray(ds.T_world_cam[:, order]),
+    )
+    inner: Any = getattr(agent, "inner", agent)
+    by_dataset = getattr(inner, "estimate_world_dataset", None)
+    if by_dataset is not None:  # needs the dataset (rts-oracle)
+        post = np.asarray(by_dataset(ds, direction), dtype=np.float64)[:, order]
+        tr["posterior_camera"] = post
+        tr["posterior"] = poses_to_world(post, tr["T_ref_cam"])
+    gt = np.asarray(ds.gt[:, order], dtype=np.float64)
+    tr["gt"] = poses_to_world(gt, tr["T_ref_cam"])
+    tr["gt_camera"] = gt
+    tr["error"] = pose_errors(tr["posterior_camera"], gt)
+    tr["frame"] = order
+    return tr
+
+
 def in_frame(agent: Agent, frame: str) -> Agent:
     """``agent`` running in ``frame`` (:data:`~kalpose_env.ego.FRAMES`): wrapped for ``"world"``,
     unwrapped for ``"camera"``."""
@@ -313,4 +393,13 @@ def _make_agent_hook(agent: Agent, frame: str | None) -> Agent:
 
 set_frame_hook(_make_agent_hook)
 
-__all__ = ["DEFAULT_FRAMES", "FRAMES", "WorldFrameAgent", "default_frame", "in_frame", "world_estimate"]
+__all__ = [
+    "DEFAULT_FRAMES",
+    "FRAMES",
+    "WorldFrameAgent",
+    "default_frame",
+    "in_frame",
+    "world_estimate",
+    "world_trace",
+    "world_trace_arrays",
+]

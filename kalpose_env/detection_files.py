@@ -11,6 +11,8 @@ A tool that refines detections must hand back the *same* file with only the refi
 requested types and the line each row came from, and :meth:`ResultFile.with_poses` replaces the
 characters of x, y, z, rotation_y and alpha of chosen rows, leaving every other character of the
 file — the other fields, the separators, other types' lines, blank lines — as it was.
+:func:`sequence_files` (the ``NNNN.txt`` files of a directory) is defined in
+:mod:`kalpose_env.result_names` and re-exported here.
 
 Observation angle (KITTI object devkit ``readme.txt``; checked on ``label_02`` and on PointRCNN's
 files, which agree to their printed precision)::
@@ -23,9 +25,6 @@ survives a write/read round trip to 5e-7.
 
 from __future__ import annotations
 
-import errno
-import logging
-import os
 import re
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
@@ -39,7 +38,10 @@ from kalpose_env.atomic import atomic_write_bytes
 from kalpose_env.geometry import POSE_DIM, YAW, Z, wrap_angle
 from kalpose_env.kitti import CAR, KittiFormatError, KittiObjects, parse_kitti_file
 
-logger = logging.getLogger(__name__)
+# the file-name listing lives below kitti.py (whose FileDetector uses it); re-exported here
+from kalpose_env.result_names import LOOKS_LIKE_RESULT as LOOKS_LIKE_RESULT
+from kalpose_env.result_names import SEQUENCE_FILE as SEQUENCE_FILE
+from kalpose_env.result_names import sequence_files as sequence_files
 
 FloatArray = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int64]
@@ -55,8 +57,6 @@ POSE_FIELDS: Final[tuple[int, int, int, int]] = (13, 14, 15, 16)
 SCORE_FIELD: Final[int] = 17
 #: Decimals of the values this module writes.
 POSE_DECIMALS: Final[int] = 6
-#: File names of per-sequence result files.
-SEQUENCE_FILE: Final[re.Pattern[str]] = re.compile(r"\d{4}\.txt")
 _TOKEN = re.compile(r"\S+")
 _ENCODING = "utf-8"
 _ERRORS = "surrogateescape"  # undecodable bytes survive the round trip
@@ -180,50 +180,3 @@ def format_result_lines(obj: KittiObjects) -> str:
         fields = [str(int(obj.frame[i])), str(int(obj.track_id[i])), str(names[i]), trunc, occ]
         lines.append(" ".join(fields + [_num(float(v)) for v in nums]) + "\n")
     return "".join(lines)
-
-
-#: A name that looks like a result file but is not ``NNNN.txt`` (``6.txt``, ``00006.txt``, ``0006.TXT``).
-LOOKS_LIKE_RESULT: Final[re.Pattern[str]] = re.compile(r"\d+\.txt", re.IGNORECASE)
-
-
-def sequence_files(directory: str | Path, strict: bool = True) -> dict[int, Path]:
-    """The per-sequence result files ``NNNN.txt`` of a directory, by sequence number.
-
-    Nothing is skipped without a word: a file that looks like a result file but is not named
-    ``NNNN.txt`` (``6.txt``, ``00006.txt``, ``0006.TXT``), a broken symbolic link and a symlink loop
-    are errors naming them (``strict=False``: one warning each, and they are left out). Other
-    names (``README.md``, ``notes.txt``) are not result files and are ignored.
-
-    Raises:
-        FileNotFoundError: the directory does not exist; a broken link or a symlink loop.
-        ValueError: a misnamed result file.
-    """
-    d = Path(directory)
-    if not d.is_dir():
-        raise FileNotFoundError(f"detections directory not found: {d}")
-    out: dict[int, Path] = {}
-    problems: list[tuple[type[Exception], str]] = []
-    for f in sorted(d.iterdir()):
-        if f.is_symlink():
-            try:
-                f.stat()
-            except OSError as exc:  # ELOOP: a loop; ENOENT: the target is gone
-                what = "a symlink loop" if exc.errno == errno.ELOOP else "a broken link"
-                problems.append((FileNotFoundError, f"{f} is {what} (to {os.readlink(f)})"))
-                continue
-        if SEQUENCE_FILE.fullmatch(f.name):
-            if f.is_file():
-                out[int(f.stem)] = f
-            else:
-                problems.append((ValueError, f"{f} is not a file"))
-        elif LOOKS_LIKE_RESULT.fullmatch(f.name):
-            problems.append(
-                (ValueError, f"{f} looks like a result file but is not named NNNN.txt (four digits)")
-            )
-    if problems and strict:
-        kind = problems[0][0]
-        lines = "; ".join(text for _, text in problems)
-        raise kind(f"detections directory {d}: {lines}; rename, remove or fix these (or pass strict=False)")
-    for _, text in problems:
-        logger.warning("%s: left out", text)
-    return out

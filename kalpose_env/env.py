@@ -1,4 +1,12 @@
-"""``KalPose-v0``: one window of noisy vehicle detections per episode, scored against ground truth."""
+"""``KalPose-v0``: one window of noisy vehicle detections per episode, scored against ground truth.
+
+Why this file is long: :class:`KalPoseEnv`'s docstring is the environment's whole documentation in
+Gymnasium's layout (description, action and observation spaces, rewards, starting state, episode
+end, vector envs, arguments: about 165 lines), and its constructor checks every keyword before any
+work; the two wrappers (:class:`BidirectionalEpisodes`, :class:`StepTrace`) are short and are kept
+with the env they wrap. Splitting the class would move its documentation away from the code it
+documents.
+"""
 
 from __future__ import annotations
 

@@ -42,6 +42,7 @@ import numpy.typing as npt
 from scipy.optimize import linear_sum_assignment
 
 from kalpose_env.geometry import KITTI_FX, POSE_DIM
+from kalpose_env.result_names import sequence_files
 from kalpose_env.tracks import Track, split_at_gaps
 
 FloatArray = npt.NDArray[np.float64]
@@ -379,8 +380,6 @@ class FileDetector:
             raise ValueError(f"min_recall must be in [0, 1], got {min_recall}")
         if not directory.is_dir():
             raise FileNotFoundError(f"detections directory not found: {directory}")
-        from kalpose_env.detection_files import sequence_files  # (imports this module)
-
         # misnamed result files, broken links and symlink loops are errors naming them
         if not sequence_files(directory):
             raise FileNotFoundError(

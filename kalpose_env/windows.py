@@ -26,6 +26,11 @@ Arrays (N windows, T frames):
 
 The named scenarios and their splits live in :mod:`kalpose_env.scenarios`;
 :func:`scenario_windows` builds a scenario's windows from them.
+
+Why this file is long: :func:`build_windows` is the one entry point of every caller (env, trainer,
+evaluation), and its keyword checks live beside it (:data:`BUILD_OPTIONS`, type and range checks,
+options refused where they would have no effect: about 180 lines), so that what it accepts is read
+next to what it does; the dataset class, the window cutting and the builder are one data path.
 """
 
 from __future__ import annotations

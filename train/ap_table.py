@@ -43,7 +43,7 @@ from kalpose_env.linking import LINK_PRESETS
 from kalpose_env.paths import kitti_root
 from kalpose_env.scenarios import SCENARIOS, scenario_detections, scenario_sequences
 from kalpose_env.simulated_detections import write_mono_detections
-from train.report import pick_train_seeds
+from train.seeds import pick_train_seeds
 from train.smooth import SmoothSettings, smooth_directory
 
 logger = logging.getLogger(__name__)

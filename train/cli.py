@@ -428,7 +428,7 @@ def build_parser() -> argparse.ArgumentParser:
     from train.ap_cli import add_ap_parser
     from train.detect_cli import add_detect_parser
     from train.fit_cli import add_fit_parser
-    from train.smooth import add_smooth_parser
+    from train.smooth_cli import add_smooth_parser
 
     add_detect_parser(sub)
     add_fit_parser(sub)

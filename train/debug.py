@@ -28,7 +28,7 @@ from rich.table import Table
 
 from agents import make_agent
 from agents.base import Agent
-from agents.traces import world_trace
+from agents.frame import world_trace
 from kalpose_env.cob import CobFn, end_depths
 from kalpose_env.geometry import TRANSLATION, YAW, X, Z
 from kalpose_env.windows import WindowsDataset
@@ -39,7 +39,7 @@ Trace = dict[str, npt.NDArray[Any]]
 def branch_traces(agent: Agent, ds: WindowsDataset) -> tuple[Trace, Trace, CobFn]:
     """Traces of the forward and backward branch (stream order) of a bidirectional agent and the
     COB that combines them; ValueError for an agent without ``debug_branches``. A world-frame
-    agent's branches run in the world frame of their own stream (:func:`agents.traces.world_trace`:
+    agent's branches run in the world frame of their own stream (:func:`agents.frame.world_trace`:
     forward anchored at the first frame, backward at the last), as its estimate does."""
     branches = getattr(agent, "debug_branches", None)
     if not callable(branches):
@@ -57,7 +57,7 @@ def camera_posterior(tr: Trace) -> npt.NDArray[np.float64]:
 
 
 def trace_frame(tr: Trace) -> str:
-    """``"world"`` for a world-frame trace (:mod:`agents.traces`), else ``"camera"``."""
+    """``"world"`` for a world-frame trace (:func:`agents.frame.world_trace`), else ``"camera"``."""
     return str(tr["coordinates"]) if "coordinates" in tr else "camera"
 
 
@@ -143,7 +143,7 @@ def debug_window(
     ``frame``: ``"camera"`` or ``"world"`` (``make_agent(frame=...)``; None: the agent's default,
     ``world`` for ``kf-cv-tuned``). In the world frame every pose column of a trace — measurement,
     prior, innovation, posterior, ground truth — and the gain and covariance are world-frame
-    (:mod:`agents.traces`; ``coordinates == "world"``); ``estimate`` and the errors stay in the
+    (:func:`agents.frame.world_trace`; ``coordinates == "world"``); ``estimate`` and the errors stay in the
     camera frame (what is scored).
 
     Returns ``branches`` (name → trace in that branch's stream order), ``estimate`` (1, T, 4) in

@@ -17,11 +17,17 @@ Writes ``DIR/results.json`` and ``DIR/results.md`` (and PNG figures) with:
   estimated pose with the true box size; yaw < π/18 and translation < 5 %), beside ARED, and the
   change of the hit rate against each RL agent's starting point (:func:`start_of`). A table of its
   own per protocol, after Table 2: the other tables are unchanged.
+
+Why this file is long: it is one report, about twenty small functions — a function per table or
+section, most of 10 to 50 lines — that share the ranking, cell and note helpers (best **bold**, second
+underlined, the score-reader mark) and are assembled by :func:`format_report`; running and scoring
+the agents (:func:`run_agents`, :func:`score_runs`) and the figures sit beside them so that one
+module owns what ``results.json`` and ``results.md`` hold. Split by table, every piece would import
+the same helpers and the format of the report would be spread over several files.
 """
 
 from __future__ import annotations
 
-import logging
 import math
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
@@ -35,8 +41,7 @@ from agents import agent_names, make_agent
 from kalpose_env.atomic import atomic_write_json, atomic_write_text
 from kalpose_env.metrics import HIT_KEYS, PROTOCOLS, evaluate
 from kalpose_env.windows import WindowsDataset
-
-logger = logging.getLogger(__name__)
+from train.seeds import pick_train_seeds
 
 FloatArray = npt.NDArray[np.float64]
 HEADLINE_KEYS = ("ared_pct", "acc_pi6_pct", "acc_pi18_pct", "mederr_deg", "mse_db")
@@ -107,32 +112,6 @@ def check_trained_window(agent: Any, window: int, option: str = "--window") -> N
             f"{option} is {window}: pass {option} {trained}, or train it for T = {window} "
             f"(kalpose train --window {window})"
         )
-
-
-def pick_train_seeds(name: str, requested: Sequence[int], available: Sequence[int]) -> list[int]:
-    """The training seeds of ``requested`` that agent ``name`` has (``available``), in order.
-
-    None of them: an error naming both (``--train-seeds 7`` used to score seed 0 silently); some
-    missing: one log line naming the ones left out.
-
-    Raises:
-        ValueError: no requested seed is available.
-    """
-    chosen = [s for s in requested if s in available]
-    if not chosen:
-        raise ValueError(
-            f"{name}: no training seed of --train-seeds {','.join(map(str, requested))} is shipped "
-            f"(it has {','.join(map(str, available))}); pass those, or --weights RUN for a run of your own"
-        )
-    missing = [s for s in requested if s not in available]
-    if missing:
-        logger.info(
-            "%s: training seed(s) %s not shipped; scoring %s",
-            name,
-            ",".join(map(str, missing)),
-            ",".join(map(str, chosen)),
-        )
-    return chosen
 
 
 def run_agents(

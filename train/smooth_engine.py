@@ -387,8 +387,8 @@ def smooth_with_engine(
     kwargs: dict[str, Any],
     settings: SmoothSettings,
 ) -> SmoothStats:
-    """``kalpose smooth`` on the engine and jobs of ``ns`` (``agent`` made by ``run_smooth`` from
-    ``ns.agent``, ``frame`` and ``kwargs``)."""
+    """``kalpose smooth`` on the engine and jobs of ``ns`` (``agent`` made by
+    :func:`train.smooth_cli.run_smooth` from ``ns.agent``, ``frame`` and ``kwargs``)."""
     spec = AgentSpec(ns.agent, frame, dict(kwargs))
     world = isinstance(agent, WorldFrameAgent)
     tasks = plan_tasks(ns.detections, ns.out, ns.sequences, world, ns.ego_poses)

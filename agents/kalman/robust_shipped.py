@@ -13,21 +13,19 @@ Exactness: JSON stores every float64 by its shortest ``repr``, which reads back 
 agent built from a shipped fit gives byte-identical output to one built from a fresh fit — as long
 as the fitting code has not changed since the file was made. ``tests/agents/test_robust_shipped.py``
 checks the round trip, and (slow) that a fresh fit of one shipped entry equals the stored one;
-after an edit of the fitting code, remake the file::
+after an edit of the fitting code, remake the file (:mod:`agents.kalman.robust_ship_build`)::
 
-    python -m agents.kalman.robust_shipped          # refits every entry below (a few CPU-minutes)
+    python -m agents.kalman.robust_ship_build       # refits every entry below (a few CPU-minutes)
 
 ``KALPOSE_SHIPPED_FITS=off`` ignores the file (every fit is made or read from the disk cache).
 """
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
 import logging
 import os
-from collections.abc import Sequence
 from pathlib import Path
 from typing import Any, Final
 
@@ -36,7 +34,6 @@ import numpy as np
 from agents.kalman.models import KFNoise
 from agents.kalman.robust import TailModel
 from agents.kalman.robust_model import RobustModel, RobustSwitches
-from kalpose_env.atomic import atomic_write_text
 
 LOG = logging.getLogger(__name__)
 
@@ -46,9 +43,10 @@ SHIPPED_PATH: Final = Path(__file__).resolve().parents[1] / "params" / "robust_f
 SHIPPED_ENV: Final = "KALPOSE_SHIPPED_FITS"
 FORMAT: Final = 1
 
-#: What :func:`main` ships by default: (agent, scenario, frame) as the demo and the documented
-#: ``smooth`` commands make them (``hybrid-rts`` runs on its base's fit: the same data key as
-#: ``rts-robust-tuned`` of its scenario and frame, so it needs no entry of its own).
+#: What :mod:`agents.kalman.robust_ship_build` ships by default: (agent, scenario, frame) as the
+#: demo and the documented ``smooth`` commands make them (``hybrid-rts`` runs on its base's fit:
+#: the same data key as ``rts-robust-tuned`` of its scenario and frame, so it needs no entry of
+#: its own).
 DEFAULT_ENTRIES: Final[tuple[tuple[str, str, str], ...]] = (
     ("rts-robust-tuned", "synthetic-mono", "world"),
     ("rts-robust-tuned", "kitti-pointrcnn", "camera"),
@@ -56,7 +54,7 @@ DEFAULT_ENTRIES: Final[tuple[tuple[str, str, str], ...]] = (
 )
 
 _LOADED: dict[str, dict[str, Any]] | None = None
-#: Fits requested in this process (data key -> model), what :func:`main` writes.
+#: Fits requested in this process (data key -> model), what the builder writes.
 _SEEN: dict[str, RobustModel] = {}
 
 
@@ -139,69 +137,5 @@ def shipped_fit(key: str) -> RobustModel | None:
 
 
 def record(key: str, model: RobustModel) -> None:
-    """Note a fit made or read in this process (what :func:`main` ships)."""
+    """Note a fit made or read in this process (what :mod:`agents.kalman.robust_ship_build` ships)."""
     _SEEN[key] = model
-
-
-def ship(entries: Sequence[tuple[str, str, str]], path: Path = SHIPPED_PATH) -> dict[str, str]:
-    """Fit (never read from the shipped file) every ``(agent, scenario, frame)`` as ``make_agent``
-    makes it and write the fits to ``path`` atomically; returns data key -> label."""
-    from agents import make_agent
-
-    # the fits are recorded by the imported module (under ``python -m`` this one is ``__main__``)
-    from agents.kalman import robust_shipped as this
-    from agents.kalman.robust_agent import RobustAgent
-
-    seen = this._SEEN
-    os.environ[SHIPPED_ENV] = "off"
-    fits: dict[str, Any] = {}
-    labels: dict[str, str] = {}
-    for agent_name, scenario, frame in entries:
-        seen.clear()
-        agent = make_agent(agent_name, scenario=scenario, frame=frame)
-        robust: Any = agent
-        while not isinstance(robust, RobustAgent):  # a frame wrapper's inner, a hybrid's base
-            nxt = getattr(robust, "inner", None) or getattr(robust, "base", None)
-            if nxt is None:
-                raise ValueError(f"{agent_name} has no robust smoother to ship")
-            robust = nxt
-        _ = robust.world_model if frame == "world" else robust.model
-        for key, model in seen.items():
-            label = f"{agent_name} {scenario} {frame}"
-            fits[key] = {"label": label, "model": model_to_dict(model)}
-            labels[key] = label
-            LOG.info("shipping %s under %s", label, key[:12])
-    doc = {
-        "format": FORMAT,
-        "made_by": "python -m agents.kalman.robust_shipped",
-        "fits": dict(sorted(fits.items())),
-    }
-    atomic_write_text(path, json.dumps(doc, indent=1, allow_nan=False) + "\n")
-    return labels
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    p = argparse.ArgumentParser(
-        prog="python -m agents.kalman.robust_shipped",
-        description="Refit and ship the robust fits of agents/params/robust_fits.json.",
-    )
-    p.add_argument(
-        "--entries",
-        default=",".join(f"{a}:{s}:{f}" for a, s, f in DEFAULT_ENTRIES),
-        help="comma-separated agent:scenario:frame (default: %(default)s)",
-    )
-    ns = p.parse_args(argv)
-    entries = []
-    for item in ns.entries.split(","):
-        parts = item.split(":")
-        if len(parts) != 3:
-            p.error(f"--entries: {item!r} is not agent:scenario:frame")
-        entries.append((parts[0], parts[1], parts[2]))
-    logging.basicConfig(level=logging.INFO, format="%(message)s")
-    labels = ship(entries)
-    print(f"wrote {len(labels)} fits to {SHIPPED_PATH}")
-    return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())

@@ -22,18 +22,15 @@ not.
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import TYPE_CHECKING, Any, Final
+from typing import Any, Final, Protocol
 
 import numpy as np
 import numpy.typing as npt
 
 from agents.selffit.data import FitData, fit_data
-from agents.selffit.likelihood import as_tensors, axis_innovations, pack
+from agents.selffit.likelihood import AxisParams, as_tensors, axis_innovations, pack
 from kalpose_env.geometry import POSE_DIM, POSE_FIELDS
 from kalpose_env.linking import LinkedTrack
-
-if TYPE_CHECKING:
-    from agents.selffit.fit import SelfFit
 
 FloatArray = npt.NDArray[np.float64]
 #: Depth-bin edges (m) of the innovation scales.
@@ -46,6 +43,18 @@ MIN_FRAMES: Final[int] = 50
 #: Absolute miss-rate difference that is a mismatch.
 MISS_DELTA: Final[float] = 0.15
 _QUANTILES: Final[tuple[float, ...]] = (5.0, 25.0, 50.0, 75.0, 95.0)
+
+
+class FittedNoise(Protocol):
+    """What the fingerprint reads of a fit (a :class:`~agents.selffit.fit.SelfFit`, which makes its
+    fingerprint with this module): the white-noise model whose filter gives the innovations and
+    the fingerprint stored with it."""
+
+    @property
+    def plain(self) -> AxisParams: ...
+
+    @property
+    def fingerprint(self) -> dict[str, Any]: ...
 
 
 def _bin_label(i: int) -> str:
@@ -64,7 +73,7 @@ def miss_pattern(detected: Sequence[npt.NDArray[np.bool_]]) -> tuple[float, floa
     return missed / max(frames, 1), missed / max(runs, 1)
 
 
-def fingerprint(fit: SelfFit, data: FitData) -> dict[str, Any]:
+def fingerprint(fit: FittedNoise, data: FitData) -> dict[str, Any]:
     """The statistics of the module docstring of ``data`` under ``fit``'s white-noise filter."""
     z, v, d = as_tensors(data.z, data.valid, data.depth)
     y, _, m = axis_innovations(pack(fit.plain), z, v, d, ar=False)
@@ -95,7 +104,7 @@ def fingerprint(fit: SelfFit, data: FitData) -> dict[str, Any]:
 
 
 def check_fingerprint(
-    fit: SelfFit, tracks: Sequence[LinkedTrack] | FitData, scores: FloatArray | None = None
+    fit: FittedNoise, tracks: Sequence[LinkedTrack] | FitData, scores: FloatArray | None = None
 ) -> list[str]:
     """Warnings (empty: the files look like the fit's) for linked ``tracks`` (or prepared
     :class:`FitData`) against the fit's fingerprint (module docstring)."""

@@ -62,6 +62,7 @@ from agents.kalman.robust import TailModel
 from agents.kalman.robust_model import RobustModel, RobustSwitches, estimate_robust
 from agents.kalman.tail_hmm import fit_tail_chain
 from agents.selffit.data import FitData
+from agents.selffit.fingerprint import fingerprint
 from agents.selffit.likelihood import (
     RHO_MAX,
     STD_FLOOR,
@@ -316,8 +317,6 @@ def self_fit(
     tail: bool = True,
 ) -> SelfFit:
     """Fit every parameter of the module docstring on ``data`` (no labels)."""
-    from agents.selffit.fingerprint import fingerprint
-
     t0 = time.perf_counter()
     p, ll = ml_fit(data, ar=True, maxiter=maxiter)
     pw, llw = ml_fit(data, ar=False, init=replace(p, rho=np.zeros(POSE_DIM)), maxiter=maxiter)
