@@ -103,7 +103,9 @@ def link_directory(
     if sequences is not None:
         missing = [int(s) for s in sequences if int(s) not in files]
         if missing:
-            raise FileNotFoundError(f"no result file for sequence(s) {missing} in {d}")
+            raise FileNotFoundError(
+                f"no result file for sequence(s) {', '.join(f'{q:04d}' for q in missing)} in {d}"
+            )
         files = {int(s): files[int(s)] for s in sequences}
     settings = LINK_PRESETS[link] if isinstance(link, str) else link
     tracks: list[LinkedTrack] = []

@@ -19,6 +19,7 @@ from __future__ import annotations
 import json
 from dataclasses import replace
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -105,27 +106,34 @@ def _yaw_only(z: np.ndarray) -> FitData:
 
 
 def test_white_noise_fit_equals_pykalman_em() -> None:
-    """A random walk (the yaw axis) in white noise: our exact-gradient ML equals pykalman's EM
-    (both maximise the same likelihood; EM's diffuse start costs it nothing in q, r)."""
+    """A random walk (the yaw axis) in white noise: our exact-gradient ML is EM's fixed point
+    (pykalman's EM started there stays there) and no worse in pykalman's own log-likelihood than
+    EM run from a generic start (both maximise the same likelihood; EM's diffuse start costs it
+    nothing in q, r)."""
     rng = np.random.default_rng(0)
     t, q, r = 400, 0.05, 0.1
     z = np.cumsum(rng.normal(0, q, t)) + 1.0 + rng.normal(0, r, t)
     p, _ = ml_fit(_yaw_only(z), ar=False, maxiter=100)
-    kf = pykalman.KalmanFilter(
-        transition_matrices=[[1.0]],
-        observation_matrices=[[1.0]],
-        transition_covariance=[[0.01]],
-        observation_covariance=[[0.01]],
-        initial_state_mean=[0.0],
-        initial_state_covariance=[[lik.DIFFUSE]],
-    )
-    kf = kf.em(z[:, None], n_iter=2000, em_vars=["transition_covariance", "observation_covariance"])
-    q_em = float(np.sqrt(kf.transition_covariance[0, 0]))
-    r_em = float(np.sqrt(kf.observation_covariance[0, 0]))
-    assert p.q[YAW] == pytest.approx(q_em, rel=0.02)
-    assert p.s[YAW] == pytest.approx(r_em, rel=0.02)
-    # and both near the truth (400 frames)
-    assert q_em == pytest.approx(q, rel=0.3) and r_em == pytest.approx(r, rel=0.2)
+
+    def kf(q0: float, r0: float) -> Any:
+        return pykalman.KalmanFilter(
+            transition_matrices=[[1.0]],
+            observation_matrices=[[1.0]],
+            transition_covariance=[[q0**2]],
+            observation_covariance=[[r0**2]],
+            initial_state_mean=[0.0],
+            initial_state_covariance=[[lik.DIFFUSE]],
+        )
+
+    em_vars = ["transition_covariance", "observation_covariance"]
+    ours = kf(float(p.q[YAW]), float(p.s[YAW]))
+    stay = kf(float(p.q[YAW]), float(p.s[YAW])).em(z[:, None], n_iter=20, em_vars=em_vars)
+    assert np.sqrt(stay.transition_covariance[0, 0]) == pytest.approx(p.q[YAW], rel=0.01)
+    assert np.sqrt(stay.observation_covariance[0, 0]) == pytest.approx(p.s[YAW], rel=0.01)
+    far = kf(0.1, 0.1).em(z[:, None], n_iter=100, em_vars=em_vars)
+    assert ours.loglikelihood(z[:, None]) >= far.loglikelihood(z[:, None]) - 1e-6
+    # and ours near the truth (400 frames)
+    assert p.q[YAW] == pytest.approx(q, rel=0.3) and p.s[YAW] == pytest.approx(r, rel=0.2)
 
 
 @pytest.mark.parametrize(("rho", "white"), [(0.0, 1.0), (0.7, 0.3)])

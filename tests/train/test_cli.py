@@ -20,7 +20,7 @@ def test_compare_writes_schema(tmp_path: Path, capsys: pytest.CaptureFixture[str
     printed = capsys.readouterr().out
     assert "| raw |" in printed and "ARED %" in printed
     res = json.loads(out.read_text())
-    assert set(res) == {"scenario", "protocol", "split", "n_windows", "agents"}
+    assert set(res) == {"scenario", "protocol", "split", "n_windows", "detector_seeds", "intervals", "agents"}
     assert res["scenario"] == "linear-gaussian" and res["n_windows"] == 50
     raw = res["agents"]["raw"]
     for key in METRIC_KEYS:
