@@ -41,7 +41,13 @@ from kalpose_env.geometry import Z
 from kalpose_env.kitti_ap import DIFFICULTIES, PROTOCOLS, evaluate_kitti_ap
 from kalpose_env.linking import LINK_PRESETS
 from kalpose_env.paths import kitti_root
-from kalpose_env.scenarios import SCENARIOS, scenario_detections, scenario_sequences
+from kalpose_env.scenarios import (
+    SCENARIOS,
+    TEST_SPLIT,
+    locked_test_build,
+    scenario_detections,
+    scenario_sequences,
+)
 from kalpose_env.simulated_detections import write_mono_detections
 from train.seeds import pick_train_seeds
 from train.smooth import SmoothSettings, smooth_directory
@@ -78,8 +84,12 @@ def _raw_detections(args: Any, out_dir: Path, sequences: list[int]) -> tuple[Pat
     sc = SCENARIOS[args.scenario]
     if sc.detector == "mono":
         d = out_dir / "detections" / "raw"
-        write_mono_detections(d, kitti_root(args.kitti_root), sequences, seed=args.seed)
-        return d, f"simulated mono detector (seed {args.seed}, `kalpose detect`)", sequences
+        seed, what = args.seed, f"seed {args.seed}"
+        if args.split == TEST_SPLIT:  # the locked test's own noise draw, not the subval draw tuned on
+            seed = locked_test_build(args.scenario, args.seed)[2]
+            what = f"the locked test draw, detector seed {seed}"
+        write_mono_detections(d, kitti_root(args.kitti_root), sequences, seed=seed)
+        return d, f"simulated mono detector ({what}, `kalpose detect`)", sequences
     det_dir = scenario_detections(args.scenario, args.detections)
     if sc.detector != "file" or det_dir is None:
         raise ValueError(f"Table 1 needs KITTI result files for scenario {args.scenario!r}")
@@ -168,6 +178,9 @@ def ap_results(
             }
         entry["seconds"] = time.perf_counter() - t0
         agents[name] = entry
+    if agents and "raw" not in agents:  # the labels' counts (whatever the detections): from the raw files
+        gt = evaluate_kitti_ap(root, raw_dir, sequences)
+        n_images, n_gt = gt.n_images, list(gt.n_gt)
     return {
         "detections": what,
         "link": preset,

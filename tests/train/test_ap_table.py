@@ -105,3 +105,21 @@ def test_table1_refuses_files_for_no_evaluated_sequence(tmp_path: Path) -> None:
     args = CompareArgs(scenario="kitti-file", agents=("raw",), detections=str(POINTRCNN), split="subval")
     with pytest.raises(FileNotFoundError, match="no result file in"):
         run_full_report(args, tmp_path, figures=False)
+
+
+def test_table1_on_the_locked_test_scores_the_test_draw(kitti_root: Path, tmp_path: Path) -> None:
+    """``--split test``: the raw files are the locked test's fresh noise draw (not the subval draw
+    that fits were tuned on), and the label counts are there without a raw row."""
+    from kalpose_env.scenarios import locked_test_build
+    from train.ap_table import ap_results
+
+    seqs = (4,)
+    args = CompareArgs(scenario="kitti-mono", agents=("rts-cv-tuned",), sequences=seqs, split="test")
+    ap = ap_results(args, {"scenario": "kitti-mono"}, tmp_path / "a")
+    test_seed = locked_test_build("kitti-mono", 0)[2]
+    assert f"detector seed {test_seed}" in ap["detections"]
+    write_mono_detections(tmp_path / "det", kitti_root, seqs, seed=test_seed)
+    for p in (tmp_path / "det").iterdir():
+        assert (tmp_path / "a" / "detections" / "raw" / p.name).read_bytes() == p.read_bytes()
+    gt = evaluate_kitti_ap(kitti_root, tmp_path / "det", seqs)
+    assert ap["n_images"] == gt.n_images > 0 and ap["n_gt"] == list(gt.n_gt)
