@@ -24,8 +24,9 @@ from kalpose_env.windows import scenario_windows
 from train.evaluate import CompareArgs, draw_seeds, run_compare
 
 ROOT = Path(__file__).resolve().parents[2]
-#: The evaluation path: the only code under agents/ and train/ that may name the test split.
-EVALUATION = {"train/evaluate.py", "train/report.py", "train/cli.py"}
+#: The evaluation path (compare, its report and its Table 1): the only code under agents/ and train/ that may
+#: name the test split.
+EVALUATION = {"train/evaluate.py", "train/report.py", "train/cli.py", "train/ap_table.py"}
 
 
 def test_kitti_test_is_a_fresh_noise_draw_of_the_subval_tracks() -> None:
