@@ -80,6 +80,10 @@ def test_train_then_score_with_weights(tmp_path: Path, capsys: pytest.CaptureFix
         "2",
         "--draws",
         "2",
+        "--hidden",  # a small network and large batches: the test checks the plumbing, not the gain
+        "8",
+        "--batch-size",
+        "1024",
         "--out",
         str(out),
     ]
