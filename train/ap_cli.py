@@ -94,14 +94,37 @@ def empty_detection_files(detections: Path, sequences: Sequence[int] | None) -> 
     return [str(f) for f in files if not f.read_text(encoding="utf-8", errors="replace").strip()]
 
 
+def _tracking_folder(d: Path) -> bool:
+    """Whether ``d`` holds (or tries to hold) tracking result files: a numbered ``.txt`` that is not
+    an object-format frame file (``NNNNNN.txt``, six digits)."""
+    from kalpose_env.result_names import LOOKS_LIKE_RESULT
+
+    return any(
+        LOOKS_LIKE_RESULT.fullmatch(f.name) and not (len(f.stem) == 6 and f.suffix == ".txt")
+        for f in d.iterdir()
+    )
+
+
 def run_ap(ns: argparse.Namespace) -> int:
     """Handler of ``kalpose ap``: evaluate, print the table, optionally write the JSON."""
     from kalpose_env.atomic import atomic_write_json
 
     gt = kitti_root(ns.gt)
     sequences = ns.sequences
+    if sequences is not None and len(set(sequences)) != len(sequences):
+        twice = sorted({q for q in sequences if sequences.count(q) > 1})
+        raise ValueError(
+            f"ap: --sequences lists {', '.join(f'{q:04d}' for q in twice)} more than once (it would be "
+            "counted twice)"
+        )
     if ns.split is not None:
         sequences = split_sequences(ns.split)
+    if Path(ns.detections).is_dir() and _tracking_folder(Path(ns.detections)):
+        from kalpose_env.detection_files import sequence_files
+
+        # tracking result files: a misnamed one (6.txt, 00006.txt) or a broken link is an error naming
+        # it, as in smooth and fit (object-format folders, NNNNNN.txt, are read by the evaluator)
+        sequence_files(ns.detections)
     for name in empty_detection_files(ns.detections, sequences):
         print(f"warning: {name} holds no detections (its frames count with no detection)", file=sys.stderr)
     result = evaluate_kitti_ap(gt, ns.detections, sequences)

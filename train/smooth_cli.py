@@ -130,6 +130,7 @@ def add_smooth_parser(subparsers: Any) -> argparse.ArgumentParser:
 def run_smooth(ns: argparse.Namespace) -> int:
     """Handler of ``kalpose smooth``."""
     engine = uses_engine(ns)  # --jobs N / --engine ray (options checked before any agent is made)
+    refuse_inputs_inside_out(ns)
     if Path(ns.out).resolve() != Path(ns.detections).resolve():  # (that one: "must differ" below)
         check_output_folder(ns.out, ns.overwrite)  # a non-empty --out: refused before any work
     if not Path(ns.detections).is_dir():
@@ -144,16 +145,18 @@ def run_smooth(ns: argparse.Namespace) -> int:
         return _smooth_self_fit(ns, engine, link_name)
     if ns.fit is not None:
         raise ValueError(f"smooth: --fit has no effect with --agent {ns.agent}; drop it (or drop --agent)")
+    refuse_without_effect(ns)
     if ns.agent is None:
         ns.agent = RECOMMENDED_AGENT
     if ns.scenario is None:
         ns.scenario = DEFAULT_SCENARIO
-        logger.info(
-            "%s: no --scenario: the %s fits and weights are used (these files' own noise: drop --agent, "
-            "or kalpose fit)",
-            ns.agent,
-            DEFAULT_SCENARIO,
-        )
+        if ns.weights is None and ns.agent not in UNFITTED_AGENTS:
+            logger.info(
+                "%s: no --scenario: the %s fits and weights are used (these files' own noise: drop "
+                "--agent, or kalpose fit)",
+                ns.agent,
+                DEFAULT_SCENARIO,
+            )
     kwargs: dict[str, Any] = {"scenario": ns.scenario, **weights_kwargs(ns.weights, ns.agent, ns.scenario)}
     if ns.train_seed:
         kwargs["train_seed"] = ns.train_seed
@@ -161,6 +164,10 @@ def run_smooth(ns: argparse.Namespace) -> int:
     if frame is None and ns.ego_poses is None:  # no ego poses: a world-default agent smooths in the camera
         frame = "camera"
     agent = make_agent(ns.agent, frame=frame, **kwargs)
+    if ns.train_seed and not list(getattr(agent, "train_seeds", []) or []):
+        raise ValueError(
+            f"smooth: --train-seed has no effect with {ns.agent} (it has no training seeds); drop it"
+        )
     from train.report import check_trained_window
 
     check_trained_window(agent, ns.window)  # a network trained on another T: refused
@@ -187,6 +194,57 @@ def run_smooth(ns: argparse.Namespace) -> int:
     print(stats.summary())
     print(f"wrote {stats.files} files to {ns.out}")
     return 0
+
+
+#: Agents that need a simulated scenario's hidden truth: they cannot smooth a detector's files.
+TRUTH_AGENTS: Final[tuple[str, ...]] = ("kf-true", "rts-true", "rts-oracle")
+#: Agents that read neither weights nor fits (``--weights`` has no effect on them).
+UNFITTED_AGENTS: Final[tuple[str, ...]] = ("raw", "kf-cv", "rts-cv", "kf-ca")
+
+
+def refuse_inputs_inside_out(ns: argparse.Namespace) -> None:
+    """An input folder at or inside ``--out`` is refused: ``--overwrite`` replaces ``--out`` whole
+    and would delete it (``--out`` equal to ``--detections`` has its own message, below)."""
+    out = Path(ns.out).resolve()
+    for option, value in (
+        ("--detections", ns.detections),
+        ("--ego-poses", ns.ego_poses),
+        ("--weights", ns.weights),
+        ("--fit", ns.fit),
+    ):
+        if value is None:
+            continue
+        p = Path(value).resolve()
+        if option == "--detections" and p == out:
+            continue
+        if p == out or out in p.parents:
+            raise ValueError(
+                f"smooth: {option} {value} is inside --out {ns.out}: the output folder is replaced whole "
+                "(--overwrite deletes what it holds); give an --out outside the inputs"
+            )
+
+
+def refuse_without_effect(ns: argparse.Namespace) -> None:
+    """Options of a named-agent ``smooth`` that would be ignored or that cannot apply to files."""
+    if ns.agent is None and ns.weights is not None:
+        raise ValueError(
+            "smooth: --weights RUN needs --agent (the agent whose weights or fits RUN holds); for a "
+            "`kalpose fit` run, pass --fit RUN without --agent"
+        )
+    if ns.agent in TRUTH_AGENTS:
+        raise ValueError(
+            f"smooth: {ns.agent} needs a simulated scenario's hidden truth and cannot smooth detection "
+            "files; leave --agent out (self-fit) or name a smoother"
+        )
+    if ns.agent in UNFITTED_AGENTS and ns.weights is not None:
+        raise ValueError(f"smooth: --weights has no effect with {ns.agent} (it reads no fits); drop it")
+    if ns.frame == "camera" and ns.ego_poses is not None:
+        raise ValueError("smooth: --ego-poses has no effect with --frame camera; drop one of them")
+    if ns.scenario == "self-fit" and ns.weights is None:
+        raise ValueError(
+            "smooth: --scenario self-fit names the fits of a `kalpose fit` run: give --weights RUN, or "
+            "--fit RUN without --agent"
+        )
 
 
 #: The agent ``smooth`` runs without ``--agent`` when it uses shipped or stored fits.

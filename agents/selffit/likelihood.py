@@ -79,6 +79,11 @@ class AxisParams:
         for k, v in vals.items():
             if v.shape != (POSE_DIM,) or not np.all(np.isfinite(v)):
                 raise ValueError(f"axis parameter {k} must be {POSE_DIM} finite values, got {d[k]}")
+            # stds and their depth slope are >= 0, rho and the white share in [0, 1]: a stored fit
+            # with a negative std would smooth with a variance of the wrong sign or size
+            if np.any(v < 0) or (k in ("rho", "white") and np.any(v > 1)):
+                span = "in [0, 1]" if k in ("rho", "white") else ">= 0"
+                raise ValueError(f"axis parameter {k} must be {span} on every axis, got {d[k]}")
         return cls(**vals)
 
     def sigma(self, depth: FloatArray) -> FloatArray:

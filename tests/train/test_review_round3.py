@@ -1,0 +1,89 @@
+"""Bad inputs of the third review (issue #29): each was accepted silently (or deleted data) and is
+now refused before any work, naming the option and why."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import pytest
+
+from agents.selffit.store import read_fit
+from kalpose_env.paths import data_path
+from train.cli import main
+
+POINTRCNN = data_path("detections", "pointrcnn")
+
+
+@pytest.fixture()
+def dets(tmp_path: Path) -> Path:
+    d = tmp_path / "parent" / "dets"
+    d.mkdir(parents=True)
+    shutil.copy(POINTRCNN / "0006.txt", d / "0006.txt")
+    return d
+
+
+def _smooth(dets: Path, out: Path, *extra: str) -> list[str]:
+    return ["smooth", "--detections", str(dets), "--sequences", "6", "--out", str(out), *extra]
+
+
+def test_overwrite_never_deletes_the_inputs(dets: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """--out the parent of --detections with --overwrite replaced the folder whole: inputs lost."""
+    parent = dets.parent
+    (parent / "important.txt").write_text("keep me")
+    argv = _smooth(dets, parent, "--agent", "rts-cv-tuned", "--scenario", "kitti-pointrcnn", "--overwrite")
+    assert main(argv) == 2
+    assert "--detections" in capsys.readouterr().err
+    assert (dets / "0006.txt").is_file() and (parent / "important.txt").read_text() == "keep me"
+
+
+@pytest.mark.parametrize(
+    "extra, words",
+    [
+        (("--weights", "RUN"), "--weights RUN needs --agent"),  # was: ignored, kitti-mono fits used
+        (("--agent", "raw", "--weights", "RUN"), "--weights has no effect with raw"),
+        (("--agent", "kf-true", "--scenario", "linear-gaussian"), "kf-true needs a simulated"),
+        (("--agent", "rts-cv-tuned", "--frame", "camera", "--ego-poses", "EGO"), "--ego-poses has no effect"),
+        (("--agent", "rts-cv-tuned", "--scenario", "kitti-pointrcnn", "--train-seed", "5"), "--train-seed"),
+        (("--agent", "rts-cv-tuned", "--scenario", "self-fit"), "--scenario self-fit names the fits"),
+    ],
+)
+def test_smooth_options_without_effect_are_refused(
+    dets: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str], extra: tuple[str, ...], words: str
+) -> None:
+    run = tmp_path / "run"
+    run.mkdir()
+    ego = str(data_path("kitti_tracking", "ego_poses"))
+    argv = [x.replace("RUN", str(run)).replace("EGO", ego) for x in extra]
+    out = tmp_path / "out"
+    assert main(_smooth(dets, out, *argv)) == 2
+    assert words in capsys.readouterr().err
+    assert not out.exists()
+
+
+def test_ap_refuses_a_repeated_sequence_and_names_a_misnamed_file(
+    dets: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    assert main(["ap", "--detections", str(dets), "--sequences", "6", "6"]) == 2
+    assert "0006 more than once" in capsys.readouterr().err
+    shutil.copy(POINTRCNN / "0003.txt", dets / "3.txt")  # a misnamed file beside a good one
+    assert main(["ap", "--detections", str(dets)]) == 2
+    assert "3.txt" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(("field", "value"), [("s", -0.5), ("q", -6.0), ("rho", 1.5), ("white", -0.1)])
+def test_a_stored_fit_with_an_impossible_value_is_refused(tmp_path: Path, field: str, value: float) -> None:
+    from agents.selffit import fit_data, self_fit
+    from agents.selffit.simulate import default_truth, simulate_axis_model
+    from agents.selffit.store import write_fit
+
+    sim = simulate_axis_model(default_truth(0.0, 1.0), n=20, t=16, seed=0)
+    run = write_fit(tmp_path / "run", self_fit(fit_data(sim.meas, sim.detected), maxiter=5, tail=False))
+    read_fit(run)  # as written: accepted
+    path = run / "selffit.json"
+    doc = json.loads(path.read_text())
+    doc["params"][field][1] = value
+    path.write_text(json.dumps(doc))
+    with pytest.raises(ValueError, match=f"axis parameter {field} must be"):
+        read_fit(run)
