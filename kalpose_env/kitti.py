@@ -141,6 +141,12 @@ def _parse_rows(
                     "marked truncated lies in front of the camera (KITTI rectified camera-2 frame, "
                     f"z forward; is the file in another frame, e.g. LiDAR?): {line.strip()!r}"
                 )
+            h, w, length = vals[depth_cols[0] - 5 : depth_cols[0] - 2]  # the box: before x, y, z
+            if min(h, w, length) <= 0:
+                raise KittiFormatError(
+                    f"{path}:{lineno}: box size h, w, l = {h:g}, {w:g}, {length:g}: each must be > 0 "
+                    f"metres (only DontCare rows may have none): {line.strip()!r}"
+                )
         names.append(parts[type_col])
         rows.append(vals)
     a = np.asarray(rows, dtype=np.float64) if rows else np.zeros((0, n_fields - 1))

@@ -21,6 +21,18 @@ from kalpose_env.scenarios import SPLITS, split_sequences
 from kalpose_env.simulated_detections import MonoFileModel, write_mono_detections
 from train.cli_args import non_negative_float, non_negative_int, output_dir
 
+#: The most false positives per frame ``--fp-per-frame`` takes (a real detector: 0.1-2; a million
+#: per frame filled the memory with no message).
+MAX_FP_PER_FRAME = 100.0
+
+
+def fp_rate(text: str) -> float:
+    """``--fp-per-frame``: a number in [0, MAX_FP_PER_FRAME]."""
+    value = non_negative_float(text)
+    if value > MAX_FP_PER_FRAME:
+        raise argparse.ArgumentTypeError(f"must be at most {MAX_FP_PER_FRAME:g} per frame, got {text}")
+    return value
+
 
 def add_detect_parser(subparsers: Any) -> argparse.ArgumentParser:
     """Add the ``detect`` command to ``subparsers`` (from ``ArgumentParser.add_subparsers``)."""
@@ -44,9 +56,9 @@ def add_detect_parser(subparsers: Any) -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--fp-per-frame",
-        type=non_negative_float,
+        type=fp_rate,
         default=MonoFileModel.fp_per_frame,
-        help="false positives per frame",
+        help=f"false positives per frame (0 to {MAX_FP_PER_FRAME:g})",
     )
     p.add_argument("--kitti-root", default=None, help="KITTI tracking root (or KALPOSE_KITTI_ROOT)")
     p.add_argument(

@@ -87,3 +87,23 @@ def test_a_stored_fit_with_an_impossible_value_is_refused(tmp_path: Path, field:
     path.write_text(json.dumps(doc))
     with pytest.raises(ValueError, match=f"axis parameter {field} must be"):
         read_fit(run)
+
+
+def test_a_box_without_size_is_refused_naming_the_line(tmp_path: Path) -> None:
+    """A negative box height was accepted and moved the AP (93.93 -> 93.55) without a word."""
+    from kalpose_env.kitti import KittiFormatError, parse_kitti_file
+
+    lines = (POINTRCNN / "0006.txt").read_text().splitlines()
+    fields = lines[2].split()
+    fields[10] = "-1.5"  # h
+    lines[2] = " ".join(fields)
+    bad = tmp_path / "0006.txt"
+    bad.write_text("\n".join(lines) + "\n")
+    with pytest.raises(KittiFormatError, match=r"0006\.txt:3: box size h, w, l = -1\.5"):
+        parse_kitti_file(bad, with_score=True)
+
+
+def test_detect_bounds_the_false_positive_rate(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """A million false positives per frame filled the memory (killed, exit 137, no message)."""
+    assert main(["detect", "--out", str(tmp_path / "d"), "--fp-per-frame", "1e6"]) == 2
+    assert "--fp-per-frame: must be at most 100" in capsys.readouterr().err
