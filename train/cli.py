@@ -63,12 +63,32 @@ def _refuse_no_effect(command: str, pairs: Sequence[tuple[str, bool, str]]) -> N
             raise ValueError(f"{command}: {option} has no effect {why}; drop it")
 
 
+#: Agents with no training seeds, weights or fits of a run: ``--train-seeds`` / ``--weights`` /
+#: ``--train-sequences`` change nothing when every compared agent is one of them.
+UNTRAINED_AGENTS = frozenset({"raw", "kf-cv", "rts-cv", "kf-ca", "kf-true", "rts-true"})
+
+
+def _file_detector(scenario: str) -> bool:
+    from kalpose_env.scenarios import SCENARIOS
+
+    return SCENARIOS[scenario].detector == "file"
+
+
 def _compare(ns: argparse.Namespace) -> int:
     from train.evaluate import CompareArgs, format_table, run_compare, write_result
 
+    untrained = set(ns.agents) <= UNTRAINED_AGENTS
     _refuse_no_effect(
         "compare",
         [
+            (
+                "--detections",
+                ns.detections is not None and not _file_detector(ns.scenario),
+                f"on scenario {ns.scenario} (its detector is simulated, not read from files)",
+            ),
+            ("--train-seeds", ns.train_seeds is not None and untrained, "for untrained agents only"),
+            ("--weights", ns.weights is not None and untrained, "for untrained agents only"),
+            ("--train-sequences", bool(ns.train_sequences) and untrained, "for untrained agents only"),
             (
                 "--no-figures",
                 ns.no_figures and not ns.out,
@@ -147,6 +167,8 @@ def _windows(ns: argparse.Namespace) -> int:
 def _calibrate(ns: argparse.Namespace) -> int:
     from kalpose_env import calibration
 
+    idle = bool(ns.kitti_root) and ns.source != "kitti"
+    _refuse_no_effect("calibrate", [("--kitti-root", idle, f"with --source {ns.source}")])
     argv = ["--source", ns.source, "--seed", str(ns.seed)]
     if ns.kitti_root:
         argv += ["--kitti-root", ns.kitti_root]
@@ -182,6 +204,16 @@ def _debug(ns: argparse.Namespace) -> int:
     from train.debug import debug_window, report
     from train.evaluate import CompareArgs, scenario_windows, weights_kwargs
 
+    _refuse_no_effect(
+        "debug",
+        [
+            (
+                "--detections",
+                ns.detections is not None and not _file_detector(ns.scenario),
+                f"on scenario {ns.scenario} (its detector is simulated, not read from files)",
+            )
+        ],
+    )
     args = CompareArgs(
         scenario=ns.scenario, split=ns.split, detections=ns.detections, seed=ns.seed, kitti_root=ns.kitti_root
     )

@@ -107,3 +107,22 @@ def test_detect_bounds_the_false_positive_rate(tmp_path: Path, capsys: pytest.Ca
     """A million false positives per frame filled the memory (killed, exit 137, no message)."""
     assert main(["detect", "--out", str(tmp_path / "d"), "--fp-per-frame", "1e6"]) == 2
     assert "--fp-per-frame: must be at most 100" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(
+    "argv, words",
+    [
+        (["compare", "--agents", "raw", "--detections", "DETS"], "--detections has no effect"),
+        (["compare", "--agents", "raw", "--train-seeds", "7"], "--train-seeds has no effect"),
+        (["compare", "--agents", "raw", "--weights", "DETS"], "--weights has no effect"),
+        (["compare", "--agents", "raw", "--train-sequences", "1", "2"], "--train-sequences has no effect"),
+        (["debug", "--detections", "DETS"], "--detections has no effect"),
+        (["calibrate", "--source", "synthetic", "--kitti-root", "nowhere"], "--kitti-root has no effect"),
+    ],
+)
+def test_idle_options_of_compare_debug_calibrate_are_refused(
+    dets: Path, capsys: pytest.CaptureFixture[str], argv: list[str], words: str
+) -> None:
+    """Each was ignored without a word (the scenario is synthetic-mono, the agents untrained)."""
+    assert main([a.replace("DETS", str(dets)) for a in argv]) == 2
+    assert words in capsys.readouterr().err
