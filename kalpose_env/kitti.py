@@ -111,6 +111,7 @@ def _parse_rows(
     truncated) columns of the numeric row: a row with z <= 0 that is not marked truncated is
     refused (module doc)."""
     want = None if types is None else set(types)
+    lowered = set() if want is None else {t.lower() for t in want}
     names: list[str] = []
     rows: list[list[float]] = []
     text = path.read_text(encoding="utf-8", errors="replace")
@@ -124,6 +125,11 @@ def _parse_rows(
                 f"got {len(parts)}: {line.strip()!r}"
             )
         if want is not None and parts[type_col] not in want:
+            if parts[type_col].lower() in lowered:  # 'car' for 'Car': the class would vanish silently
+                raise KittiFormatError(
+                    f"{path}:{lineno}: object type {parts[type_col]!r}: KITTI's class names are "
+                    f"case-sensitive ({', '.join(sorted(want))}): {line.strip()!r}"
+                )
             continue
         try:
             vals = [float(p) for i, p in enumerate(parts[:n_fields]) if i != type_col]

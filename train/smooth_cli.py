@@ -90,7 +90,10 @@ def add_smooth_parser(subparsers: Any) -> argparse.ArgumentParser:
     p.add_argument("--weights", type=Path, default=None, help="training-run directory with weights and fits")
     p.add_argument("--sequences", type=non_negative_int, nargs="+", default=None, help="only these sequences")
     p.add_argument(
-        "--window", type=int_at_least(2), default=20, help="frames per window T of windowed agents"
+        "--window",
+        type=int_at_least(2),
+        default=None,
+        help=f"frames per window T of windowed agents (default: {DEFAULT_WINDOW})",
     )
     p.add_argument(
         "--link",
@@ -130,6 +133,9 @@ def add_smooth_parser(subparsers: Any) -> argparse.ArgumentParser:
 def run_smooth(ns: argparse.Namespace) -> int:
     """Handler of ``kalpose smooth``."""
     engine = uses_engine(ns)  # --jobs N / --engine ray (options checked before any agent is made)
+    window_given = ns.window is not None
+    if ns.window is None:
+        ns.window = DEFAULT_WINDOW
     refuse_inputs_inside_out(ns)
     if Path(ns.out).resolve() != Path(ns.detections).resolve():  # (that one: "must differ" below)
         check_output_folder(ns.out, ns.overwrite)  # a non-empty --out: refused before any work
@@ -169,7 +175,12 @@ def run_smooth(ns: argparse.Namespace) -> int:
             f"smooth: --train-seed has no effect with {ns.agent} (it has no training seeds); drop it"
         )
     from train.report import check_trained_window
+    from train.smooth import takes_whole_tracks
 
+    if takes_whole_tracks(agent) and window_given:
+        raise ValueError(
+            f"smooth: --window has no effect with {ns.agent} (it smooths whole tracks, not windows); drop it"
+        )
     check_trained_window(agent, ns.window)  # a network trained on another T: refused
     link = replace(LINK_PRESETS[link_name], max_gap=ns.max_gap)
     fallback = None
@@ -196,6 +207,8 @@ def run_smooth(ns: argparse.Namespace) -> int:
     return 0
 
 
+#: ``--window`` when not given: the paper's T.
+DEFAULT_WINDOW: Final[int] = 20
 #: Agents that need a simulated scenario's hidden truth: they cannot smooth a detector's files.
 TRUTH_AGENTS: Final[tuple[str, ...]] = ("kf-true", "rts-true", "rts-oracle")
 #: Agents that read neither weights nor fits (``--weights`` has no effect on them).

@@ -126,3 +126,20 @@ def test_idle_options_of_compare_debug_calibrate_are_refused(
     """Each was ignored without a word (the scenario is synthetic-mono, the agents untrained)."""
     assert main([a.replace("DETS", str(dets)) for a in argv]) == 2
     assert words in capsys.readouterr().err
+
+
+def test_a_lowercase_class_is_refused_not_dropped(tmp_path: Path) -> None:
+    """Rows typed 'car' were dropped by smooth ('no Car detections') but scored as cars by ap."""
+    from kalpose_env.kitti import KittiFormatError, parse_kitti_file
+
+    text = (POINTRCNN / "0006.txt").read_text().replace(" Car ", " car ")
+    bad = tmp_path / "0006.txt"
+    bad.write_text(text)
+    with pytest.raises(KittiFormatError, match=r"0006\.txt:1: object type 'car': KITTI's class names"):
+        parse_kitti_file(bad, with_score=True)
+
+
+def test_window_with_a_whole_track_smoother_is_refused(dets: Path, tmp_path: Path) -> None:
+    argv = _smooth(dets, tmp_path / "o", "--agent", "rts-cv-tuned", "--scenario", "kitti-pointrcnn")
+    assert main([*argv, "--window", "7"]) == 2
+    assert main(argv) == 0  # without it: smoothed
