@@ -189,9 +189,8 @@ def closing_lines(out: Path, files: bool) -> list[str]:
     if files:
         lines.append(f"smoothed PointRCNN files: {out / 'pointrcnn-smoothed'}/ (table in {out / 'files.md'})")
     lines += [
-        "next: smooth your own KITTI tracking result files with "
-        "`kalpose smooth --detections DIR --agent rts-robust-tuned --scenario SCENARIO --out OUT` "
-        "(pick the scenario whose detector is like yours), then `kalpose ap --detections OUT`;",
+        "next: smooth your own KITTI tracking result files with `kalpose smooth --detections DIR --out OUT` "
+        "(it fits the noise to your files first, no labels needed), then `kalpose ap --detections OUT`;",
         "      compare agents with `kalpose compare --scenario kitti-mono --agents raw,rts-robust-tuned,"
         "deepkalpose`; see README.md and docs/.",
     ]

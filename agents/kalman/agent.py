@@ -61,6 +61,7 @@ from agents.kalman.params import (
     fit_cost,
     frame_key,
     load_tuned,
+    read_params,
     spec_for,
 )
 from agents.kalman.peraxis import axis_blocks
@@ -333,9 +334,16 @@ def make_tuned(
         k: kw[k] for k in ("wrap_yaw", "heading_flip", "flip_mode") if kw.get(k) is not None
     }
     if stored is None and params_path is not None and train is None:  # not generic noise instead
+        held = sorted(read_params(params_path)["entries"])  # (a damaged or foreign file: named here)
+        if sc is None:
+            raise ValueError(
+                f"{params_path} holds fits of scenario(s) {', '.join(held) or 'none'}: pass scenario= "
+                "one of them to use it"
+            )
         raise ValueError(
-            f"{params_path} holds no {model_name}/{obj} fit of scenario {sc!r}: fit it with "
-            f"`kalpose fit-kf {sc} --out RUN` (then params_path=RUN/kf_tuned.json), or drop params_path"
+            f"{params_path} holds no {model_name}/{obj} fit of scenario {sc!r} (it holds "
+            f"{', '.join(held) or 'none'}): fit it with `kalpose fit-kf {sc} --out RUN` (then "
+            "params_path=RUN/kf_tuned.json), or drop params_path"
         )
     if stored is not None:
         nz, s = stored
@@ -368,7 +376,7 @@ def make_tuned(
         return KalmanAgent(spec_for(fit.noise, s), smoother=smoother)
     warnings.warn(
         f"no stored {model_name}/{obj} noise for scenario {sc!r} and no train= windows: "
-        "using the generic noise (run agents.kalman.fit_cli.fit_and_store)",
+        "using the generic noise (fit it with `kalpose fit-kf SCENARIO --out RUN`, or pass train=)",
         stacklevel=2,
     )
     nz = MONO_NOISE if s.depth_dependent else FIXED_NOISE

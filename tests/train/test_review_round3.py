@@ -143,3 +143,21 @@ def test_window_with_a_whole_track_smoother_is_refused(dets: Path, tmp_path: Pat
     argv = _smooth(dets, tmp_path / "o", "--agent", "rts-cv-tuned", "--scenario", "kitti-pointrcnn")
     assert main([*argv, "--window", "7"]) == 2
     assert main(argv) == 0  # without it: smoothed
+
+
+def test_a_fits_file_without_the_scenario_names_what_it_holds(tmp_path: Path) -> None:
+    """make_agent(params_path=<a self-fit run's kf_tuned.json>) said "fit of scenario None"."""
+    from agents import make_agent
+    from agents.kalman.params import PARAMS_PATH, read_params, write_params
+
+    data = read_params(PARAMS_PATH)
+    data["entries"] = {"kitti-pointrcnn": data["entries"]["kitti-pointrcnn"]}
+    path = tmp_path / "kf_tuned.json"
+    write_params(data, path)
+    with pytest.raises(ValueError, match=r"holds fits of scenario\(s\) kitti-pointrcnn: pass scenario="):
+        make_agent("rts-cv-tuned", params_path=str(path))
+    with pytest.raises(
+        ValueError, match=r"no cv/paper-rts fit of scenario 'kitti-mono' \(it holds kitti-pointrcnn\)"
+    ):
+        make_agent("rts-cv-tuned", params_path=str(path), scenario="kitti-mono")
+    make_agent("rts-cv-tuned", params_path=str(path), scenario="kitti-pointrcnn")  # its own: loads
