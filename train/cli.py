@@ -215,7 +215,12 @@ def _debug(ns: argparse.Namespace) -> int:
         ],
     )
     args = CompareArgs(
-        scenario=ns.scenario, split=ns.split, detections=ns.detections, seed=ns.seed, kitti_root=ns.kitti_root
+        scenario=ns.scenario,
+        split=ns.split,
+        detections=ns.detections,
+        sequences=flatten(ns.sequences),
+        seed=ns.seed,
+        kitti_root=ns.kitti_root,
     )
     run_kw = weights_kwargs(ns.weights, ns.scenario, [ns.agent]) if ns.agent != "raw" else {}
     ds = scenario_windows(args)
@@ -408,6 +413,13 @@ def build_parser() -> argparse.ArgumentParser:
     )
     g.add_argument("--split", default=None, help="split of the window; default: the scenario's")
     g.add_argument("--detections", default=None, help="directory of KITTI result files (file scenarios)")
+    g.add_argument(
+        "--sequences",
+        type=sequence_items,
+        nargs="*",
+        default=None,
+        help="sequence indices the window is picked from, e.g. 6 8; default: every sequence of the split",
+    )
     g.add_argument(
         "--weights", default=None, help="training-run directory (as for compare); default: shipped"
     )

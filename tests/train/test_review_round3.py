@@ -161,3 +161,12 @@ def test_a_fits_file_without_the_scenario_names_what_it_holds(tmp_path: Path) ->
     ):
         make_agent("rts-cv-tuned", params_path=str(path), scenario="kitti-mono")
     make_agent("rts-cv-tuned", params_path=str(path), scenario="kitti-pointrcnn")  # its own: loads
+
+
+def test_debug_takes_the_sequences_of_a_few_files(dets: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """A folder with a few sequences could not be debugged: the hint named a --sequences option that
+    debug did not have."""
+    argv = ["debug", "--scenario", "kitti-file", "--detections", str(dets), "--sequences", "6"]
+    argv += ["--agent", "raw"]
+    assert main(argv) == 0
+    assert "mean translation error" in capsys.readouterr().out
