@@ -64,7 +64,8 @@ from kalpose_env.scenarios import POINTRCNN_HELDOUT, split_sequences
 from kalpose_env.simulated_detections import MonoFileModel, write_mono_detections
 from kalpose_env.windows import WindowsDataset, build_windows
 from train.intervals import Draw, bootstrap_table
-from train.smooth import SmoothSettings, smooth_directory
+from train.smooth import smooth_directory
+from train.track_estimates import SmoothSettings
 
 SMOOTHERS = ("raw", "rts-cv", "supervised", "self-fit", "kitti-mono fit")
 

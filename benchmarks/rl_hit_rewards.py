@@ -40,7 +40,7 @@ sys.path.insert(0, str(ROOT))
 from agents import agent_names  # noqa: E402
 from kalpose_env.atomic import atomic_write_json, atomic_write_text  # noqa: E402
 from kalpose_env.metrics import REWARDS  # noqa: E402
-from train import report  # noqa: E402
+from train import agent_runs, report  # noqa: E402
 from train.evaluate import CompareArgs, scenario_windows  # noqa: E402
 
 SUPERVISED = ("raw", "kf-cv-tuned", "rts-cv-tuned", "edlkf-forward", "edlkf-backward", "deepkalpose")
@@ -78,7 +78,7 @@ def shipped_agents(scenario: str) -> list[str]:
     return names
 
 
-def base_filter_runs(runs: list[report.AgentRun], ds: Any, scenario: str) -> list[report.AgentRun]:
+def base_filter_runs(runs: list[agent_runs.AgentRun], ds: Any, scenario: str) -> list[agent_runs.AgentRun]:
     """``NAME@0`` for every RL tuner ``NAME``: the base filter of each seed's model (its action 0, the
     KF with the noise the model was trained around), the tuner's own starting point."""
     from agents import make_agent
@@ -92,7 +92,7 @@ def base_filter_runs(runs: list[report.AgentRun], ds: Any, scenario: str) -> lis
         for s in run.seeds or [0]:
             a = make_agent(run.name, scenario=scenario, train_seed=s)
             ests.append(zero_agent(a.spec, a.tuner.config).estimate(ds))  # type: ignore[attr-defined]
-        out.append(report.AgentRun(f"{run.name}@0", ests, list(run.seeds), 0.0))
+        out.append(agent_runs.AgentRun(f"{run.name}@0", ests, list(run.seeds), 0.0))
     return out
 
 
@@ -359,9 +359,9 @@ def main() -> int:
     ds = scenario_windows(args)
     train = scenario_windows(args, split="subtrain")
     kwargs = {"scenario": ns.scenario, "train": train, "model": ds.model, "seed": 0}
-    runs = report.run_agents(names, ds, kwargs, (0, 1, 2), progress=lambda n: print(f"  running {n} …"))
+    runs = agent_runs.run_agents(names, ds, kwargs, (0, 1, 2), progress=lambda n: print(f"  running {n} …"))
     runs += base_filter_runs(runs, ds, ns.scenario)
-    rows = report.score_runs(runs, ds, ("detected",))["detected"]
+    rows = agent_runs.score_runs(runs, ds, ("detected",))["detected"]
     text = (
         f"{ns.scenario} · {ds.n_windows} windows ({args.split or 'subval'}) · detected frames · "
         f"learned agents mean ± std over training seeds\n\n" + tables(rows)

@@ -59,9 +59,9 @@ from kalpose_env.score_calibration import (
 from kalpose_env.serial import config_to_dict
 from kalpose_env.simulated_detections import DEFAULT_SCORE_ERROR, SCORE_PRESETS
 from kalpose_env.windows import WindowsDataset, scenario_windows
+from train.agent_runs import run_agents
 from train.hybrid_noise import NoiseTrainConfig, train_noise
 from train.intervals import Draw, bootstrap_table
-from train.report import run_agents
 
 KEYS = ("ared_pct", "mederr_deg", "acc_pi6_pct")
 

@@ -24,7 +24,8 @@ from kalpose_env.cob import CobFn, empirical_cob
 from kalpose_env.geometry import POSE_DIM, POSE_FIELDS, YAW, X, Y, Z
 from kalpose_env.metrics import REWARDS, check_reward, frame_reward, iou3d_hit, summarize
 from kalpose_env.render import EpisodeView, ansi_row, birdseye
-from kalpose_env.windows import WindowsDataset, build_windows, check_options
+from kalpose_env.window_options import check_options
+from kalpose_env.windows import WindowsDataset, build_windows
 
 DIRECTIONS: Final[tuple[str, ...]] = ("forward", "backward")
 CONTEXTS: Final[tuple[str, ...]] = ("window", "causal")

@@ -50,7 +50,8 @@ from kalpose_env.scenarios import (
 )
 from kalpose_env.simulated_detections import write_mono_detections
 from train.seeds import pick_train_seeds
-from train.smooth import SmoothSettings, smooth_directory
+from train.smooth import smooth_directory
+from train.track_estimates import SmoothSettings
 
 logger = logging.getLogger(__name__)
 
@@ -128,7 +129,7 @@ def ap_results(
     progress: Callable[[str], None] | None = None,
 ) -> dict[str, Any]:
     """Table 1 (module docstring) for ``args`` (a :class:`train.evaluate.CompareArgs`); agents made
-    with ``make_kwargs`` as :func:`train.report.run_agents` makes them."""
+    with ``make_kwargs`` as :func:`train.agent_runs.run_agents` makes them."""
     out = Path(out_dir)
     sc = SCENARIOS[args.scenario]
     sequences = (

@@ -260,7 +260,7 @@ def build_parser() -> argparse.ArgumentParser:
     """The ``kalpose`` parser: the commands above and those of the *_cli.py modules."""
     from kalpose_env.metrics import PROTOCOLS
     from kalpose_env.scenarios import SPLITS
-    from kalpose_env.windows import DETECTORS, SOURCES
+    from kalpose_env.window_options import DETECTORS, SOURCES
     from train.cli_args import agent_names, one_name
 
     scenarios = _scenarios()

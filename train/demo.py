@@ -104,7 +104,8 @@ def smooth_and_score(out: Path, agent_name: str = FILES_AGENT) -> dict[str, Any]
     from kalpose_env.linking import LINK_PRESETS
     from kalpose_env.paths import kitti_root
     from kalpose_env.scenarios import SCENARIOS, scenario_sequences
-    from train.smooth import SmoothSettings, smooth_directory
+    from train.smooth import smooth_directory
+    from train.track_estimates import SmoothSettings
 
     scenario = SCENARIOS[FILES_SCENARIO]
     detections = scenario.default_detections()

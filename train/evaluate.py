@@ -235,7 +235,7 @@ def run_compare(args: CompareArgs) -> dict[str, Any]:
         elapsed = time.perf_counter() - t0
         for k in range(len(draws)):
             per_draw[k][name]["seconds"] = elapsed / len(draws)
-    from train.report import average_draws
+    from train.agent_runs import average_draws
 
     return {
         "scenario": args.scenario,
@@ -259,7 +259,7 @@ def run_full_report(
     """``kalpose compare --out DIR``: both protocols, seeds of learned agents, tables 2–5, figures;
     for KITTI scenarios (unless ``ap`` is False) Table 1, the AP of raw and smoothed detections
     (:mod:`train.ap_table`, ``result["ap"]``)."""
-    from train import report
+    from train import agent_runs, report
 
     check_compare_args(args)
     draws = draw_windows(args)
@@ -275,12 +275,12 @@ def run_full_report(
         if len(draws) > 1:
             logger.info("  detector draw %d of %d (detector seed %d)", k + 1, len(draws), draw_seeds(args)[k])
         all_runs.append(
-            report.run_agents(
+            agent_runs.run_agents(
                 args.agents, dk, kwargs, train_seeds, progress=lambda n: logger.info("  running %s …", n)
             )
         )
     runs = all_runs[0]
-    scored = [report.score_runs(r, dk) for r, dk in zip(all_runs, draws, strict=True)]
+    scored = [agent_runs.score_runs(r, dk) for r, dk in zip(all_runs, draws, strict=True)]
     out_dir = Path(out)
     result: dict[str, Any] = {
         "scenario": args.scenario,
@@ -288,7 +288,7 @@ def run_full_report(
         "n_windows": ds.n_windows,
         "window": ds.window,
         "detector_seeds": draw_seeds(args),
-        "protocols": {p: report.average_draws([s[p] for s in scored]) for p in scored[0]},
+        "protocols": {p: agent_runs.average_draws([s[p] for s in scored]) for p in scored[0]},
         "intervals": interval_tables(
             draws, [{r.name: r.estimates for r in rs} for rs in all_runs], args, list(scored[0])
         ),

@@ -23,13 +23,14 @@ from kalpose_env.atomic import check_output_folder
 from kalpose_env.linking import LINK_PRESETS, LinkSettings
 from train import smooth
 from train.cli_args import int_at_least, non_negative_int, output_dir
-from train.smooth import FALLBACK_AGENT, SmoothSettings, needs_fallback, smooth_directory
+from train.smooth import smooth_directory
 from train.smooth_engine import add_engine_arguments, smooth_with_engine, uses_engine
+from train.track_estimates import FALLBACK_AGENT, SmoothSettings, needs_fallback
 
 logger = logging.getLogger(__name__)
 
-#: ``kalpose smooth --help``: :mod:`train.smooth`'s docstring without its closing note on the code.
-HELP: Final[str] = (smooth.__doc__ or "").partition("\nWhy this file is long:")[0]
+#: ``kalpose smooth --help``: :mod:`train.smooth`'s docstring without its closing note on the modules.
+HELP: Final[str] = (smooth.__doc__ or "").partition("\nRunning the agent on the linked tracks")[0]
 
 
 def weights_kwargs(run: str | Path | None, agent: str = "", scenario: str = "SCENARIO") -> dict[str, Any]:
@@ -174,8 +175,8 @@ def run_smooth(ns: argparse.Namespace) -> int:
         raise ValueError(
             f"smooth: --train-seed has no effect with {ns.agent} (it has no training seeds); drop it"
         )
-    from train.report import check_trained_window
-    from train.smooth import takes_whole_tracks
+    from train.agent_runs import check_trained_window
+    from train.track_estimates import takes_whole_tracks
 
     if takes_whole_tracks(agent) and window_given:
         raise ValueError(

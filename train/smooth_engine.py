@@ -57,7 +57,8 @@ from kalpose_env.atomic import staged_folder
 from kalpose_env.detection_files import sequence_files, write_text
 from kalpose_env.kitti import parse_ego_poses
 from train.cli_args import positive_int
-from train.smooth import SmoothSettings, SmoothStats, smooth_file
+from train.smooth import SmoothStats, smooth_file
+from train.track_estimates import SmoothSettings
 
 LOG = logging.getLogger(__name__)
 

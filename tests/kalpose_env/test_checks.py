@@ -41,7 +41,8 @@ from kalpose_env.checks import (
 from kalpose_env.env import CONTEXTS, DIRECTIONS, SAMPLINGS, KalPoseEnv
 from kalpose_env.metrics import REWARDS
 from kalpose_env.scenarios import SCENARIOS, SPLITS
-from kalpose_env.windows import BUILD_OPTIONS, DETECTORS, SOURCES, build_windows
+from kalpose_env.window_options import BUILD_OPTIONS, DETECTORS, SOURCES
+from kalpose_env.windows import build_windows
 
 HERE = Path(__file__)
 MISSING = Path("no-such-folder-kalpose-29")  # relative: never created by anything

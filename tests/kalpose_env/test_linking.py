@@ -164,7 +164,8 @@ def test_smoothing_an_id_switch_equals_smoothing_the_true_ids(tmp_path: Path, ki
     with the true ids gives; without the gate rows move by metres."""
     from agents import make_agent
     from kalpose_env.detection_files import format_result_lines, read_result_file
-    from train.smooth import SmoothSettings, smooth_file
+    from train.smooth import smooth_file
+    from train.track_estimates import SmoothSettings
 
     # two cars seen together for >= 20 frames, >= 20 m apart across the view at the switch frame
     pick = None

@@ -16,7 +16,8 @@ from kalpose_env.simulated_detections import write_mono_detections
 from kalpose_env.windows import build_windows
 from train.ap_table import format_ap_section, link_preset
 from train.evaluate import CompareArgs, run_full_report
-from train.smooth import SmoothSettings, smooth_directory
+from train.smooth import smooth_directory
+from train.track_estimates import SmoothSettings
 
 DATA = data_root()
 POINTRCNN = DATA / "detections" / "pointrcnn"

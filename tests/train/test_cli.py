@@ -49,6 +49,7 @@ def test_compare_out_runs_each_agent_once_and_prints_the_report_table(
     every agent twice. Now: one run, and the console table is results.md's Table 2."""
     from collections import Counter
 
+    import train.agent_runs
     import train.evaluate
     import train.report
     from agents import make_agent
@@ -59,7 +60,7 @@ def test_compare_out_runs_each_agent_once_and_prints_the_report_table(
         calls[name] += 1
         return make_agent(name, **kw)  # type: ignore[arg-type]
 
-    for module in (train.evaluate, train.report):
+    for module in (train.evaluate, train.report, train.agent_runs):
         monkeypatch.setattr(module, "make_agent", counting)
     out, js = tmp_path / "rep", tmp_path / "r.json"
     argv = ["compare", "--scenario", "linear-gaussian", "--agents", "raw,kf-cv", "--windows", "30"]

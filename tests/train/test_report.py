@@ -7,24 +7,25 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from kalpose_env.metrics import evaluate
 from kalpose_env.windows import build_windows
-from train import report
+from train import agent_runs, report
 
 
 def test_mean_std_ranks_and_ratios() -> None:
     ds = build_windows("linear-gaussian", split="subval", n_tracks=30)
     noisy = ds.meas.copy()
     runs = [
-        report.AgentRun("raw", [np.asarray(ds.meas)], [], 0.0),
-        report.AgentRun("kf-cv-tuned", [np.asarray(ds.gt) + 0.1], [], 0.0),
-        report.AgentRun(
+        agent_runs.AgentRun("raw", [np.asarray(ds.meas)], [], 0.0),
+        agent_runs.AgentRun("kf-cv-tuned", [np.asarray(ds.gt) + 0.1], [], 0.0),
+        agent_runs.AgentRun(
             "learned", [np.asarray(ds.gt) + 0.05, np.asarray(ds.gt) + 0.15, noisy], [0, 1, 2], 0.0
         ),
     ]
-    res = report.score_runs(runs, ds)
+    res = agent_runs.score_runs(runs, ds)
     learned = res["detected"]["learned"]
     assert learned["n_seeds"] == 3 and learned["train_seeds"] == [0, 1, 2]
-    per_seed = [report.evaluate(e, ds.gt, ds.detected, ds.depth, ds.occlusion) for e in runs[2].estimates]
+    per_seed = [evaluate(e, ds.gt, ds.detected, ds.depth, ds.occlusion) for e in runs[2].estimates]
     ared = np.array([p["ared_pct"] for p in per_seed])
     assert learned["ared_pct"] == pytest.approx(ared.mean())
     assert learned["ared_pct_std"] == pytest.approx(ared.std(ddof=1))
@@ -56,13 +57,13 @@ def test_training_cost_summary_and_table() -> None:
         {"wall_s": 300.0, "frames": 640, "env_steps": 64},
     ]
     runs = [
-        report.AgentRun("raw", [np.asarray(ds.meas)], [], 0.0),
-        report.AgentRun("rl-x", [np.asarray(ds.meas)] * 2, [0, 1], 0.0, {"training": costs}),
-        report.AgentRun(
+        agent_runs.AgentRun("raw", [np.asarray(ds.meas)], [], 0.0),
+        agent_runs.AgentRun("rl-x", [np.asarray(ds.meas)] * 2, [0, 1], 0.0, {"training": costs}),
+        agent_runs.AgentRun(
             "cob-x", [np.asarray(ds.meas)], [], 0.0, {"training": [{"wall_s": None, "frames": 5}]}
         ),
     ]
-    rows = report.score_runs(runs, ds)["detected"]
+    rows = agent_runs.score_runs(runs, ds)["detected"]
     t = rows["rl-x"]["training"]
     assert t["wall_s"] == 200.0 and t["wall_s_std"] == pytest.approx(np.std([100, 300], ddof=1))
     assert t["frames"] == 640 and t["n_seeds"] == 2

@@ -8,7 +8,7 @@ import pytest
 
 from kalpose_env.metrics import acc_hit, iou3d_hit
 from kalpose_env.windows import build_windows
-from train import report
+from train import agent_runs, report
 
 
 def test_hit_rates_per_seed_and_delta_against_start() -> None:
@@ -16,11 +16,11 @@ def test_hit_rates_per_seed_and_delta_against_start() -> None:
     gt = np.asarray(ds.gt, dtype=np.float64)
     shifted = gt + np.array([0.0, 0.0, 1.0, 0.0])  # 1 m deeper: never a 3D-IoU hit for a car
     runs = [
-        report.AgentRun("raw", [np.asarray(ds.meas, dtype=np.float64)], [], 0.0),
-        report.AgentRun("edlkf-forward", [shifted, gt], [0, 1], 0.0),
-        report.AgentRun("edlkf-forward-rl-iou3d", [gt, gt], [0, 1], 0.0),
+        agent_runs.AgentRun("raw", [np.asarray(ds.meas, dtype=np.float64)], [], 0.0),
+        agent_runs.AgentRun("edlkf-forward", [shifted, gt], [0, 1], 0.0),
+        agent_runs.AgentRun("edlkf-forward-rl-iou3d", [gt, gt], [0, 1], 0.0),
     ]
-    res = report.score_runs(runs, ds)["detected"]
+    res = agent_runs.score_runs(runs, ds)["detected"]
     det = np.asarray(ds.detected)
     raw_hits = iou3d_hit(ds.meas, gt, ds.dims)[det]
     assert res["raw"]["iou3d_hit_pct"] == pytest.approx(100 * raw_hits.mean())

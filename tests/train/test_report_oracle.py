@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from kalpose_env.windows import build_windows
-from train import report
+from train import agent_runs, report
 from train.evaluate import format_table
 
 
@@ -19,12 +19,12 @@ def result() -> dict[str, Any]:
     ds = build_windows("kitti", "mono", split="subval", seed=0).spread(200)
     gt = np.asarray(ds.gt)
     runs = [
-        report.AgentRun("raw", [np.asarray(ds.meas)], [], 0.0),
-        report.AgentRun("rts-cv-tuned", [gt + 0.3], [], 0.0),
-        report.AgentRun("rts-oracle", [gt + 0.1], [], 0.0),
-        report.AgentRun("learned", [gt + 0.05, gt + 0.2], [0, 1], 0.0),
+        agent_runs.AgentRun("raw", [np.asarray(ds.meas)], [], 0.0),
+        agent_runs.AgentRun("rts-cv-tuned", [gt + 0.3], [], 0.0),
+        agent_runs.AgentRun("rts-oracle", [gt + 0.1], [], 0.0),
+        agent_runs.AgentRun("learned", [gt + 0.05, gt + 0.2], [0, 1], 0.0),
     ]
-    protocols = report.score_runs(runs, ds)
+    protocols = agent_runs.score_runs(runs, ds)
     return {
         "scenario": "kitti-mono",
         "split": "subval",

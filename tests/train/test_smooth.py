@@ -20,14 +20,8 @@ from kalpose_env.metrics import evaluate
 from kalpose_env.paths import data_root
 from kalpose_env.simulated_detections import MonoFileModel, write_mono_detections
 from kalpose_env.windows import build_windows
-from train.smooth import (
-    SmoothSettings,
-    central_window_start,
-    estimate_tracks,
-    smooth_directory,
-    smooth_file,
-    takes_whole_tracks,
-)
+from train.smooth import smooth_directory, smooth_file
+from train.track_estimates import SmoothSettings, central_window_start, estimate_tracks, takes_whole_tracks
 
 DATA = data_root()
 POINTRCNN = DATA / "detections" / "pointrcnn"

@@ -24,7 +24,8 @@ from kalpose_env.paths import data_path
 from kalpose_env.simulated_detections import write_mono_detections
 from kalpose_env.tracks import Track
 from kalpose_env.windows import WindowsConfig, cut_windows, scenario_windows
-from train.smooth import (
+from train.smooth import smooth_directory, smooth_file
+from train.track_estimates import (
     FALLBACK_AGENT,
     PATH_FALLBACK,
     PATH_PADDED,
@@ -33,8 +34,6 @@ from train.smooth import (
     central_window_start,
     estimate_tracks,
     run_windows,
-    smooth_directory,
-    smooth_file,
     track_paths,
 )
 
