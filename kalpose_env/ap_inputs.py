@@ -23,7 +23,13 @@ import numpy as np
 import numpy.typing as npt
 
 from kalpose_env.boxes import BOX_DIM, make_boxes
-from kalpose_env.kitti import KittiFormatError, KittiObjects, parse_kitti_file, parse_kitti_object_file
+from kalpose_env.kitti import (
+    KittiFormatError,
+    KittiObjects,
+    parse_kitti_file,
+    parse_kitti_object_file,
+    seqmap_frame_counts,
+)
 
 logger = logging.getLogger(__name__)
 
@@ -36,7 +42,6 @@ NEIGHBOUR_CLASS: Final[str] = "van"
 DONTCARE: Final[str] = "dontcare"
 #: Ground-truth roles: another type (no part), the neighbouring class (ignored), the class.
 GT_OTHER, GT_NEIGHBOUR, GT_CLASS = -1, 0, 1
-TRACKING_SEQMAP: Final[str] = "splits/training.seqmap"
 #: Object-benchmark 3D fields of a DontCare region: h w l, then x y z ry.
 DONTCARE_DIMS: Final[tuple[float, float, float]] = (-1.0, -1.0, -1.0)
 DONTCARE_POSE: Final[tuple[float, float, float, float]] = (-1000.0, -1000.0, -1000.0, -10.0)
@@ -128,23 +133,6 @@ def _tracking_label_dir(gt: Path) -> Path | None:
     return None
 
 
-def _seqmap_frames(root: Path) -> dict[int, int]:
-    """Frame count per sequence from ``root/splits/training.seqmap`` (last column = count)."""
-    path = root / TRACKING_SEQMAP
-    if not path.is_file():
-        return {}
-    out: dict[int, int] = {}
-    for lineno, line in enumerate(path.read_text(encoding="utf-8").splitlines(), start=1):
-        parts = line.split()
-        if not parts:
-            continue
-        try:
-            out[int(parts[0])] = int(parts[3])
-        except (IndexError, ValueError):
-            raise KittiFormatError(f"{path}:{lineno}: expected 'seq empty first count': {line!r}") from None
-    return out
-
-
 def _subset(obj: KittiObjects, sel: npt.NDArray[np.bool_] | IntArray) -> KittiObjects:
     return KittiObjects(
         frame=obj.frame[sel],
@@ -206,7 +194,7 @@ def load_tracking(
             raise FileNotFoundError(
                 f"no sequence has both a label file in {label_dir} and detections in {detections}"
             )
-    counts = _seqmap_frames(root if root is not None else label_dir.parent)
+    counts = seqmap_frame_counts(root if root is not None else label_dir.parent)
     images: list[tuple[KittiObjects, KittiObjects]] = []
     for seq in sequences:
         lab_path, det_path = label_dir / f"{seq:04d}.txt", detections / f"{seq:04d}.txt"
