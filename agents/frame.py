@@ -193,6 +193,7 @@ class WorldFrameAgent(Agent):
         self.name = inner.name
         self.train_seed = inner.train_seed
         self.train_seeds = inner.train_seeds
+        self.smooths_files = inner.smooths_files  # (the Agent class default would hide the inner one)
 
     def training_cost(self) -> dict[str, Any] | None:
         """The inner agent's, or the world-frame noise fit's for a tuned filter fitted there."""

@@ -151,7 +151,7 @@ def ap_results(
             entry = {**res.to_dict(), "n_seeds": 1, "train_seeds": [], "dir": str(raw_dir)}
         else:
             agent = make_agent(name, **make_kwargs)
-            if not getattr(agent, "smooths_files", True):  # rts-oracle: needs hidden detector states
+            if not agent.smooths_files:  # rts-oracle, the true-model filters: need hidden truth
                 logger.info("Table 1: %s cannot smooth detection files; left out", name)
                 continue
             available = list(agent.train_seeds)

@@ -53,7 +53,7 @@ def weights_kwargs(run: str | Path | None, agent: str = "", scenario: str = "SCE
 def _scenario_choices() -> tuple[str, ...]:
     """``--scenario``: a checked choice, as in ``compare`` and ``fit-kf`` (a typo is refused, not
     smoothed with generic noise)."""
-    from agents.base import PSEUDO_SCENARIOS
+    from agents.agent_keywords import PSEUDO_SCENARIOS
     from kalpose_env.scenarios import SCENARIOS
 
     return (*SCENARIOS, *PSEUDO_SCENARIOS)
@@ -171,6 +171,11 @@ def run_smooth(ns: argparse.Namespace) -> int:
     if frame is None and ns.ego_poses is None:  # no ego poses: a world-default agent smooths in the camera
         frame = "camera"
     agent = make_agent(ns.agent, frame=frame, **kwargs)
+    if not agent.smooths_files:
+        raise ValueError(
+            f"smooth: {ns.agent} needs a simulated scenario's hidden truth and cannot smooth detection "
+            "files; leave --agent out (self-fit) or name a smoother"
+        )
     if ns.train_seed and not list(getattr(agent, "train_seeds", []) or []):
         raise ValueError(
             f"smooth: --train-seed has no effect with {ns.agent} (it has no training seeds); drop it"
@@ -210,8 +215,6 @@ def run_smooth(ns: argparse.Namespace) -> int:
 
 #: ``--window`` when not given: the paper's T.
 DEFAULT_WINDOW: Final[int] = 20
-#: Agents that need a simulated scenario's hidden truth: they cannot smooth a detector's files.
-TRUTH_AGENTS: Final[tuple[str, ...]] = ("kf-true", "rts-true", "rts-oracle")
 #: Agents that read neither weights nor fits (``--weights`` has no effect on them).
 UNFITTED_AGENTS: Final[tuple[str, ...]] = ("raw", "kf-cv", "rts-cv", "kf-ca")
 
@@ -244,11 +247,6 @@ def refuse_without_effect(ns: argparse.Namespace) -> None:
         raise ValueError(
             "smooth: --weights RUN needs --agent (the agent whose weights or fits RUN holds); for a "
             "`kalpose fit` run, pass --fit RUN without --agent"
-        )
-    if ns.agent in TRUTH_AGENTS:
-        raise ValueError(
-            f"smooth: {ns.agent} needs a simulated scenario's hidden truth and cannot smooth detection "
-            "files; leave --agent out (self-fit) or name a smoother"
         )
     if ns.agent in UNFITTED_AGENTS and ns.weights is not None:
         raise ValueError(f"smooth: --weights has no effect with {ns.agent} (it reads no fits); drop it")

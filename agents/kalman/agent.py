@@ -406,7 +406,9 @@ def make_true(
                 f"scenario has one (got {what}); use kf-cv-tuned / rts-cv-tuned"
             )
         model = LinearGaussianModel()
-    return KalmanAgent(spec_from_linear_gaussian(model), smoother=smoother)
+    agent = KalmanAgent(spec_from_linear_gaussian(model), smoother=smoother)
+    agent.smooths_files = False  # the linear-gaussian source's true model: no detector's files
+    return agent
 
 
 #: The keyword arguments of the model-based and the tuned factories (besides the common ones).

@@ -26,7 +26,8 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 import agents  # noqa: F401  (registers the agents and the frame hook)
-from agents.base import COMMON_KEYWORDS, KEYWORD_CHECKS, agent_keywords, agent_names, make_agent
+from agents.agent_keywords import KEYWORD_CHECKS
+from agents.base import COMMON_KEYWORDS, agent_keywords, agent_names, make_agent
 from kalpose_env.checks import (
     check_bool,
     check_float,

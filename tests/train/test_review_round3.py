@@ -44,6 +44,7 @@ def test_overwrite_never_deletes_the_inputs(dets: Path, capsys: pytest.CaptureFi
         (("--weights", "RUN"), "--weights RUN needs --agent"),  # was: ignored, kitti-mono fits used
         (("--agent", "raw", "--weights", "RUN"), "--weights has no effect with raw"),
         (("--agent", "kf-true", "--scenario", "linear-gaussian"), "kf-true needs a simulated"),
+        (("--agent", "rts-true", "--scenario", "linear-gaussian"), "rts-true needs a simulated"),
         (("--agent", "rts-cv-tuned", "--frame", "camera", "--ego-poses", "EGO"), "--ego-poses has no effect"),
         (("--agent", "rts-cv-tuned", "--scenario", "kitti-pointrcnn", "--train-seed", "5"), "--train-seed"),
         (("--agent", "rts-cv-tuned", "--scenario", "self-fit"), "--scenario self-fit names the fits"),
@@ -170,3 +171,13 @@ def test_debug_takes_the_sequences_of_a_few_files(dets: Path, capsys: pytest.Cap
     argv += ["--agent", "raw"]
     assert main(argv) == 0
     assert "mean translation error" in capsys.readouterr().out
+
+
+def test_the_world_frame_oracle_says_it_cannot_smooth_files() -> None:
+    """The world-frame wrapper showed the Agent default (True) instead of the oracle's False, so
+    Table 1 would have run the oracle on files."""
+    from agents import make_agent
+
+    assert make_agent("rts-oracle", scenario="kitti-mono").smooths_files is False
+    assert make_agent("rts-oracle", scenario="kitti-mono", frame="camera").smooths_files is False
+    assert make_agent("rts-cv-tuned", scenario="kitti-mono").smooths_files is True
