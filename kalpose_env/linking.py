@@ -59,7 +59,7 @@ from __future__ import annotations
 import logging
 import math
 from collections import defaultdict
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from typing import Final
 
 import numpy as np
@@ -165,16 +165,45 @@ def _gate_distance(
     return out
 
 
-def _ab_update(
-    s: LinkSettings, c: FloatArray, v: FloatArray, hits: int, d: float, z: FloatArray
-) -> tuple[FloatArray, FloatArray]:
-    """The α-β update of centre ``c`` and velocity ``v`` by detection ``z``, ``d`` frames after the
-    last one (a track's second detection sets the velocity directly)."""
-    if hits == 1:
-        return z.copy(), (z - c) / d
-    pred = c + d * v
-    innov = z - pred
-    return pred + s.alpha * innov, v + (s.beta / d) * innov
+Vec3 = tuple[float, float, float]
+
+
+@dataclass
+class _Piece:
+    """One gated piece of a track id under construction: its rows, the α-β state (centre ``c``,
+    velocity ``v``) and its last detection's centre ``z_last``."""
+
+    rows: list[int]
+    c: Vec3
+    v: Vec3
+    last: int
+    z_last: Vec3
+    hits: int = 1
+    by_gate: bool = False
+
+
+def _gate_d(gate_m: float, gate_rel: float, widen: float, c: Vec3, z: Vec3) -> float:
+    """:func:`_gate_distance` of one centre ``c`` and one detection ``z`` under gates scaled by
+    ``widen``, in Python floats (the same operations in the same order, so the same number)."""
+    g = gate_m * widen
+    gz = max(gate_m, gate_rel * abs(c[Z])) * widen
+    dx, dy, dz = (c[X] - z[X]) / g, (c[Y] - z[Y]) / g, (c[Z] - z[Z]) / gz
+    return math.sqrt(dx * dx + dy * dy + dz * dz)
+
+
+def _ab_step(s: LinkSettings, q: _Piece, d: float, z: Vec3) -> None:
+    """The α-β update of piece ``q`` (centre ``c``, velocity ``v``) by detection ``z``, ``d`` frames
+    after the last one, in Python floats (a track's second detection sets the velocity directly):
+    ``c⁻ = c + d v``, ``c = c⁻ + α (z − c⁻)``, ``v = v + (β / d) (z − c⁻)``."""
+    if q.hits == 1:
+        q.v = ((z[0] - q.c[0]) / d, (z[1] - q.c[1]) / d, (z[2] - q.c[2]) / d)
+        q.c = z
+        return
+    a, b = s.alpha, s.beta / d
+    pred = (q.c[0] + d * q.v[0], q.c[1] + d * q.v[1], q.c[2] + d * q.v[2])
+    inn = (z[0] - pred[0], z[1] - pred[1], z[2] - pred[2])
+    q.c = (pred[0] + a * inn[0], pred[1] + a * inn[1], pred[2] + a * inn[2])
+    q.v = (q.v[0] + b * inn[0], q.v[1] + b * inn[1], q.v[2] + b * inn[2])
 
 
 def associate(
@@ -188,23 +217,26 @@ def associate(
     ids = np.full(len(f), -1, dtype=np.int64)
     order = np.argsort(f, kind="stable")
     bounds = np.flatnonzero(np.diff(f[order])) + 1
-    # live tracks: parallel lists of id, centre, velocity, last frame, number of hits
+    # live tracks: parallel lists of id, centre, velocity (Python floats), last frame, number of hits
     t_id: list[int] = []
-    t_c: list[FloatArray] = []
-    t_v: list[FloatArray] = []
+    t_c: list[Vec3] = []
+    t_v: list[Vec3] = []
     t_last: list[int] = []
     t_hits: list[int] = []
     next_id = int(first_id)
+    centres = p[:, TRANSLATION]
     for group in np.split(order, bounds) if len(order) else []:
         fr = int(f[group[0]])
         keep = [k for k in range(len(t_id)) if fr - t_last[k] - 1 <= s.max_gap]
-        t_id, t_c, t_v = [t_id[k] for k in keep], [t_c[k] for k in keep], [t_v[k] for k in keep]
-        t_last, t_hits = [t_last[k] for k in keep], [t_hits[k] for k in keep]
-        z = p[group][:, TRANSLATION]
+        if len(keep) < len(t_id):
+            t_id, t_c, t_v = [t_id[k] for k in keep], [t_c[k] for k in keep], [t_v[k] for k in keep]
+            t_last, t_hits = [t_last[k] for k in keep], [t_hits[k] for k in keep]
+        z = centres[group]
+        zs = z.tolist()
         matched_det = np.zeros(len(group), dtype=bool)
         if t_id:
             dt = fr - np.asarray(t_last, dtype=np.float64)
-            pred = np.stack(t_c) + dt[:, None] * np.stack(t_v)
+            pred = np.asarray(t_c) + dt[:, None] * np.asarray(t_v)
             dist = _gate_distance(s, pred, t_hits, dt, z)
             cost = np.where(dist <= 1.0, dist, _NO_MATCH)
             for r, c in zip(*linear_sum_assignment(cost), strict=True):
@@ -212,14 +244,16 @@ def associate(
                     continue
                 matched_det[c] = True
                 ids[group[c]] = t_id[r]
-                t_c[r], t_v[r] = _ab_update(s, t_c[r], t_v[r], t_hits[r], float(dt[r]), z[c])
+                q = _Piece([], t_c[r], t_v[r], t_last[r], t_c[r], t_hits[r])
+                _ab_step(s, q, float(dt[r]), (zs[c][0], zs[c][1], zs[c][2]))
+                t_c[r], t_v[r] = q.c, q.v
                 t_last[r] = fr
                 t_hits[r] += 1
-        for c in np.flatnonzero(~matched_det):
+        for c in np.flatnonzero(~matched_det).tolist():
             ids[group[c]] = next_id
             t_id.append(next_id)
-            t_c.append(z[c].copy())
-            t_v.append(np.zeros(3))
+            t_c.append((zs[c][0], zs[c][1], zs[c][2]))
+            t_v.append((0.0, 0.0, 0.0))
             t_last.append(fr)
             t_hits.append(1)
             next_id += 1
@@ -237,55 +271,53 @@ def link_ids(obj: KittiObjects, settings: LinkSettings | None = None) -> IntArra
     return ids
 
 
-@dataclass
-class _Piece:
-    """One gated piece of a track id under construction: its rows and α-β state."""
-
-    rows: list[int]
-    c: FloatArray
-    v: FloatArray
-    last: int
-    hits: int = 1
-    by_gate: bool = False
-
-
 def _gate_pieces(obj: KittiObjects, rows: IntArray, s: LinkSettings) -> list[_Piece]:
     """The rows of one id (in frame order) cut into pieces by the gap rule and the id-switch gate
     (module docstring): a detection continues the live piece (last seen at most ``max_gap`` missed
     frames before) it fits best — d ≤ 1 from the α-β prediction, or from the piece's last detection
     under the constant-position model (gate × Δ frames; the α-β state then restarts there) — or
-    starts a new piece, ``by_gate`` when a live piece existed but none fitted."""
+    starts a new piece, ``by_gate`` when a live piece existed but none fitted.
+
+    One Python-float step per detection (the numbers of :func:`_gate_distance` and the
+    α-β update of :func:`_ab_step`): a loop over 3-vectors is several times faster
+    in floats than in numpy arrays.
+    """
     pieces: list[_Piece] = []
     k = s.switch_gate
-    gate = replace(s, gate_m=s.gate_m * k, gate_rel=s.gate_rel * k) if math.isfinite(k) else None
-    for r in rows:
-        fr = int(obj.frame[r])
-        z = np.asarray(obj.pose[r, TRANSLATION], dtype=np.float64)
+    gated = math.isfinite(k)
+    gm, gr, birth = s.gate_m * k, s.gate_rel * k, s.birth_gate_scale
+    frames = obj.frame[rows].tolist()
+    centres = obj.pose[rows][:, TRANSLATION].astype(np.float64).tolist()
+    zero: Vec3 = (0.0, 0.0, 0.0)
+    for r, fr, zl in zip(rows.tolist(), frames, centres, strict=True):
+        z: Vec3 = (zl[0], zl[1], zl[2])
         live = [q for q in pieces if fr - q.last - 1 <= s.max_gap]
         best: _Piece | None = None
         restart = False
-        if live and gate is None:
+        if live and not gated:
             best = max(live, key=lambda q: q.last)
-        elif live and gate is not None:
-            dt = np.asarray([fr - q.last for q in live], dtype=np.float64)
-            pred = np.stack([q.c + d * q.v for q, d in zip(live, dt, strict=True)])
-            d_pred = _gate_distance(gate, pred, [q.hits for q in live], dt, z[None, :])[:, 0]
-            last = np.stack([obj.pose[q.rows[-1], TRANSLATION] for q in live]).astype(np.float64)
-            d_last = _gate_distance(gate, last, np.zeros(len(live)), dt, z[None, :])[:, 0] / dt
-            dist = np.minimum(d_pred, d_last)
-            j = int(np.argmin(dist))
-            if dist[j] <= 1.0:
-                best, restart = live[j], bool(d_pred[j] > 1.0)
+        elif live:
+            best_d, cand, cand_restart = math.inf, live[0], False
+            for q in live:
+                dt = float(fr - q.last)
+                pred = (q.c[0] + dt * q.v[0], q.c[1] + dt * q.v[1], q.c[2] + dt * q.v[2])
+                d_pred = _gate_d(gm, gr, birth * dt if q.hits == 1 else 1.0, pred, z)
+                d = min(d_pred, _gate_d(gm, gr, 1.0, q.z_last, z) / dt)
+                if d < best_d:  # the first of equal distances, as argmin
+                    best_d, cand, cand_restart = d, q, d_pred > 1.0
+            if best_d <= 1.0:
+                best, restart = cand, cand_restart
         if best is None:
-            pieces.append(_Piece([int(r)], z.copy(), np.zeros(3), fr, by_gate=bool(live)))
+            pieces.append(_Piece([r], z, zero, fr, z, by_gate=bool(live)))
             continue
         if restart:  # the prediction was off (a velocity from noisy detections): restart the filter
-            best.c, best.v, best.hits = z.copy(), np.zeros(3), 1
+            best.c, best.v, best.hits = z, zero, 1
         else:
-            best.c, best.v = _ab_update(s, best.c, best.v, best.hits, float(fr - best.last), z)
+            _ab_step(s, best, float(fr - best.last), z)
             best.hits += 1
-        best.rows.append(int(r))
+        best.rows.append(r)
         best.last = fr
+        best.z_last = z
     return pieces
 
 

@@ -92,10 +92,10 @@ import numpy.typing as npt
 from agents.base import Agent
 from agents.frame import WorldFrameAgent
 from kalpose_env.atomic import staged_folder
-from kalpose_env.detection_files import read_result_file, sequence_files, write_text
+from kalpose_env.detection_files import ResultFile, read_result_file, sequence_files, write_text
 from kalpose_env.geometry import Z
 from kalpose_env.kitti import KittiFormatError, parse_ego_poses
-from kalpose_env.linking import link_tracks_stats
+from kalpose_env.linking import LinkedTrack, link_tracks_stats
 from train.track_estimates import (
     FALLBACK_AGENT,
     PATH_FALLBACK,
@@ -106,6 +106,8 @@ from train.track_estimates import (
     PATHS,
     SmoothSettings,
     estimate_tracks,
+    reads_scene,
+    scene_cover,
     track_paths,
 )
 
@@ -183,31 +185,26 @@ class SmoothStats:
         )
 
 
-def smooth_file(
-    agent: Agent,
-    path: Path,
-    sequence: int,
-    settings: SmoothSettings | None = None,
-    T_world_cam: FloatArray | None = None,
-) -> tuple[str, SmoothStats]:
-    """The smoothed text of one result file and what was done (module docstring); ``T_world_cam``
-    (F, 4, 4): the sequence's ego pose of every frame, for world-frame agents.
+@dataclass
+class _LinkedFile:
+    """One file read and linked, waiting for its estimates: the file, its tracks, their ego poses
+    (world-frame agents) and the statistics so far."""
 
-    A pure function of its arguments (file, settings, agent): callers may run it per file in
-    worker processes.
+    rf: ResultFile
+    tracks: list[LinkedTrack]
+    poses: list[FloatArray] | None
+    stats: SmoothStats
 
-    Raises:
-        KittiFormatError: a detection in a frame the ego poses do not cover.
-    """
-    s = settings or SmoothSettings()
+
+def _link_file(path: Path, sequence: int, s: SmoothSettings, T_world_cam: FloatArray | None) -> _LinkedFile:
+    """Read and link one file (module docstring, step 1) and cut its tracks' ego poses."""
     rf = read_result_file(path)
     stats = SmoothStats(files=1, detections=len(rf.objects), window=s.window)
     if len(rf.objects) == 0:
         logger.warning("%s: no Car detections; written unchanged", path)
         stats.empty_files.append(str(path))
-        return rf.text, stats
+        return _LinkedFile(rf, [], None, stats)
     linked = link_tracks_stats(rf.objects, sequence, s.link, source=str(path))
-    tracks = linked.tracks
     stats.gate_splits = linked.gate_splits
     track_poses = None
     if T_world_cam is not None:
@@ -216,14 +213,20 @@ def smooth_file(
             raise KittiFormatError(f"{path}: frame {last} has no ego pose ({len(T_world_cam)} frames given)")
         end = len(T_world_cam) - 1
         track_poses = [
-            T_world_cam[np.minimum(t.frames[0] + np.arange(max(len(t), s.window)), end)] for t in tracks
+            T_world_cam[np.minimum(t.frames[0] + np.arange(max(len(t), s.window)), end)]
+            for t in linked.tracks
         ]
-    paths = track_paths(agent, tracks, s)
-    estimates = estimate_tracks(agent, tracks, s, track_poses)
+    return _LinkedFile(rf, linked.tracks, track_poses, stats)
+
+
+def _written(f: _LinkedFile, paths: Sequence[str], estimates: Sequence[FloatArray | None]) -> str:
+    """The smoothed text of a linked file from its tracks' estimates (module docstring, step 3);
+    counts into ``f.stats``."""
+    stats = f.stats
     rows: list[IntArray] = []
     poses: list[FloatArray] = []
-    stats.tracks = len(tracks)
-    for t, p, est in zip(tracks, paths, estimates, strict=True):
+    stats.tracks = len(f.tracks)
+    for t, p, est in zip(f.tracks, paths, estimates, strict=True):
         n_det = int(t.detected.sum())
         stats.path_tracks[p] = stats.path_tracks.get(p, 0) + 1
         stats.path_detections[p] = stats.path_detections.get(p, 0) + n_det
@@ -241,7 +244,76 @@ def smooth_file(
     r = np.concatenate(rows) if rows else np.zeros(0, dtype=np.int64)
     p_ = np.concatenate(poses) if poses else np.zeros((0, 4))
     stats.smoothed = len(r)
-    return rf.with_poses(r, p_), stats
+    return f.rf.with_poses(r, p_) if f.tracks else f.rf.text
+
+
+def smooth_files(
+    agent: Agent,
+    files: Sequence[tuple[Path, int, FloatArray | None]],
+    settings: SmoothSettings | None = None,
+) -> list[tuple[str, SmoothStats]]:
+    """The smoothed text and statistics of each file of one batch ``files`` (path, sequence, the
+    sequence's ego poses ``T_world_cam`` (F, 4, 4) for world-frame agents, else None): every file
+    read and linked, then the tracks of all of them estimated together
+    (:func:`~train.track_estimates.estimate_tracks`: one batched call per length bucket over the
+    batch), then each file written. A pure function of its arguments; the batch decides how the
+    agent's calls are batched, so callers split a directory into the same batches
+    (:func:`file_groups`) however many workers run them.
+
+    Raises:
+        KittiFormatError: a detection in a frame the ego poses do not cover.
+        ValueError: ego poses given for some files of the batch and not for others.
+    """
+    s = settings or SmoothSettings()
+    if len({T is None for _, _, T in files}) > 1:
+        raise ValueError("ego poses must be given for every file of a batch or for none")
+    linked = [_link_file(path, seq, s, T) for path, seq, T in files]
+    tracks = [t for f in linked for t in f.tracks]
+    world = bool(files) and files[0][2] is not None
+    poses = [p for f in linked for p in (f.poses or [])] if world else None
+    covers = [c for f in linked for c in scene_cover(f.tracks)] if reads_scene(agent) else None
+    paths = track_paths(agent, tracks, s)
+    estimates = estimate_tracks(agent, tracks, s, poses, covers=covers)
+    out = []
+    lo = 0
+    for f in linked:
+        hi = lo + len(f.tracks)
+        out.append((_written(f, paths[lo:hi], estimates[lo:hi]), f.stats))
+        lo = hi
+    return out
+
+
+def smooth_file(
+    agent: Agent,
+    path: Path,
+    sequence: int,
+    settings: SmoothSettings | None = None,
+    T_world_cam: FloatArray | None = None,
+) -> tuple[str, SmoothStats]:
+    """The smoothed text of one result file and what was done (module docstring); ``T_world_cam``
+    (F, 4, 4): the sequence's ego pose of every frame, for world-frame agents. The file alone as
+    one batch of :func:`smooth_files`.
+
+    Raises:
+        KittiFormatError: a detection in a frame the ego poses do not cover.
+    """
+    return smooth_files(agent, [(path, sequence, T_world_cam)], settings)[0]
+
+
+def file_groups(sizes: Sequence[int], group_bytes: int) -> list[list[int]]:
+    """The batches of :func:`smooth_files` a directory is smoothed in: the indices of files of
+    ``sizes`` bytes (in sequence order) cut into consecutive groups, each closed once it holds
+    ``group_bytes`` or more (:attr:`~train.track_estimates.SmoothSettings.group_bytes`). The same
+    groups for one process and for every engine, so their output is the same bytes."""
+    groups: list[list[int]] = []
+    size = 0
+    for i, n in enumerate(sizes):
+        if not groups or size >= group_bytes:
+            groups.append([])
+            size = 0
+        groups[-1].append(i)
+        size += int(n)
+    return groups
 
 
 def smooth_directory(
@@ -300,13 +372,21 @@ def smooth_directory(
             if not pose_paths[seq].is_file():
                 raise FileNotFoundError(f"ego-pose file not found for sequence {seq:04d}: {pose_paths[seq]}")
     total = SmoothStats()
+    s = settings or SmoothSettings()
+    items = list(files.items())
+    groups = file_groups([path.stat().st_size for _, path in items], s.group_bytes)
     with staged_folder(out_dir, overwrite) as stage:
-        for k, (seq, path) in enumerate(files.items()):
-            T_wc = parse_ego_poses(pose_paths[seq]) if seq in pose_paths else None
-            text, st = smooth_file(agent, path, seq, settings, T_wc)
-            write_text(stage / path.name, text)
-            total.add(st)
+        done = 0
+        for group in groups:
+            batch = []
+            for i in group:
+                seq, path = items[i]
+                batch.append((path, seq, parse_ego_poses(pose_paths[seq]) if seq in pose_paths else None))
+            for (path, _, _), (text, st) in zip(batch, smooth_files(agent, batch, s), strict=True):
+                write_text(stage / path.name, text)
+                total.add(st)
+            done += len(group)
             if len(files) > 5:
-                logger.info("smoothed %s (%d of %d files)", path.name, k + 1, len(files))
+                logger.info("smoothed %s (%d of %d files)", batch[-1][0].name, done, len(files))
     total.seconds = time.perf_counter() - t0
     return total

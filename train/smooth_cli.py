@@ -22,10 +22,10 @@ from agents import make_agent
 from kalpose_env.atomic import check_output_folder
 from kalpose_env.linking import LINK_PRESETS, LinkSettings
 from train import smooth
-from train.cli_args import int_at_least, non_negative_int, output_dir
+from train.cli_args import int_at_least, non_negative_int, output_dir, positive_float
 from train.smooth import smooth_directory
 from train.smooth_engine import add_engine_arguments, smooth_with_engine, uses_engine
-from train.track_estimates import FALLBACK_AGENT, SmoothSettings, needs_fallback
+from train.track_estimates import FALLBACK_AGENT, GROUP_BYTES, SmoothSettings, needs_fallback
 
 logger = logging.getLogger(__name__)
 
@@ -126,9 +126,22 @@ def add_smooth_parser(subparsers: Any) -> argparse.ArgumentParser:
         help="replace a non-empty --out whole (without it a non-empty --out is refused); the files are "
         "written into a temporary folder beside --out and renamed into place only when all succeeded",
     )
+    p.add_argument(
+        "--group-mb",
+        type=positive_float,
+        default=GROUP_BYTES / 2**20,
+        help="MiB of result files smoothed as one batch: the tracks of a batch's files share the agent's "
+        "batched calls (faster), each batch is one task of --jobs / --engine ray, memory grows with it "
+        f"(default {GROUP_BYTES / 2**20:g})",
+    )
     add_engine_arguments(p)  # --jobs, --engine, --ray-address (train/smooth_engine.py)
     p.set_defaults(func=run_smooth)
     return p
+
+
+def _group_bytes(ns: argparse.Namespace) -> int:
+    """``--group-mb`` in bytes (at least one)."""
+    return max(1, round(ns.group_mb * 2**20))
 
 
 def run_smooth(ns: argparse.Namespace) -> int:
@@ -201,8 +214,8 @@ def run_smooth(ns: argparse.Namespace) -> int:
             agent.frame,
             ns.scenario,
         )
-    settings = SmoothSettings(window=ns.window, link=link, fallback=fallback)
-    if engine:  # the same smooth_file per file, spread over workers (train/smooth_engine.py)
+    settings = SmoothSettings(window=ns.window, link=link, fallback=fallback, group_bytes=_group_bytes(ns))
+    if engine:  # the same batches of files as one process, spread over workers (train/smooth_engine.py)
         stats = smooth_with_engine(ns, agent, frame, kwargs, settings)
     else:
         stats = smooth_directory(
@@ -309,7 +322,7 @@ def _smooth_self_fit(ns: argparse.Namespace, engine: bool, link_name: str) -> in
         logger.info("%s (%.0f s)", line, time.perf_counter() - t0)
     agent = SelfFitAgent(fit, kind)
     link = replace(LINK_PRESETS[link_name], max_gap=ns.max_gap)
-    settings = SmoothSettings(window=ns.window, link=link, fallback=None)
+    settings = SmoothSettings(window=ns.window, link=link, fallback=None, group_bytes=_group_bytes(ns))
     stats = smooth_directory(
         agent, ns.detections, ns.out, ns.sequences, settings, None, overwrite=ns.overwrite
     )

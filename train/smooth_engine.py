@@ -1,33 +1,37 @@
 """``kalpose smooth`` on every core (``--jobs N``) or on a Ray cluster (``--engine ray``).
 
-Smoothing is embarrassingly parallel per sequence file: :func:`train.smooth.smooth_file` is a
-pure function of the file, the agent and the settings, so the files can be spread over workers
-and every output file is byte for byte what one process writes (the tests check it against
-:func:`train.smooth.smooth_directory`). Both engines here do the same three things:
+Smoothing is embarrassingly parallel over batches of sequence files: :func:`train.smooth.smooth_files`
+is a pure function of the batch, the agent and the settings, and a directory is cut into the same
+batches everywhere (:func:`train.smooth.file_groups`: consecutive files of about
+``SmoothSettings.group_bytes``, 16 MiB by default; ``kalpose smooth --group-mb``), so the batches
+can be spread over workers and every output file is byte for byte what one process writes (the
+tests check it against :func:`train.smooth.smooth_directory`). Both engines here do the same three
+things:
 
 1. **plan** (:func:`plan_tasks`): the same directory checks as ``smooth_directory`` (missing or
    empty folder, a requested sequence without a file, ``--out`` equal to ``--detections``, a
    world-frame agent without ``--ego-poses``, a missing ego-pose file), before any work;
-2. **warm up in the driver**: the driver smooths the smallest file itself with its own agent. That
+2. **warm up in the driver**: the driver smooths the smallest batch itself with its own agent. That
    makes (or loads) every fit the agent needs (``rts-robust-tuned`` and ``hybrid-rts`` fit the
    robust smoother: :mod:`agents.fit_cache`), so workers load the fit from the cache instead of
    each fitting it again; on another machine they get the cache entries shipped with their
    constructor arguments (:func:`agents.fit_cache.used_entries` / ``install_entries``);
 3. **spread the rest**: each worker builds the agent **once** from an :class:`AgentSpec` (name,
-   frame, factory keywords: an agent object itself need not pickle) and then, per file, reads it,
-   smooths it and writes ``OUT/NNNN.txt`` atomically (:func:`kalpose_env.detection_files.write_text`:
-   a reader never sees half a file); the driver only adds up the statistics.
+   frame, factory keywords: an agent object itself need not pickle) and then, per batch, reads its
+   files, smooths them and writes each ``OUT/NNNN.txt`` atomically
+   (:func:`kalpose_env.detection_files.write_text`: a reader never sees half a file); the driver
+   only adds up the statistics.
 
 Engines:
 
 * ``local`` (:func:`smooth_local`): a :class:`concurrent.futures.ProcessPoolExecutor` of ``jobs``
   processes started by **spawn** (``import torchrl`` switches the start method to spawn anyway,
-  and a forked copy of a process holding torch threads is unsafe), largest files first so the
+  and a forked copy of a process holding torch threads is unsafe), largest batches first so the
   pool ends together;
 * ``ray`` (:func:`smooth_ray`, ``pip install kalpose[ray]``): a Ray Data dataset of one row per
-  sequence file, ``map_batches`` with a callable class run by an actor pool of ``jobs`` actors
-  (each actor builds the agent once), one file per batch. ``--ray-address`` joins an existing
-  cluster (``ray://HOST:10001`` or ``auto``), else a local one is started for the run and shut
+  batch of files, ``map_batches`` with a callable class run by an actor pool of ``jobs`` actors
+  (each actor builds the agent once), one batch of files per Ray batch. ``--ray-address`` joins an
+  existing cluster (``ray://HOST:10001`` or ``auto``), else a local one is started for the run and shut
   down after. Workers read and write the files themselves: on a multi-machine cluster
   ``--detections``, ``--out`` and ``--ego-poses`` must be on storage every node sees (NFS, a
   mounted bucket) and kalpose must be installed on every node.
@@ -43,7 +47,7 @@ import multiprocessing
 import os
 import time
 from concurrent.futures import ProcessPoolExecutor
-from dataclasses import dataclass, field, fields, replace
+from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any, Final
 
@@ -57,7 +61,7 @@ from kalpose_env.atomic import staged_folder
 from kalpose_env.detection_files import sequence_files, write_text
 from kalpose_env.kitti import parse_ego_poses
 from train.cli_args import positive_int
-from train.smooth import SmoothStats, smooth_file
+from train.smooth import SmoothStats, file_groups, smooth_files
 from train.track_estimates import SmoothSettings
 
 LOG = logging.getLogger(__name__)
@@ -139,12 +143,24 @@ def plan_tasks(
     return tasks
 
 
-def run_task(agent: Agent, settings: SmoothSettings, task: FileTask) -> SmoothStats:
-    """Smooth one file with :func:`train.smooth.smooth_file` and write its output atomically."""
-    T_wc = parse_ego_poses(Path(task.ego_poses)) if task.ego_poses is not None else None
-    text, stats = smooth_file(agent, Path(task.path), task.sequence, settings, T_wc)
-    write_text(task.out, text)
-    return stats
+def run_group(agent: Agent, settings: SmoothSettings, group: list[FileTask]) -> list[SmoothStats]:
+    """Smooth one batch of files with :func:`train.smooth.smooth_files` and write each output
+    atomically; the statistics per file."""
+    batch = [
+        (Path(t.path), t.sequence, parse_ego_poses(Path(t.ego_poses)) if t.ego_poses is not None else None)
+        for t in group
+    ]
+    out = []
+    for task, (text, stats) in zip(group, smooth_files(agent, batch, settings), strict=True):
+        write_text(task.out, text)
+        out.append(stats)
+    return out
+
+
+def plan_groups(tasks: list[FileTask], settings: SmoothSettings) -> list[list[FileTask]]:
+    """The batches of :func:`train.smooth.file_groups` (``settings.group_bytes``) over ``tasks``:
+    the same batches as one process smooths, so every engine writes the same bytes."""
+    return [[tasks[i] for i in g] for g in file_groups([t.size for t in tasks], settings.group_bytes)]
 
 
 @dataclass(frozen=True)
@@ -182,20 +198,27 @@ def _init_local_worker(setup: WorkerSetup) -> None:
     _WORKER["agent"], _WORKER["settings"] = setup.build()
 
 
-def _local_task(task: FileTask) -> SmoothStats:
-    return run_task(_WORKER["agent"], _WORKER["settings"], task)
+def _local_group(group: list[FileTask]) -> list[SmoothStats]:
+    return run_group(_WORKER["agent"], _WORKER["settings"], group)
 
 
-def _warm_up(agent: Agent, settings: SmoothSettings, tasks: list[FileTask]) -> tuple[int, SmoothStats]:
-    """Smooth the smallest file in the driver (module docstring, step 2); returns its index."""
-    first = min(range(len(tasks)), key=lambda i: (tasks[i].size, i))
-    return first, run_task(agent, settings, tasks[first])
+def _size(group: list[FileTask]) -> int:
+    return sum(t.size for t in group)
 
 
-def _total(stats: list[SmoothStats], t0: float) -> SmoothStats:
+def _warm_up(
+    agent: Agent, settings: SmoothSettings, groups: list[list[FileTask]]
+) -> tuple[int, list[SmoothStats]]:
+    """Smooth the smallest batch in the driver (module docstring, step 2); returns its index."""
+    first = min(range(len(groups)), key=lambda i: (_size(groups[i]), i))
+    return first, run_group(agent, settings, groups[first])
+
+
+def _total(stats: list[list[SmoothStats]], t0: float) -> SmoothStats:
     total = SmoothStats()
-    for st in stats:
-        total.add(st)
+    for group in stats:
+        for st in group:
+            total.add(st)
     total.seconds = time.perf_counter() - t0
     return total
 
@@ -210,12 +233,13 @@ def smooth_local(
     t0 = time.perf_counter()
     if not tasks:
         return _total([], t0)
-    first, warm = _warm_up(agent, settings, tasks)
-    results: dict[int, SmoothStats] = {first: warm}
-    rest = sorted((i for i in range(len(tasks)) if i != first), key=lambda i: -tasks[i].size)
+    groups = plan_groups(tasks, settings)
+    first, warm = _warm_up(agent, settings, groups)
+    results: dict[int, list[SmoothStats]] = {first: warm}
+    rest = sorted((i for i in range(len(groups)) if i != first), key=lambda i: -_size(groups[i]))
     if jobs == 1 or not rest:
         for i in sorted(rest):
-            results[i] = run_task(agent, settings, tasks[i])
+            results[i] = run_group(agent, settings, groups[i])
     else:
         setup = worker_setup(spec, settings)
         ctx = multiprocessing.get_context("spawn")
@@ -225,9 +249,9 @@ def smooth_local(
             initializer=_init_local_worker,
             initargs=(setup,),
         ) as pool:
-            for i, st in zip(rest, pool.map(_local_task, [tasks[i] for i in rest]), strict=True):
+            for i, st in zip(rest, pool.map(_local_group, [groups[i] for i in rest]), strict=True):
                 results[i] = st
-    return _total([results[i] for i in range(len(tasks))], t0)
+    return _total([results[i] for i in range(len(groups))], t0)
 
 
 # -- the Ray engine ---------------------------------------------------------------------------------
@@ -243,16 +267,11 @@ class RaySmoother:
 
     def __call__(self, batch: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         stats = []
-        for k in range(len(batch["sequence"])):
-            pose = batch["ego_poses"][k]
-            task = FileTask(
-                sequence=int(batch["sequence"][k]),
-                path=str(batch["path"][k]),
-                out=str(batch["out"][k]),
-                ego_poses=str(pose) if pose else None,
-            )
-            stats.append(json.dumps(run_task(self.agent, self.settings, task).to_dict()))
-        return {"sequence": np.asarray(batch["sequence"]), "stats": np.asarray(stats, dtype=object)}
+        for k in range(len(batch["group"])):
+            group = [FileTask(**t) for t in json.loads(str(batch["tasks"][k]))]
+            done = run_group(self.agent, self.settings, group)
+            stats.append(json.dumps([st.to_dict() for st in done]))
+        return {"group": np.asarray(batch["group"]), "stats": np.asarray(stats, dtype=object)}
 
 
 def stats_from_dict(d: dict[str, Any]) -> SmoothStats:
@@ -288,9 +307,10 @@ def smooth_ray(
     t0 = time.perf_counter()
     if not tasks:
         return _total([], t0)
-    first, warm = _warm_up(agent, settings, tasks)
-    results: dict[int, SmoothStats] = {first: warm}
-    rest = [i for i in range(len(tasks)) if i != first]
+    groups = plan_groups(tasks, settings)
+    first, warm = _warm_up(agent, settings, groups)
+    results: dict[int, list[SmoothStats]] = {first: warm}
+    rest = [i for i in range(len(groups)) if i != first]
     started = False
     if rest:
         if not ray.is_initialized():
@@ -300,13 +320,8 @@ def smooth_ray(
         try:
             setup = worker_setup(spec, settings)
             rows = [
-                {
-                    "sequence": tasks[i].sequence,
-                    "path": tasks[i].path,
-                    "out": tasks[i].out,
-                    "ego_poses": tasks[i].ego_poses or "",
-                }
-                for i in sorted(rest, key=lambda i: -tasks[i].size)
+                {"group": i, "tasks": json.dumps([asdict(t) for t in groups[i]])}
+                for i in sorted(rest, key=lambda i: -_size(groups[i]))
             ]
             ds = ray.data.from_items(rows, override_num_blocks=len(rows))
             done = ds.map_batches(
@@ -319,10 +334,9 @@ def smooth_ray(
         finally:
             if started:
                 ray.shutdown()
-        by_seq = {t.sequence: i for i, t in enumerate(tasks)}
         for row in done:
-            results[by_seq[int(row["sequence"])]] = stats_from_dict(json.loads(row["stats"]))
-    return _total([results[i] for i in range(len(tasks))], t0)
+            results[int(row["group"])] = [stats_from_dict(d) for d in json.loads(row["stats"])]
+    return _total([results[i] for i in range(len(groups))], t0)
 
 
 # -- the CLI -----------------------------------------------------------------------------------------

@@ -31,6 +31,13 @@ BoolArray = npt.NDArray[np.bool_]
 
 #: Windows per batched agent call (bounds memory on long files).
 BATCH_WINDOWS = 8192
+#: The fixed cost of one batched whole-track call per frame, in track-frames
+#: (:func:`length_buckets`): the world-frame RTS smoother takes about 0.5 ms per frame of a call
+#: and 3 µs per track-frame (``benchmarks/bench.py``, 2-core machine), so a call of fewer than
+#: ~150 tracks is mostly overhead and shorter tracks are better padded into a longer call.
+BUCKET_OVERHEAD = 150
+#: The default :attr:`SmoothSettings.group_bytes`: 16 MiB of result files (about 150,000 detections).
+GROUP_BYTES = 16 * 2**20
 
 
 #: How a track is smoothed (module docstring, "What happens to each file"), as the stats name it.
@@ -57,6 +64,10 @@ class SmoothSettings:
         fallback: the model-based smoother that smooths the tracks shorter than T of an agent whose
             network is worse than raw there (the EDLKF / DeepKalPose family,
             :func:`needs_fallback`); None: those tracks run through the agent itself, padded.
+        group_bytes: result-file bytes smoothed as one batch (:func:`train.smooth.file_groups`):
+            the tracks of a batch's files share the agent's batched calls (a few long calls instead
+            of one per track length per file), and a batch is one task of ``--jobs`` /
+            ``--engine ray``. Memory grows with it (about 3 kB per detection).
     """
 
     window: int = 20
@@ -64,8 +75,11 @@ class SmoothSettings:
     min_detections: int = 2
     link: LinkSettings = field(default_factory=LinkSettings)
     fallback: Agent | None = field(default=None, compare=False)
+    group_bytes: int = GROUP_BYTES
 
     def __post_init__(self) -> None:
+        if self.group_bytes < 1:
+            raise ValueError(f"group_bytes must be >= 1, got {self.group_bytes}")
         if self.window < 1:
             raise ValueError(f"window must be >= 1, got {self.window}")
         if self.min_detections < 1:
@@ -136,6 +150,31 @@ def track_paths(
         else:
             out.append(PATH_WINDOWS if len(t) >= s.window else short)
     return out
+
+
+def length_buckets(lengths: Sequence[int], overhead: int = BUCKET_OVERHEAD) -> list[int]:
+    """The padded length of each of the tracks of ``lengths`` (the longest of its bucket): the
+    partition of the sorted distinct lengths into consecutive buckets that minimises the modelled
+    cost ``Σ L_b · (overhead + n_b)`` of one batched call per bucket (``L_b`` its longest track,
+    ``n_b`` its tracks; :data:`BUCKET_OVERHEAD`), by dynamic programming over the distinct lengths.
+    Few tracks of many lengths share one call; many tracks keep buckets of nearly equal length."""
+    if not len(lengths):
+        return []
+    distinct, counts = np.unique(np.asarray(lengths, dtype=np.int64), return_counts=True)
+    cum = np.concatenate([[0], np.cumsum(counts)])
+    best = np.zeros(len(distinct) + 1)
+    cut = np.zeros(len(distinct) + 1, dtype=np.int64)
+    for i in range(1, len(distinct) + 1):  # best[i]: the first i lengths; the last bucket j..i-1
+        cost = best[:i] + distinct[i - 1] * (overhead + cum[i] - cum[:i])
+        cut[i] = int(np.argmin(cost))
+        best[i] = cost[cut[i]]
+    top = np.empty(len(distinct), dtype=np.int64)
+    i = len(distinct)
+    while i > 0:
+        top[cut[i] : i] = distinct[i - 1]
+        i = int(cut[i])
+    padded = dict(zip(distinct.tolist(), top.tolist(), strict=True))
+    return [padded[int(n)] for n in lengths]
 
 
 def scene_cover(tracks: Sequence[LinkedTrack]) -> list[FloatArray]:
@@ -256,39 +295,56 @@ def estimate_tracks(
     tracks: Sequence[LinkedTrack],
     settings: SmoothSettings | None = None,
     poses: Sequence[FloatArray] | None = None,
+    *,
+    covers: Sequence[FloatArray] | None = None,
+    bucket_overhead: int = BUCKET_OVERHEAD,
 ) -> list[FloatArray | None]:
     """The agent's estimate (L, 4) for every track, None for tracks left unchanged (module docstring).
 
-    Whole-track agents (and the fallback) run on the tracks grouped by length (one batched call per
-    length, no padding); windowed agents run on every window of T frames of the tracks of at least
-    T frames, and on one window per shorter track, right-padded with missed frames to T
+    Whole-track agents (and the fallback) run on the tracks grouped into length buckets
+    (:func:`length_buckets`; one batched call per bucket, each track right-padded with missed
+    frames to its bucket's length, which leaves a Kalman filter's or RTS smoother's estimate of
+    the track's own frames unchanged: after the last detection the filter only predicts, and the
+    smoother's correction from predicted frames is zero); windowed agents run on every window of
+    T frames of the tracks of at least T frames, and on one window per shorter track,
+    right-padded with missed frames to T
     (:func:`track_paths`), in batched calls of whole tracks. ``poses``: the ego poses
     ``T_world_cam`` (≥ L, 4, 4) of every track from its first frame (world-frame agents need them;
     frames past the track's end serve padded windows, the last pose is repeated where they end).
+    ``covers``: each track's scene cover (:func:`scene_cover`, for agents that read the scene;
+    computed from ``tracks`` when None); ``bucket_overhead``: :func:`length_buckets`' (0: one
+    call per distinct length, no padding).
     """
     s = settings or SmoothSettings()
     paths = track_paths(agent, tracks, s)
     out: list[FloatArray | None] = [None] * len(tracks)
     for path, runner in ((PATH_WHOLE, agent), (PATH_FALLBACK, s.fallback)):
+        chosen = [i for i, p in enumerate(paths) if p == path]
+        if not chosen:
+            continue
+        assert runner is not None
         by_len: dict[int, list[int]] = defaultdict(list)
-        for i, p in enumerate(paths):
-            if p == path:
-                by_len[len(tracks[i])].append(i)
+        buckets = length_buckets([len(tracks[i]) for i in chosen], bucket_overhead)
+        for i, b in zip(chosen, buckets, strict=True):
+            by_len[b].append(i)
         for length, members in by_len.items():
-            assert runner is not None
-            meas = np.stack([tracks[i].meas for i in members])
-            det = np.stack([tracks[i].detected for i in members])
+            meas = np.zeros((len(members), length, 4))
+            det = np.zeros((len(members), length), dtype=bool)
+            for k, i in enumerate(members):  # right-padded with missed frames
+                meas[k, : len(tracks[i])] = tracks[i].meas
+                det[k, : len(tracks[i])] = tracks[i].detected
             T_wc = None
             if poses is not None and isinstance(runner, WorldFrameAgent):
                 T_wc = np.stack([_track_poses(poses, i, length) for i in members])  # type: ignore[misc]
             est = _batched(runner, meas, det, T_wc)
             for k, i in enumerate(members):
-                out[i] = est[k]
+                out[i] = est[k, : len(tracks[i])]
     windowed = [i for i, p in enumerate(paths) if p in (PATH_WINDOWS, PATH_PADDED)]
     if not windowed:
         return out
     T = s.window
-    covers = scene_cover(tracks) if reads_scene(agent) else None
+    if covers is None and reads_scene(agent):
+        covers = scene_cover(tracks)
     chunk: list[int] = []
     size = 0
     for n_i, i in enumerate(windowed):
@@ -306,7 +362,7 @@ def _estimate_windows(
     members: Sequence[int],
     T: int,
     poses: Sequence[FloatArray] | None,
-    covers: list[FloatArray] | None,
+    covers: Sequence[FloatArray] | None,
     out: list[FloatArray | None],
 ) -> None:
     """Windows of the tracks ``members`` in one call: every window of T of a long track (each frame

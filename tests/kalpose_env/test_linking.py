@@ -208,3 +208,22 @@ def test_smoothing_an_id_switch_equals_smoothing_the_true_ids(tmp_path: Path, ki
     np.testing.assert_allclose(got, want, atol=1e-6)
     ungated, _ = poses("switched.txt", SmoothSettings(link=LinkSettings(switch_gate=float("inf"))))
     assert np.abs(ungated[:, :3] - want[:, :3]).max() > 1.0
+
+
+def test_float_gate_equals_the_array_gate_bit_for_bit() -> None:
+    """The id-switch gate's Python-float distance (:func:`_gate_d`, one track and one detection)
+    is the array gate's (:func:`_gate_distance`) number exactly, birth widening included, so the
+    fast per-detection loop cuts the same pieces."""
+    from kalpose_env.linking import _gate_d, _gate_distance
+
+    rng = np.random.default_rng(3)
+    s = LinkSettings()
+    for _ in range(300):
+        pred = rng.normal(0.0, 20.0, (1, 3))
+        z = pred + rng.normal(0.0, 2.0, (1, 3))
+        hits = int(rng.integers(1, 4))
+        dt = float(rng.integers(1, 6))
+        want = _gate_distance(s, pred, [hits], np.asarray([dt]), z)[0, 0]
+        widen = s.birth_gate_scale * dt if hits == 1 else 1.0
+        got = _gate_d(s.gate_m, s.gate_rel, widen, tuple(pred[0].tolist()), tuple(z[0].tolist()))
+        assert got == want

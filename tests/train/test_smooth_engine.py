@@ -63,8 +63,12 @@ def one_job(tmp_path_factory: pytest.TempPathFactory) -> dict[str, bytes]:
 def test_two_jobs_write_the_same_bytes_as_one(
     one_job: dict[str, bytes], tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
+    """Three batches of one file each (``--group-mb 0.02``: every file is larger) spread over two
+    workers: the same bytes as the default run, which smooths the three files as one batch (a
+    track's estimate depends on its batch only by rounding far below the files' precision:
+    tests/train/test_track_estimates.py)."""
     capsys.readouterr()
-    assert _smooth(tmp_path, "--jobs", "2") == 0
+    assert _smooth(tmp_path, "--jobs", "2", "--group-mb", "0.02") == 0
     assert _files(tmp_path) == one_job
     summary = capsys.readouterr().out
     assert "in 3 files" in summary and "wrote 3 files" in summary
@@ -77,7 +81,7 @@ def test_ray_engine_writes_the_same_bytes_as_one_job(one_job: dict[str, bytes], 
     ray = pytest.importorskip("ray")
     ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, configure_logging=False)
     try:
-        assert _smooth(tmp_path, "--engine", "ray", "--jobs", "2") == 0
+        assert _smooth(tmp_path, "--engine", "ray", "--jobs", "2", "--group-mb", "0.02") == 0
     finally:
         ray.shutdown()
     assert _files(tmp_path) == one_job
