@@ -30,6 +30,7 @@ grows with depth); a GT frame left unmatched is a missed detection.
 from __future__ import annotations
 
 import logging
+import math
 import re
 from collections import defaultdict
 from collections.abc import Iterable, Mapping, Sequence
@@ -132,10 +133,10 @@ def _parse_rows(
                 )
             continue
         try:
-            vals = [float(p) for i, p in enumerate(parts[:n_fields]) if i != type_col]
+            vals = list(map(float, parts[:type_col] + parts[type_col + 1 : n_fields]))
         except ValueError as exc:
             raise KittiFormatError(f"{path}:{lineno}: non-numeric field ({exc}): {line.strip()!r}") from None
-        if not all(np.isfinite(vals)):
+        if not all(map(math.isfinite, vals)):
             raise KittiFormatError(f"{path}:{lineno}: non-finite value: {line.strip()!r}")
         if type_col > 0 and (vals[0] < 0 or vals[0] != int(vals[0])):
             raise KittiFormatError(f"{path}:{lineno}: frame must be a non-negative integer: {parts[0]!r}")
