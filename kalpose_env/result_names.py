@@ -59,7 +59,7 @@ def sequence_files(directory: str | Path, strict: bool = True) -> dict[int, Path
     if problems and strict:
         kind = problems[0][0]
         lines = "; ".join(text for _, text in problems)
-        raise kind(f"detections directory {d}: {lines}; rename, remove or fix these (or pass strict=False)")
+        raise kind(f"detections directory {d}: {lines}; rename, remove or fix these")
     for _, text in problems:
         logger.warning("%s: left out", text)
     return out

@@ -108,7 +108,10 @@ class Scenario:
     ``detections``: the default detections directory of a ``file``-detector scenario, relative to
     the repository root (``detections=`` / ``--detections`` overrides it; None: it must be given).
     ``splits``: the scenario's own named splits, ``(name, sequences)``; they take precedence over
-    the source's (:func:`split_sequences`) and may add names (``heldout``).
+    the source's (:func:`split_sequences`) and may add names (``heldout``). ``grade``: the depth
+    precision of the detector the scenario's fits are for (``"mono"``: an image-based detector,
+    about 3 % depth error; ``"lidar"``: LiDAR-grade, below 1.5 %; None: any), which ``kalpose
+    smooth`` compares with the files it is given.
     """
 
     source: str
@@ -116,6 +119,7 @@ class Scenario:
     split: str
     detections: str | None = None
     splits: tuple[tuple[str, tuple[int, ...]], ...] = ()
+    grade: str | None = None
 
     def split_names(self) -> tuple[str, ...]:
         """Every split this scenario understands: its own, then the source's, then the locked
@@ -143,9 +147,9 @@ POINTRCNN_ALL: Final[tuple[int, ...]] = (0, 2, 3, 5, 6, 7, 8, 9, 10, 16, 17, 19,
 POINTRCNN_TRAIN: Final[tuple[int, ...]] = tuple(s for s in POINTRCNN_ALL if s not in POINTRCNN_HELDOUT)
 
 SCENARIOS: Final[dict[str, Scenario]] = {
-    "synthetic-mono": Scenario("synthetic", "mono", "subval"),
+    "synthetic-mono": Scenario("synthetic", "mono", "subval", grade="mono"),
     "linear-gaussian": Scenario("linear-gaussian", "gaussian", "subval"),
-    "kitti-mono": Scenario("kitti", "mono", "subval"),
+    "kitti-mono": Scenario("kitti", "mono", "subval", grade="mono"),
     "kitti-file": Scenario("kitti", "file", "subval"),
     # Real LiDAR detections: train / fit on 9 of the 13 subtrain files, score on the 4 held out;
     # ``subval`` (the qd-3dt one) scores a --detections directory that holds those files.
@@ -155,6 +159,7 @@ SCENARIOS: Final[dict[str, Scenario]] = {
         "heldout",
         detections=POINTRCNN_DETECTIONS,
         splits=(("subtrain", POINTRCNN_TRAIN), ("heldout", POINTRCNN_HELDOUT), ("all", POINTRCNN_ALL)),
+        grade="lidar",
     ),
 }
 

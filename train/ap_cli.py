@@ -119,6 +119,13 @@ def run_ap(ns: argparse.Namespace) -> int:
         )
     if ns.split is not None:
         sequences = split_sequences(ns.split)
+    det = Path(ns.detections).resolve()
+    if det in (gt.resolve(), (gt / "label_02").resolve()):
+        raise ValueError(
+            f"ap: --detections {ns.detections} is the ground truth of --gt ({gt}: its label_02 folder or "
+            "the root): the labels would be scored against themselves; pass the folder of the detector's "
+            "result files (NNNN.txt, 18 fields with a score)"
+        )
     if Path(ns.detections).is_dir() and _tracking_folder(Path(ns.detections)):
         from kalpose_env.detection_files import sequence_files
 

@@ -156,10 +156,11 @@ def run_smooth(ns: argparse.Namespace) -> int:
     if not Path(ns.detections).is_dir():
         raise FileNotFoundError(f"detections directory not found: {ns.detections}")
     link_name = ns.link if ns.link != "auto" else None
+    files_grade: str | None = None  # "lidar" / "mono" from the files' depth jitter, once measured
     if link_name is None:
         from agents.selffit.data import choose_link
 
-        link_name = choose_link(ns.detections, ns.sequences)
+        link_name = files_grade = choose_link(ns.detections, ns.sequences)
         logger.info("--link auto: %s gates (from the files' depth jitter)", link_name)
     if self_fit_mode(ns):
         return _smooth_self_fit(ns, engine, link_name)
@@ -177,6 +178,8 @@ def run_smooth(ns: argparse.Namespace) -> int:
                 ns.agent,
                 DEFAULT_SCENARIO,
             )
+    if ns.agent not in UNFITTED_AGENTS:
+        warn_other_grade(ns, files_grade)
     kwargs: dict[str, Any] = {"scenario": ns.scenario, **weights_kwargs(ns.weights, ns.agent, ns.scenario)}
     if ns.train_seed:
         kwargs["train_seed"] = ns.train_seed
@@ -230,6 +233,38 @@ def run_smooth(ns: argparse.Namespace) -> int:
 DEFAULT_WINDOW: Final[int] = 20
 #: Agents that read neither weights nor fits (``--weights`` has no effect on them).
 UNFITTED_AGENTS: Final[tuple[str, ...]] = ("raw", "kf-cv", "rts-cv", "kf-ca")
+
+
+#: What each depth grade of :attr:`kalpose_env.scenarios.Scenario.grade` means, for the warning.
+GRADE_WORDS: Final[dict[str, str]] = {
+    "lidar": "a LiDAR-grade detector (depth jitter below 1.5 %)",
+    "mono": "an image-based detector (depth jitter of a few %)",
+}
+
+
+def warn_other_grade(ns: argparse.Namespace, files_grade: str | None) -> None:
+    """One warning when the files' depth precision (their depth jitter,
+    :func:`agents.selffit.data.choose_link`) is not the one ``--scenario``'s fits are for: a
+    monocular scenario's noise on LiDAR files (or the reverse) smooths them with another
+    detector's noise, often worse than raw."""
+    from kalpose_env.scenarios import SCENARIOS
+
+    grade = SCENARIOS[ns.scenario].grade if ns.scenario in SCENARIOS else None
+    if grade is None:
+        return
+    if files_grade is None:
+        from agents.selffit.data import choose_link
+
+        files_grade = choose_link(ns.detections, ns.sequences)
+    if files_grade != grade:
+        logger.warning(
+            "--scenario %s: its fits are for %s, but these files look like %s (their frame-to-frame "
+            "depth jitter): another detector's noise can make them worse than raw; drop --agent and "
+            "--scenario to fit these files' own noise (self-fit), or name the scenario of this detector",
+            ns.scenario,
+            GRADE_WORDS[grade],
+            GRADE_WORDS[files_grade],
+        )
 
 
 def refuse_inputs_inside_out(ns: argparse.Namespace) -> None:

@@ -70,7 +70,42 @@ def test_ap_refuses_a_repeated_sequence_and_names_a_misnamed_file(
     assert "0006 more than once" in capsys.readouterr().err
     shutil.copy(POINTRCNN / "0003.txt", dets / "3.txt")  # a misnamed file beside a good one
     assert main(["ap", "--detections", str(dets)]) == 2
-    assert "3.txt" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "3.txt" in err and "strict=False" not in err  # no Python keyword as a command's hint
+
+
+@pytest.mark.parametrize("folder", ["label_02", "."])
+def test_ap_refuses_the_labels_as_detections(folder: str, capsys: pytest.CaptureFixture[str]) -> None:
+    """--detections the label folder of --gt (or its root): the labels were scored against themselves
+    or refused with a message about field counts."""
+    gt = data_path("kitti_tracking")
+    assert main(["ap", "--gt", str(gt), "--detections", str(gt / folder)]) == 2
+    assert "the labels would be scored against themselves" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(
+    ("source", "scenario", "warned"),
+    [
+        (POINTRCNN, "synthetic-mono", True),  # a monocular scenario's noise on LiDAR files
+        (POINTRCNN, "kitti-mono", True),
+        (POINTRCNN, "kitti-pointrcnn", False),
+        (data_path("detections", "lifted2d_rrc"), "kitti-pointrcnn", True),  # LiDAR noise, camera files
+        (data_path("detections", "lifted2d_rrc"), "kitti-mono", False),
+    ],
+)
+def test_smooth_warns_when_the_scenario_is_for_another_grade_of_detector(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture, source: Path, scenario: str, warned: bool
+) -> None:
+    """``smooth --scenario synthetic-mono`` on LiDAR files ran with a monocular detector's noise
+    without a word (the files' depth jitter tells the grades apart)."""
+    d = tmp_path / "dets"
+    d.mkdir()
+    shutil.copy(source / "0006.txt", d / "0006.txt")
+    argv = _smooth(d, tmp_path / "out", "--agent", "rts-cv-tuned", "--scenario", scenario)
+    argv += ["--frame", "camera"]
+    with caplog.at_level("WARNING"):
+        assert main(argv) == 0
+    assert ("these files look like" in caplog.text) is warned, caplog.text
 
 
 @pytest.mark.parametrize(("field", "value"), [("s", -0.5), ("q", -6.0), ("rho", 1.5), ("white", -0.1)])
