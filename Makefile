@@ -31,6 +31,7 @@ demo: $(STAMP)
 
 bench: $(STAMP)
 	$(BIN)/python benchmarks/bench.py --out runs/bench/bench.json
+	$(BIN)/python benchmarks/speed_table.py runs/bench/bench.json --file docs/benchmarks.md
 
 # Reruns the command of every results table in README.md and docs/*.md (slow, ~15 CPU-minutes).
 check-docs: $(STAMP)
