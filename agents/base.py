@@ -24,6 +24,7 @@ A ``step`` outside ``[0, T - 1]`` or not an integer is refused (:func:`observati
 from __future__ import annotations
 
 import functools
+import math
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from typing import Any, Final, Literal, Protocol, runtime_checkable
 
@@ -76,7 +77,14 @@ def observation_steps(observation: ObsDict, n: int, t: int | None = None) -> npt
     """
     if OBS_STEP not in observation:
         return None
-    raw = np.asarray(observation[OBS_STEP], dtype=np.float64).reshape(-1)
+    value = observation[OBS_STEP]
+    if n == 1 and isinstance(value, np.ndarray) and value.size == 1 and value.dtype.kind in "fiu":
+        v = float(value.reshape(-1)[0])  # one env (the common case): the same checks on a float
+        if math.isfinite(v):
+            r = round(v)
+            if abs(v - r) <= 1e-6 and r >= 0 and (t is None or r <= t - 1):
+                return np.array([r], dtype=np.int64)
+    raw = np.asarray(value, dtype=np.float64).reshape(-1)
     if raw.shape != (n,):
         raise ValueError(f"observation step must have one entry per env ({n}), got shape {raw.shape}")
     rounded = np.round(raw)
@@ -166,6 +174,13 @@ def check_observation(observation: Any, *, arrays: bool = False) -> None:
     for key in (OBS_WINDOW, OBS_MEASUREMENT, OBS_WINDOW_MASK, OBS_DETECTED, OBS_STEP, OBS_DIRECTION):
         if key in observation:
             value = observation[key]
+            if (  # an env's own float array, finite and of the right shape: nothing to say
+                isinstance(value, np.ndarray)
+                and value.dtype.kind == "f"
+                and (key == OBS_STEP or np.isfinite(value).all())
+                and (key not in (OBS_WINDOW, OBS_MEASUREMENT) or (value.ndim > 0 and value.shape[-1] == 4))
+            ):
+                continue
             # the step's own check (observation_steps) says more than "not finite"
             arr = check_pose_array(
                 f"observation[{key!r}]", value, ndim=np.ndim(value), allow_nan=key == OBS_STEP

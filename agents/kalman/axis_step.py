@@ -82,7 +82,15 @@ class AxisState:
     n: int | None
 
     def copy(self) -> AxisState:
-        cp = (lambda v: v) if self.n is None else np.copy
+        if self.n is None:  # floats: new lists of the same (immutable) numbers
+            return AxisState(
+                [xa[:] for xa in self.x],
+                [[row[:] for row in Pa] for Pa in self.P],
+                self.started,
+                self.fresh,
+                None,
+            )
+        cp = np.copy
         return AxisState(
             [[cp(v) for v in xa] for xa in self.x],
             [[[cp(v) for v in row] for row in Pa] for Pa in self.P],
@@ -127,6 +135,39 @@ def _lin(terms: list[tuple[int, float]], v: list[V]) -> V:
     return out
 
 
+def _sum_code(terms: list[tuple[int, float]], name: Any) -> str:
+    """The source of ``Σ c_j v_j`` over ``terms`` as :meth:`AxisStepper._probe_one` computes it:
+    left to right, a coefficient 1.0 multiplying nothing, 0.0 for no term."""
+    parts = [name(j) if c == 1.0 else f"{c!r} * {name(j)}" for j, c in terms]
+    return " + ".join(parts) if parts else "0.0"
+
+
+def _compile_probe(F: list[list[list[tuple[int, float]]]], sizes: list[int], yaw: int, wrap_yaw: bool) -> Any:
+    """A function ``(x, P) -> (x⁻, F P Fᵀ)`` of one track's floats for these blocks: the loops of
+    :meth:`AxisStepper._probe_one` unrolled into straight-line code once per stepper (the same
+    float operations in the same order, so the same bits; ``repr`` of a float round-trips)."""
+    lines = ["def probe(x, P):", "    xp = []", "    FPF = []"]
+    for a, k in enumerate(sizes):
+        T = F[a]
+        lines.append(f"    xa = x[{a}]; Pa = P[{a}]")
+        for i in range(k):
+            lines.append(f"    x{i} = {_sum_code(T[i], lambda j: f'xa[{j}]')}")
+            for l_ in range(k):
+                lines.append(f"    f{i}_{l_} = {_sum_code(T[i], lambda j, l_=l_: f'Pa[{j}][{l_}]')}")
+        for i in range(k):
+            for j in range(i, k):
+                lines.append(f"    p{i}_{j} = {_sum_code(T[j], lambda l_, i=i: f'f{i}_{l_}')}")
+        if wrap_yaw and a == yaw:
+            lines.append("    x0 = (x0 + _PI) % _TWO_PI - _PI")
+        lines.append(f"    xp.append([{', '.join(f'x{i}' for i in range(k))}])")
+        rows = ["[" + ", ".join(f"p{min(i, j)}_{max(i, j)}" for j in range(k)) + "]" for i in range(k)]
+        lines.append(f"    FPF.append([{', '.join(rows)}])")
+    lines.append("    return xp, FPF")
+    scope: dict[str, Any] = {"_PI": _PI, "_TWO_PI": _TWO_PI}
+    exec("\n".join(lines), scope)  # code built here from the spec's own numbers only
+    return scope["probe"]
+
+
 class AxisStepper:
     """One frame of the per-axis filter of ``spec`` (module docstring); ``ValueError`` when the
     spec does not split into per-axis blocks (then the dense :func:`~agents.kalman.filter.spec_step`
@@ -149,6 +190,7 @@ class AxisStepper:
         self._r_depth = None if b.r_depth is None else [float(v) for v in b.r_depth]
         self._init_var = [[float(v) for v in b.init_var[a, :k]] for a, k in enumerate(self.sizes)]
         self.prior = b.m0 is not None and b.P0 is not None
+        self._probe_floats = _compile_probe(self._F, self.sizes, self.yaw, spec.wrap_yaw)
 
     # ------------------------------------------------------------------ state
     def reset(self, n: int | None) -> AxisState:
@@ -230,44 +272,11 @@ class AxisStepper:
         return AxisProbe(z, det, xp, FPF, pm)
 
     def _probe_one(self, state: AxisState, z: list[float], det: bool) -> AxisProbe:
-        """:meth:`probe` of a one-track state: the same operations on floats, without the
-        generic dispatch."""
+        """:meth:`probe` of a one-track state: the same operations on floats, unrolled into
+        straight-line code for this spec (:func:`_compile_probe`)."""
         if not (state.started and not state.fresh):
             return AxisProbe(z, det, state.x, state.P, False)
-        xp, FPF = [], []
-        wrap_yaw = self.spec.wrap_yaw
-        for a, k in enumerate(self.sizes):
-            xa, Pa, Fa = state.x[a], state.P[a], self._F[a]
-            xpa = []
-            for row in Fa:
-                out = 0.0
-                for n_, (j, c) in enumerate(row):
-                    t = xa[j] if c == 1.0 else c * xa[j]
-                    out = t if n_ == 0 else out + t
-                xpa.append(out)
-            FP = []
-            for row in Fa:
-                fr = []
-                for l_ in range(k):
-                    out = 0.0
-                    for n_, (j, c) in enumerate(row):
-                        t = Pa[j][l_] if c == 1.0 else c * Pa[j][l_]
-                        out = t if n_ == 0 else out + t
-                    fr.append(out)
-                FP.append(fr)
-            Fp: list[list[float]] = [[0.0] * k for _ in range(k)]
-            for i in range(k):
-                fpi = FP[i]
-                for j in range(i, k):
-                    out = 0.0
-                    for n_, (l_, c) in enumerate(Fa[j]):
-                        t = fpi[l_] if c == 1.0 else c * fpi[l_]
-                        out = t if n_ == 0 else out + t
-                    Fp[i][j] = Fp[j][i] = out
-            if wrap_yaw and a == self.yaw:
-                xpa[0] = (xpa[0] + _PI) % _TWO_PI - _PI
-            xp.append(xpa)
-            FPF.append(Fp)
+        xp, FPF = self._probe_floats(state.x, state.P)
         return AxisProbe(z, det, xp, FPF, True)
 
     def base_variances(self, probe: AxisProbe) -> list[V]:
