@@ -15,9 +15,15 @@ fine-tuned EDLKF branches' ``*_ROLE-rl-REWARD.log.csv`` (held-out miss rate; ste
 start) and the fine-tuned hybrid's ``*_hybrid-rts-rl-REWARD.log.csv`` (held-out hit rate; iteration 0
 is ``hybrid-rts``).
 
-The paired table gives, for every RL agent and each of its references (its start; for a hit-reward
-tuner also the same algorithm on the paper reward), the Δ of the hit metric it targets per seed, mean
-± std over seeds, and the mean Δ of both hit rates, ARED and Mederr.
+The paired table gives, for every RL agent and each of its references (its start; for a fine-tuned
+EDLKF also its start's no-learning control; for a hit-reward tuner also the same algorithm on the
+paper reward), the Δ of the hit metric it targets per seed, mean ± std over seeds, and the mean Δ of
+both hit rates, ARED and Mederr.
+
+**The no-learning control** (issue #25): ``NAME+detector-yaw`` is the supervised agent ``NAME``
+(``edlkf-forward``, ``edlkf-backward``, ``deepkalpose``) with its yaw replaced by the detector's own
+measured yaw on every detected frame (positions unchanged, no training): the share of an RL gain on
+``acc`` that needs nothing but the measurement's yaw.
 
     python benchmarks/rl_hit_rewards.py --scenario kitti-mono --out runs/rl-hit/kitti-mono \\
         --figure docs/fig_rl_hit_curves.png
@@ -96,6 +102,30 @@ def base_filter_runs(runs: list[agent_runs.AgentRun], ds: Any, scenario: str) ->
     return out
 
 
+#: The supervised agents that get a no-learning control (module docstring).
+CONTROLLED = ("edlkf-forward", "edlkf-backward", "deepkalpose")
+#: The suffix of a control's name.
+CONTROL = "+detector-yaw"
+
+
+def detector_yaw_runs(runs: list[agent_runs.AgentRun], ds: Any) -> list[agent_runs.AgentRun]:
+    """``NAME+detector-yaw`` for every run of :data:`CONTROLLED`: each seed's estimates with the
+    detector's measured yaw on the detected frames (module docstring)."""
+    det = np.asarray(ds.detected, dtype=bool)
+    yaw = np.asarray(ds.meas, dtype=np.float64)[..., 3]
+    out = []
+    for run in runs:
+        if run.name not in CONTROLLED:
+            continue
+        ests = []
+        for e in run.estimates:
+            c = np.array(e, dtype=np.float64, copy=True)
+            c[..., 3] = np.where(det, yaw, c[..., 3])
+            ests.append(c)
+        out.append(agent_runs.AgentRun(run.name + CONTROL, ests, list(run.seeds), 0.0))
+    return out
+
+
 def _fmt(m: dict[str, Any], key: str) -> str:
     v = float(m[key])
     if m.get("n_seeds", 1) > 1:
@@ -135,6 +165,8 @@ def references(name: str, rows: dict[str, Any]) -> list[str]:
     the paper reward (``rl-recurrent-ppo`` for ``rl-recurrent-ppo-iou3d``)."""
     start = f"{name}@0" if f"{name}@0" in rows else report.start_of(name)
     refs = [start] if start is not None and start in rows else []
+    if start is not None and start + CONTROL in rows:
+        refs.append(start + CONTROL)
     for reward in REWARDS:
         if reward != "paper" and name.startswith("rl-") and name.endswith(f"-{reward}"):
             paper = name[: -len(reward) - 1]
@@ -361,6 +393,7 @@ def main() -> int:
     kwargs = {"scenario": ns.scenario, "train": train, "model": ds.model, "seed": 0}
     runs = agent_runs.run_agents(names, ds, kwargs, (0, 1, 2), progress=lambda n: print(f"  running {n} …"))
     runs += base_filter_runs(runs, ds, ns.scenario)
+    runs += detector_yaw_runs(runs, ds)
     rows = agent_runs.score_runs(runs, ds, ("detected",))["detected"]
     text = (
         f"{ns.scenario} · {ds.n_windows} windows ({args.split or 'subval'}) · detected frames · "

@@ -123,3 +123,26 @@ def test_curves_figure_draws_every_shipped_family(
     for line in fig.axes[2].get_lines():
         assert line.get_ydata()[0] == 0.0
     real_close(fig)
+
+
+def test_detector_yaw_control_takes_the_measured_yaw_on_detected_frames_only() -> None:
+    """The no-learning control of issue #25: a supervised EDLKF run with the detector's yaw where
+    detected (positions and missed frames unchanged), paired with the RL agents that started there."""
+    from types import SimpleNamespace
+
+    from train.agent_runs import AgentRun
+
+    mod = _module()
+    rng = np.random.default_rng(0)
+    meas = rng.normal(size=(5, 6, 4))
+    det = rng.random((5, 6)) < 0.7
+    ests = [rng.normal(size=(5, 6, 4)) for _ in range(2)]
+    runs = [AgentRun("edlkf-forward", ests, [0, 1], 1.0), AgentRun("raw", [meas], [], 0.0)]
+    (ctrl,) = mod.detector_yaw_runs(runs, SimpleNamespace(meas=meas, detected=det))
+    assert ctrl.name == "edlkf-forward+detector-yaw" and ctrl.seeds == [0, 1]
+    for c, e in zip(ctrl.estimates, ests, strict=True):
+        np.testing.assert_array_equal(c[..., :3], e[..., :3])
+        np.testing.assert_array_equal(c[..., 3][det], meas[..., 3][det])
+        np.testing.assert_array_equal(c[..., 3][~det], e[..., 3][~det])
+    rows = {"edlkf-forward": {}, "edlkf-forward+detector-yaw": {}, "edlkf-forward-rl-acc": {}}
+    assert mod.references("edlkf-forward-rl-acc", rows) == ["edlkf-forward", "edlkf-forward+detector-yaw"]

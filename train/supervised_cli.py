@@ -219,7 +219,12 @@ def add_cli(subparsers: Any) -> None:
     t.add_argument(
         "--lr", type=positive_float, default=None, help=f"Adam learning rate; default: the recipe's ({d.lr})"
     )
-    t.add_argument("--loss", default=None, choices=LOSSES, help="training loss: paper (L1 + 1 - cos) or mse")
+    t.add_argument(
+        "--loss",
+        default=None,
+        choices=LOSSES,
+        help="training loss: paper (L1 + 1 - cos), mse, or yaw-l1 (L1 with |wrapped yaw error|)",
+    )
     t.add_argument(
         "--lr-schedule",
         default=None,

@@ -25,7 +25,13 @@ from kalpose_env.windows import build_windows, scenario_windows
 from train.cli import main as kalpose_main
 from train.supervised import TrainArgs, run_training
 from train.supervised.config import ALL_ROLES, KNOWN_ROLES, RECIPES, edlkf_config, role_seed
-from train.supervised.data import fresh_training_windows, mse_loss, split_by_track, training_windows
+from train.supervised.data import (
+    fresh_training_windows,
+    mse_loss,
+    recipe_loss,
+    split_by_track,
+    training_windows,
+)
 
 TINY = (
     ("hidden", 8),
@@ -215,6 +221,21 @@ def test_mse_loss_is_the_squared_error_with_wrapped_yaw() -> None:
     assert float(mse_loss(est, gt, torch.ones(1, 2, dtype=torch.bool))) == pytest.approx(want_all, rel=1e-5)
     det = torch.tensor([[True, False]])
     assert float(mse_loss(est, gt, det, "detected")) == pytest.approx((1.0 + yaw**2) / 4, rel=1e-5)
+
+
+def test_yaw_l1_loss_is_the_l1_error_with_the_wrapped_yaw_magnitude() -> None:
+    """``yaw-l1``: |Δx| + |Δy| + |Δz| + |wrap(Δθ)| (a 10° error as 0.17, not the paper's 0.015)."""
+    est = torch.tensor([[[1.0, 0.0, 0.0, 3.1], [0.0, -2.0, 0.0, math.radians(10.0)]]])
+    gt = torch.tensor([[[0.0, 0.0, 0.0, -3.1], [0.0, 0.0, 0.0, 0.0]]])
+    yaw = 2 * math.pi - 6.2
+    ones = torch.ones(1, 2, dtype=torch.bool)
+    want = ((1.0 + yaw) + (2.0 + math.radians(10.0))) / 2
+    assert float(recipe_loss("yaw-l1", est, gt, ones)) == pytest.approx(want, rel=1e-5)
+    det = torch.tensor([[False, True]])
+    assert float(recipe_loss("yaw-l1", est, gt, det, "detected")) == pytest.approx(2.0 + 0.17453, rel=1e-4)
+    with pytest.raises(ValueError, match="valid: paper, mse, yaw-l1"):
+        recipe_loss("huber", est, gt, ones)
+    assert TrainArgs(loss="yaw-l1").loss == "yaw-l1"
 
 
 @pytest.mark.parametrize("scenario", ["linear-gaussian", "synthetic-mono"])

@@ -52,7 +52,7 @@ DEFAULT_ROLES: Final[tuple[str, ...]] = ("forward", "backward", COB_ROLE)
 #: What the training loss averages over (:attr:`TrainArgs.loss_frames`).
 LOSS_FRAMES: Final[tuple[str, ...]] = ("all", "detected")
 #: Training losses (:attr:`TrainArgs.loss`), learning-rate schedules and model selections.
-LOSSES: Final[tuple[str, ...]] = ("paper", "mse")
+LOSSES: Final[tuple[str, ...]] = ("paper", "mse", "yaw-l1")
 LR_SCHEDULES: Final[tuple[str, ...]] = ("constant", "cosine")
 SELECTIONS: Final[tuple[str, ...]] = ("val-loss", "val-mse", "last")
 COB_DATA: Final[tuple[str, ...]] = ("train", "fresh")
@@ -162,8 +162,10 @@ class TrainArgs:
     """Which recipe the other fields were taken from (:data:`RECIPES`, :meth:`from_recipe`); a label
     recorded in the checkpoints: the fields themselves say what is done."""
     loss: str = "paper"
-    """``paper`` (``|Δx| + |Δy| + |Δz| + 1 − cos Δθ``) or ``mse`` (squared error of the 4 pose
-    components, yaw wrapped: the MSE the linear-gaussian optimality check scores)."""
+    """``paper`` (``|Δx| + |Δy| + |Δz| + 1 − cos Δθ``), ``mse`` (squared error of the 4 pose
+    components, yaw wrapped: the MSE the linear-gaussian optimality check scores) or ``yaw-l1``
+    (``|Δx| + |Δy| + |Δz| + |wrap(Δθ)|``: the paper loss with a yaw term that weighs a 10° error
+    as 0.17 m instead of 0.015; the supervised control of the RL ``acc`` fine-tunings)."""
     lr_schedule: str = "constant"
     """``constant`` (paper) or ``cosine``: linear warm-up over ``warmup`` steps, then a cosine decay
     from ``lr`` to ``lr_final · lr`` at the last iteration (:func:`lr_at`)."""

@@ -201,12 +201,27 @@ def mse_loss(est: Tensor, gt: Tensor, det: Tensor, frames: str = "all") -> Tenso
     return (per * w).sum() / w.sum().clamp(min=1.0)
 
 
+def yaw_l1_loss(est: Tensor, gt: Tensor, det: Tensor, frames: str = "all") -> Tensor:
+    """``|Δx| + |Δy| + |Δz| + |wrap(Δθ)|`` of ``est`` (B, T, 4) against ``gt`` (yaw in radians,
+    wrapped to [-π, π)), over every frame or the ``detected`` ones (as :func:`training_loss`): the
+    paper loss with a yaw term that grows like the error itself (a 10° error costs 0.17, as much
+    as 17 cm of position, where the paper's ``1 − cos`` costs 0.015)."""
+    per = pose_diff(est, gt).abs().sum(dim=-1)
+    if frames == "all":
+        return per.mean()
+    w = det.to(per.dtype)
+    return (per * w).sum() / w.sum().clamp(min=1.0)
+
+
 def recipe_loss(loss: str, est: Tensor, gt: Tensor, det: Tensor, frames: str = "all") -> Tensor:
-    """The training loss ``loss`` (``paper``: :func:`training_loss`; ``mse``: :func:`mse_loss`)."""
+    """The training loss ``loss`` (``paper``: :func:`training_loss`; ``mse``: :func:`mse_loss`;
+    ``yaw-l1``: :func:`yaw_l1_loss`)."""
     if loss == "mse":
         return mse_loss(est, gt, det, frames)
+    if loss == "yaw-l1":
+        return yaw_l1_loss(est, gt, det, frames)
     if loss != "paper":
-        raise ValueError(f"unknown loss {loss!r}; valid: paper, mse")
+        raise ValueError(f"unknown loss {loss!r}; valid: paper, mse, yaw-l1")
     return training_loss(est, gt, det, frames)
 
 
