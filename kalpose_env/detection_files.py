@@ -57,7 +57,7 @@ POSE_FIELDS: Final[tuple[int, int, int, int]] = (13, 14, 15, 16)
 SCORE_FIELD: Final[int] = 17
 #: Decimals of the values this module writes.
 POSE_DECIMALS: Final[int] = 6
-_TOKEN = re.compile(r"\S+")
+_SEPARATORS = re.compile(r"(\s+)")
 _ENCODING = "utf-8"
 _ERRORS = "surrogateescape"  # undecodable bytes survive the round trip
 
@@ -80,16 +80,14 @@ def replace_fields(line: str, values: Mapping[int, str]) -> str:
     Raises:
         ValueError: a position beyond the line's fields.
     """
-    spans = [m.span() for m in _TOKEN.finditer(line)]
-    if values and max(values) >= len(spans):
-        raise ValueError(f"line has {len(spans)} fields, cannot replace field {max(values)}: {line!r}")
-    out, pos = [], 0
-    for i in sorted(values):
-        a, b = spans[i]
-        out += [line[pos:a], values[i]]
-        pos = b
-    out.append(line[pos:])
-    return "".join(out)
+    parts = _SEPARATORS.split(line)  # fields at the even places, the separators between them
+    first = 2 if parts[0] == "" else 0  # a line that starts with whitespace
+    n_fields = len(parts[first::2]) - (1 if parts[-1] == "" and len(parts) > first else 0)
+    if values and max(values) >= n_fields:
+        raise ValueError(f"line has {n_fields} fields, cannot replace field {max(values)}: {line!r}")
+    for i, v in values.items():
+        parts[first + 2 * i] = v
+    return "".join(parts)
 
 
 @dataclass(frozen=True)
@@ -129,11 +127,10 @@ class ResultFile:
         p[:, YAW] = wrap_angle(p[:, YAW])
         alpha = observation_angle(p)
         lines = list(self.lines)
-        for k, row in enumerate(r):
-            vals = {f: _num(float(p[k, j])) for j, f in enumerate(POSE_FIELDS)}
-            vals[ALPHA_FIELD] = _num(float(alpha[k]))
-            li = int(self.line_index[row])
-            lines[li] = replace_fields(lines[li], vals)
+        fields = (*POSE_FIELDS, ALPHA_FIELD)
+        values = np.column_stack([p, alpha]).tolist()  # Python floats: formatted without numpy scalars
+        for li, row_values in zip(self.line_index[r].tolist(), values, strict=True):
+            lines[li] = replace_fields(lines[li], dict(zip(fields, map(_num, row_values), strict=True)))
         return "".join(lines)
 
 

@@ -231,7 +231,8 @@ def parse_ego_poses(path: Path) -> FloatArray:
             rotation block.
     """
     rows: list[list[float]] = []
-    for lineno, line in enumerate(path.read_text(encoding="utf-8", errors="replace").splitlines(), start=1):
+    lines = path.read_text(encoding="utf-8", errors="replace").splitlines()
+    for lineno, line in enumerate(lines, start=1):
         parts = line.split()
         if len(parts) != N_POSE_FIELDS:
             raise KittiFormatError(
@@ -239,17 +240,19 @@ def parse_ego_poses(path: Path) -> FloatArray:
                 f"got {len(parts)}: {line.strip()!r}"
             )
         try:
-            vals = [float(v) for v in parts]
+            vals = list(map(float, parts))
         except ValueError as exc:
             raise KittiFormatError(f"{path}:{lineno}: non-numeric field ({exc}): {line.strip()!r}") from None
-        if not all(np.isfinite(vals)):
+        if not all(map(math.isfinite, vals)):
             raise KittiFormatError(f"{path}:{lineno}: non-finite value: {line.strip()!r}")
-        if abs(np.linalg.det(np.reshape(vals, (3, 4))[:, :3])) < 1e-6:
-            raise KittiFormatError(f"{path}:{lineno}: singular rotation block: {line.strip()!r}")
         rows.append(vals)
     poses = np.zeros((len(rows), 4, 4))
     if rows:
         poses[:, :3, :] = np.asarray(rows, dtype=np.float64).reshape(-1, 3, 4)
+        singular = np.flatnonzero(np.abs(np.linalg.det(poses[:, :3, :3])) < 1e-6)  # every frame at once
+        if len(singular):
+            k = int(singular[0])  # frame k is line k + 1 (no blank lines)
+            raise KittiFormatError(f"{path}:{k + 1}: singular rotation block: {lines[k].strip()!r}")
     poses[:, 3, 3] = 1.0
     return poses
 
