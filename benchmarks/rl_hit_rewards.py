@@ -23,7 +23,15 @@ both hit rates, ARED and Mederr.
 **The no-learning control** (issue #25): ``NAME+detector-yaw`` is the supervised agent ``NAME``
 (``edlkf-forward``, ``edlkf-backward``, ``deepkalpose``) with its yaw replaced by the detector's own
 measured yaw on every detected frame (positions unchanged, no training): the share of an RL gain on
-``acc`` that needs nothing but the measurement's yaw.
+``acc`` that needs nothing but the measurement's yaw. ``--run LABEL=AGENT:DIR,DIR,...`` (or
+``PREFIX{0,1,2}``) adds a supervised control trained elsewhere (one training-run directory per
+seed, in seed order, loaded as ``make_agent(AGENT, checkpoint=DIR)``), paired with the RL agents
+that started from ``AGENT``:
+
+    kalpose train --scenario kitti-mono --roles forward --loss yaw-l1 --seed S \\
+        --out runs/yawl1/kitti-mono/seedS            # S = 0, 1, 2
+    python benchmarks/rl_hit_rewards.py --scenario kitti-mono --out runs/rl-hit/kitti-mono \\
+        --run 'edlkf-forward-yaw-l1=edlkf-forward:runs/yawl1/kitti-mono/seed{0,1,2}'
 
     python benchmarks/rl_hit_rewards.py --scenario kitti-mono --out runs/rl-hit/kitti-mono \\
         --figure docs/fig_rl_hit_curves.png
@@ -133,7 +141,7 @@ def _fmt(m: dict[str, Any], key: str) -> str:
     return f"{v:.2f}"
 
 
-def tables(rows: dict[str, Any]) -> str:
+def tables(rows: dict[str, Any], controls: dict[str, str] | None = None) -> str:
     """The scored table, the training cost and the paired per-seed Δ of each RL agent."""
     head = ["agent", "seeds", *TITLES, "RL env steps", "training wall s"]
     out = ["| " + " | ".join(head) + " |", "|---|" + "---:|" * (len(head) - 1)]
@@ -149,7 +157,7 @@ def tables(rows: dict[str, Any]) -> str:
             std = t.get("wall_s_std")
             cells.append(f"{wall:.0f}" + (f" ± {std:.0f}" if std is not None else ""))
         out.append(f"| {name} | " + " | ".join(cells) + " |")
-    lines = ["\n".join(out), "", pair_table(rows), ""]
+    lines = ["\n".join(out), "", pair_table(rows, controls), ""]
     return "\n".join(lines)
 
 
@@ -159,7 +167,32 @@ def target_key(name: str) -> str:
     return "acc_hit_pct" if name.endswith("-acc") else "iou3d_hit_pct"
 
 
-def references(name: str, rows: dict[str, Any]) -> list[str]:
+def trained_runs(
+    specs: list[str], ds: Any, kwargs: dict[str, Any]
+) -> tuple[list[agent_runs.AgentRun], dict[str, str]]:
+    """The ``--run LABEL=AGENT:DIR,...`` controls (module docstring): their runs and label → agent."""
+    from agents import make_agent
+
+    runs, bases = [], {}
+    for spec in specs:
+        label, _, rest = spec.partition("=")
+        agent, _, dirs = rest.partition(":")
+        if not (label and agent and dirs):
+            raise SystemExit(f"--run {spec!r}: expected LABEL=AGENT:DIR[,DIR...]")
+        t0 = time.perf_counter()
+        head, brace, tail = dirs.partition("{")
+        if brace:  # PREFIX{a,b}SUFFIX
+            items, _, suffix = tail.partition("}")
+            paths = [head + item + suffix for item in items.split(",")]
+        else:
+            paths = dirs.split(",")
+        ests = [make_agent(agent, **kwargs, checkpoint=d).estimate(ds) for d in paths]
+        runs.append(agent_runs.AgentRun(label, ests, list(range(len(paths))), time.perf_counter() - t0))
+        bases[label] = agent
+    return runs, bases
+
+
+def references(name: str, rows: dict[str, Any], controls: dict[str, str] | None = None) -> list[str]:
     """What an RL agent is paired with: its start (``NAME@0`` for a tuner: the base filter of each seed's
     model; the supervised start for a fine-tuning) and, for a hit-reward tuner, the same algorithm on
     the paper reward (``rl-recurrent-ppo`` for ``rl-recurrent-ppo-iou3d``)."""
@@ -167,6 +200,7 @@ def references(name: str, rows: dict[str, Any]) -> list[str]:
     refs = [start] if start is not None and start in rows else []
     if start is not None and start + CONTROL in rows:
         refs.append(start + CONTROL)
+    refs += [label for label, base in (controls or {}).items() if base == start and label in rows]
     for reward in REWARDS:
         if reward != "paper" and name.startswith("rl-") and name.endswith(f"-{reward}"):
             paper = name[: -len(reward) - 1]
@@ -185,7 +219,7 @@ def paired_deltas(mine: dict[str, Any], ref: dict[str, Any], key: str) -> np.nda
     return np.asarray(a[:n] - b[:n])
 
 
-def pair_table(rows: dict[str, Any]) -> str:
+def pair_table(rows: dict[str, Any], controls: dict[str, str] | None = None) -> str:
     """Each RL agent minus its references, paired by seed: the targeted hit metric per seed and
     mean ± std (sample std over seeds), and the means of the other metrics' Δ."""
     head = [
@@ -201,7 +235,7 @@ def pair_table(rows: dict[str, Any]) -> str:
     ]
     out = ["| " + " | ".join(head) + " |", "|---|---|---|" + "---:|" * (len(head) - 3)]
     for name, r in rows.items():
-        for ref in references(name, rows):
+        for ref in references(name, rows, controls):
             key = target_key(name)
             d = paired_deltas(r, rows[ref], key)
             spread = f" ± {d.std(ddof=1):.2f}" if len(d) > 1 else ""
@@ -380,6 +414,13 @@ def main() -> int:
         help="an unshipped fine-tuning curve to draw",
     )
     ap.add_argument("--figure-only", action="store_true", help="draw the figure, score nothing")
+    ap.add_argument(
+        "--run",
+        action="append",
+        default=[],
+        metavar="LABEL=AGENT:DIR,...",
+        help="a supervised control trained elsewhere, one run directory per seed (module docstring)",
+    )
     ns = ap.parse_args()
     t0 = time.perf_counter()
     variants = {v.split("=", 1)[0]: Path(v.split("=", 1)[1]) for v in ns.variant}
@@ -394,10 +435,12 @@ def main() -> int:
     runs = agent_runs.run_agents(names, ds, kwargs, (0, 1, 2), progress=lambda n: print(f"  running {n} …"))
     runs += base_filter_runs(runs, ds, ns.scenario)
     runs += detector_yaw_runs(runs, ds)
+    extra, controls = trained_runs(ns.run, ds, kwargs)
+    runs += extra
     rows = agent_runs.score_runs(runs, ds, ("detected",))["detected"]
     text = (
         f"{ns.scenario} · {ds.n_windows} windows ({args.split or 'subval'}) · detected frames · "
-        f"learned agents mean ± std over training seeds\n\n" + tables(rows)
+        f"learned agents mean ± std over training seeds\n\n" + tables(rows, controls)
     )
     print(text)
     if ns.out:
