@@ -21,6 +21,7 @@ from kalpose_env.kitti_ap import DIFFICULTIES, PROTOCOLS, APResult, evaluate_kit
 from kalpose_env.paths import kitti_root
 from kalpose_env.scenarios import SPLITS, split_sequences
 from train.cli_args import non_negative_int, output_file
+from train.commands import command_help
 
 _METRIC_NAMES = {"2d": "AP_2D", "bev": "AP_BEV", "3d": "AP_3D"}
 #: Table row order: by IoU threshold, then 2D, BEV, 3D.
@@ -31,7 +32,7 @@ def add_ap_parser(subparsers: Any) -> argparse.ArgumentParser:
     """Add the ``ap`` command to ``subparsers`` (from ``ArgumentParser.add_subparsers``)."""
     p: argparse.ArgumentParser = subparsers.add_parser(
         "ap",
-        help="KITTI object-detection AP (Car; 2D/BEV/3D at IoU 0.7 and 0.5; R40 and R11)",
+        help=command_help("ap"),
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )

@@ -29,10 +29,12 @@ to stderr through logging (-v for more, -q for warnings only); results to stdout
 from __future__ import annotations
 
 import argparse
+import importlib
 import logging
 import sys
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Final
 
 from train.cli_args import (
     KalposeParser,
@@ -47,6 +49,7 @@ from train.cli_args import (
     run_main,
     sequence_items,
 )
+from train.commands import LAZY_COMMANDS
 
 log = logging.getLogger("kalpose")
 
@@ -256,8 +259,15 @@ def _scenarios() -> list[str]:
     return list(SCENARIOS)
 
 
-def build_parser() -> argparse.ArgumentParser:
-    """The ``kalpose`` parser: the commands above and those of the *_cli.py modules."""
+#: ``build_parser(ALL)``: every command built in full (the tests read every option of every command).
+ALL: Final[str] = "*"
+
+
+def build_parser(command: str | None = ALL) -> argparse.ArgumentParser:
+    """The ``kalpose`` parser: the commands above and those of the *_cli.py modules
+    (:data:`train.commands.LAZY_COMMANDS`). ``command``: build that one in full and the other
+    lazy commands as stubs with their help line, so their modules are not imported (None: every
+    lazy command a stub, for ``kalpose --help``); :data:`ALL` (default): every command in full."""
     from kalpose_env.metrics import PROTOCOLS
     from kalpose_env.scenarios import SPLITS
     from kalpose_env.window_options import DETECTORS, SOURCES
@@ -454,36 +464,29 @@ def build_parser() -> argparse.ArgumentParser:
         "--retrain-iterations", type=positive_int, default=300, help="iterations per branch with --retrain"
     )
     d.set_defaults(func=_demo)
-    from train.rl_cli import add_finetune_cli, add_tune_cli
-    from train.supervised_cli import add_cli as add_train_cli
-
-    add_train_cli(sub)
-    from train.hybrid_cli import add_hybrid_cli
-
-    add_hybrid_cli(sub)
-    from train.fused_cli import add_fused_cli
-
-    add_fused_cli(sub)
-    add_tune_cli(sub)
-    add_finetune_cli(sub)
-    from train.rl_hybrid_cli import add_rl_hybrid_cli
-
-    add_rl_hybrid_cli(sub)
-    from train.ap_cli import add_ap_parser
-    from train.detect_cli import add_detect_parser
-    from train.fit_cli import add_fit_parser
-    from train.smooth_cli import add_smooth_parser
-
-    add_detect_parser(sub)
-    add_fit_parser(sub)
-    add_smooth_parser(sub)
-    add_ap_parser(sub)
+    wanted = LAZY_COMMANDS[command][0] if command in LAZY_COMMANDS else None
+    built: set[str] = set()
+    for name, (entry, text) in LAZY_COMMANDS.items():
+        if command is ALL or entry == wanted:  # the module that builds it (and its siblings), once
+            if entry not in built:
+                module, _, attr = entry.partition(":")
+                getattr(importlib.import_module(module), attr)(sub)
+                built.add(entry)
+        else:  # a stub with the help line only: its module (maybe torch) stays unimported
+            sub.add_parser(name, help=text)
     return p
+
+
+def command_of(argv: Sequence[str]) -> str | None:
+    """The command named by ``argv`` (its first word that is not an option: the top level has only
+    the flags ``-v``, ``-q``, ``-h``); None if there is none (``kalpose --help``)."""
+    return next((a for a in argv if not a.startswith("-")), None)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Run one ``kalpose`` command; returns its exit status (2: a refused option or input)."""
-    return run_main(build_parser(), argv)
+    args = list(sys.argv[1:] if argv is None else argv)
+    return run_main(build_parser(command_of(args)), args)
 
 
 if __name__ == "__main__":

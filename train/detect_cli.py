@@ -20,6 +20,7 @@ from kalpose_env.paths import kitti_root
 from kalpose_env.scenarios import SPLITS, split_sequences
 from kalpose_env.simulated_detections import MonoFileModel, write_mono_detections
 from train.cli_args import non_negative_float, non_negative_int, output_dir
+from train.commands import command_help
 
 #: The most false positives per frame ``--fp-per-frame`` takes (a real detector: 0.1-2; a million
 #: per frame filled the memory with no message).
@@ -38,7 +39,7 @@ def add_detect_parser(subparsers: Any) -> argparse.ArgumentParser:
     """Add the ``detect`` command to ``subparsers`` (from ``ArgumentParser.add_subparsers``)."""
     p: argparse.ArgumentParser = subparsers.add_parser(
         "detect",
-        help="write the simulated mono detector's KITTI tracking result files (for smooth / ap)",
+        help=command_help("detect"),
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )

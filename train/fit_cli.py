@@ -25,6 +25,7 @@ from pathlib import Path
 from typing import Any, Final
 
 from train.cli_args import non_negative_int, output_dir
+from train.commands import command_help
 
 logger = logging.getLogger(__name__)
 
@@ -36,7 +37,7 @@ def add_fit_parser(subparsers: Any) -> argparse.ArgumentParser:
     """Add the ``fit`` command to ``subparsers``."""
     p: argparse.ArgumentParser = subparsers.add_parser(
         "fit",
-        help="fit a smoother's noise to a detector from its result files alone (no labels)",
+        help=command_help("fit"),
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )

@@ -16,6 +16,7 @@ from train.cli_args import (
     positive_float,
     positive_int,
 )
+from train.commands import command_help
 
 
 def _scenarios() -> list[str]:
@@ -65,7 +66,7 @@ def add_fused_cli(subparsers: Any) -> None:
     d = FusedTrainConfig()
     t = subparsers.add_parser(
         "train-fused",
-        help="train deepkalpose-fused: a learned forward filter and backward (RTS) smoother, end to end",
+        help=command_help("train-fused"),
         description="Writes OUT/seedK/fused.{json,safetensors} per training seed "
         "(score it with `kalpose compare --weights OUT/seedK --agents deepkalpose-fused`).",
     )

@@ -8,6 +8,7 @@ from typing import Any
 import torch
 
 from train.cli_args import int_list, non_negative_float, output_dir, positive_float, positive_int
+from train.commands import command_help
 
 
 def _scenarios() -> list[str]:
@@ -44,7 +45,7 @@ def add_hybrid_cli(subparsers: Any) -> None:
     d = HybridTrainConfig()
     t = subparsers.add_parser(
         "train-hybrid",
-        help="train hybrid-rts: a learned correction of rts-robust-tuned, on fresh detector noise",
+        help=command_help("train-hybrid"),
         description="Writes OUT/seedK/hybrid-rts.{json,safetensors} per training seed "
         "(score it with `kalpose compare --weights OUT/seedK --agents hybrid-rts`).",
     )
@@ -79,7 +80,7 @@ def add_hybrid_cli(subparsers: Any) -> None:
     dn = NoiseTrainConfig()
     n = subparsers.add_parser(
         "train-hybrid-noise",
-        help="train hybrid-rts-noise: a learned per-frame error scale for rts-robust-tuned",
+        help=command_help("train-hybrid-noise"),
         description="Writes OUT/seedK/hybrid-rts-noise.{json,safetensors} per training seed "
         "(score it with `kalpose compare --weights OUT/seedK --agents hybrid-rts-noise`).",
     )

@@ -15,6 +15,7 @@ from typing import Any
 from kalpose_env.metrics import REWARDS
 from kalpose_env.scenarios import SCENARIOS
 from train.cli_args import non_negative_int, output_dir, positive_float, positive_int
+from train.commands import command_help
 from train.rl_common import ALGO_NAMES, SHIPPED_SCENARIOS, Args
 from train.rl_finetune_args import ROLES, FinetuneArgs
 from train.rl_tune import run
@@ -52,7 +53,7 @@ def _tune_cmd(ns: argparse.Namespace) -> int:
 def add_tune_cli(subparsers: Any) -> None:
     """Add the ``tune-rl`` subcommand to ``kalpose``'s subparsers."""
     d = Args()
-    p = subparsers.add_parser("tune-rl", help="train an RL noise tuner for the Kalman filter")
+    p = subparsers.add_parser("tune-rl", help=command_help("tune-rl"))
     algos = [*ALGO_NAMES, "all"]
     p.add_argument("--algo", default=d.algo, choices=algos, help="ppo, recurrent-ppo, torchrl-ppo or all")
     p.add_argument(
@@ -131,7 +132,7 @@ def _finetune_cmd(ns: argparse.Namespace) -> int:
 def add_finetune_cli(subparsers: Any) -> None:
     """Add ``finetune-rl`` to ``kalpose``'s subparsers."""
     d = FinetuneArgs()
-    p = subparsers.add_parser("finetune-rl", help="fine-tune a supervised EDLKF branch with torchrl PPO")
+    p = subparsers.add_parser("finetune-rl", help=command_help("finetune-rl"))
     p.add_argument("--scenario", default=d.scenario, choices=list(SCENARIOS), help="windows to train on")
     p.add_argument("--role", default=d.role, choices=[*ROLES, "both"], help="EDLKF branch to fine-tune")
     p.add_argument(

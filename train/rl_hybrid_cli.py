@@ -9,6 +9,7 @@ from typing import Any
 import torch
 
 from train.cli_args import int_list, output_dir, positive_float, positive_int
+from train.commands import command_help
 
 
 def _scenarios() -> list[str]:
@@ -66,7 +67,7 @@ def add_rl_hybrid_cli(subparsers: Any) -> None:
     d = RLHybridConfig()
     p = subparsers.add_parser(
         "finetune-rl-hybrid",
-        help="fine-tune hybrid-rts with PPO on a hit-or-miss reward (hybrid-rts-rl-iou3d)",
+        help=command_help("finetune-rl-hybrid"),
         description="Writes OUT/seedK/hybrid-rts-rl-REWARD.{json,safetensors,log.csv} per training seed, "
         "starting from the shipped hybrid-rts weights of seed K (score it with `kalpose compare "
         "--weights OUT/seedK --agents hybrid-rts-rl-iou3d`).",

@@ -23,6 +23,7 @@ from kalpose_env.atomic import check_output_folder
 from kalpose_env.linking import LINK_PRESETS, LinkSettings
 from train import smooth
 from train.cli_args import int_at_least, non_negative_int, output_dir, positive_float
+from train.commands import command_help
 from train.smooth import smooth_directory
 from train.smooth_engine import add_engine_arguments, smooth_with_engine, uses_engine
 from train.track_estimates import FALLBACK_AGENT, GROUP_BYTES, SmoothSettings, needs_fallback
@@ -63,7 +64,7 @@ def add_smooth_parser(subparsers: Any) -> argparse.ArgumentParser:
     """Add the ``smooth`` command to ``subparsers`` (from ``ArgumentParser.add_subparsers``)."""
     p: argparse.ArgumentParser = subparsers.add_parser(
         "smooth",
-        help="smooth KITTI tracking result files with an agent (no ground truth); same files out",
+        help=command_help("smooth"),
         description=HELP,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )

@@ -27,6 +27,7 @@ from train.cli_args import (
     positive_int,
     run_main,
 )
+from train.commands import command_help
 from train.supervised import ALL_ROLES, TrainArgs, distributed, run_launched, ship_weights
 from train.supervised.config import COB_DATA, KNOWN_ROLES, LOSSES, LR_SCHEDULES, RECIPES, SELECTIONS
 
@@ -192,7 +193,7 @@ def add_cli(subparsers: Any) -> None:
     """Add ``train`` and ``ship-weights`` to the ``kalpose`` command line."""
     d = TrainArgs()
     scenarios = _scenarios()
-    t = subparsers.add_parser("train", help="train the EDLKF branches and the learned COB (DeepKalPose)")
+    t = subparsers.add_parser("train", help=command_help("train"))
     t.add_argument(
         "--scenario", default=d.scenario, choices=scenarios, help="scenario whose subtrain is used"
     )
@@ -346,7 +347,7 @@ def add_cli(subparsers: Any) -> None:
         help="frames the loss averages over: all (paper) or detected (what the protocol scores)",
     )
     t.set_defaults(func=_train_cmd)
-    s = subparsers.add_parser("ship-weights", help="copy a training run's best weights into agents/weights/")
+    s = subparsers.add_parser("ship-weights", help=command_help("ship-weights"))
     s.add_argument("--run", type=existing_dir, required=True, help="training run directory")
     s.add_argument("--scenario", required=True, choices=scenarios, help="scenario the run was trained on")
     s.add_argument("--roles", type=role_list, default="all", help="roles to ship (comma-separated, or all)")

@@ -7,43 +7,49 @@
 * :mod:`agents.selffit.fingerprint` — the fit's fingerprint and :func:`check_fingerprint`;
 * :mod:`agents.selffit.agent` — :class:`SelfFitAgent`, the smoothers that run with a fit;
 * :mod:`agents.selffit.store` — ``RUN/`` on disk, written atomically;
-* :func:`self_fit_files` — what ``kalpose smooth`` calls: files (or tracks) in, ``(fit, summary line)``.
+* :mod:`agents.selffit.files` — :func:`self_fit_files`, what ``kalpose smooth`` calls: files (or
+  tracks) in, ``(fit, summary line)``.
+
+The names below are loaded when first used (PEP 562): importing one light submodule
+(``agents.selffit.data``, which ``kalpose smooth --link auto`` reads) does not import torch, which
+the likelihood and the fit need.
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
-from pathlib import Path
+import importlib
+from typing import TYPE_CHECKING, Any
 
-import numpy as np
-import numpy.typing as npt
+if TYPE_CHECKING:
+    from agents.selffit.agent import SelfFitAgent
+    from agents.selffit.data import FitData, choose_link, fit_data, link_directory, tracks_fit_data
+    from agents.selffit.files import self_fit_files
+    from agents.selffit.fingerprint import check_fingerprint, fingerprint
+    from agents.selffit.fit import SelfFit, self_fit
+    from agents.selffit.store import read_fit, write_fit
 
-from agents.selffit.agent import SelfFitAgent
-from agents.selffit.data import FitData, choose_link, fit_data, link_directory, tracks_fit_data
-from agents.selffit.fingerprint import check_fingerprint, fingerprint
-from agents.selffit.fit import SelfFit, self_fit
-from agents.selffit.store import read_fit, write_fit
-from kalpose_env.linking import LinkedTrack
+#: Each public name and the submodule that defines it.
+_WHERE: dict[str, str] = {
+    "SelfFitAgent": "agent",
+    "FitData": "data",
+    "choose_link": "data",
+    "fit_data": "data",
+    "link_directory": "data",
+    "tracks_fit_data": "data",
+    "self_fit_files": "files",
+    "check_fingerprint": "fingerprint",
+    "fingerprint": "fingerprint",
+    "SelfFit": "fit",
+    "self_fit": "fit",
+    "read_fit": "store",
+    "write_fit": "store",
+}
 
 
-def self_fit_files(
-    source: str | Path | Sequence[LinkedTrack],
-    *,
-    link: str = "auto",
-    sequences: Sequence[int] | None = None,
-    scores: npt.NDArray[np.float64] | None = None,
-) -> tuple[SelfFit, str]:
-    """Fit on a detections folder (linked as ``kalpose smooth`` links it; ``link="auto"``: the gates
-    from the data, :func:`choose_link`) or on already linked tracks; returns the fit and its one-line
-    summary."""
-    if isinstance(source, (str, Path)):
-        gates = choose_link(source, sequences) if link == "auto" else link
-        tracks, sc = link_directory(source, gates, sequences)
-        fit = self_fit(tracks_fit_data(tracks, sc))
-        fit = SelfFit(**{**fit.__dict__, "info": {**fit.info, "link": gates}})
-    else:
-        fit = self_fit(tracks_fit_data(list(source), scores))
-    return fit, fit.summary()
+def __getattr__(name: str) -> Any:
+    if name in _WHERE:
+        return getattr(importlib.import_module(f"agents.selffit.{_WHERE[name]}"), name)
+    raise AttributeError(f"module 'agents.selffit' has no attribute {name!r}")
 
 
 __all__ = [
