@@ -216,7 +216,53 @@ def _link_file(path: Path, sequence: int, s: SmoothSettings, T_world_cam: FloatA
             T_world_cam[np.minimum(t.frames[0] + np.arange(max(len(t), s.window)), end)]
             for t in linked.tracks
         ]
+        ratio = ego_motion_ratio(linked.tracks, T_world_cam)
+        if ratio > EGO_CHECK_RATIO:
+            logger.warning(
+                "%s: in the world frame of its ego poses the tracks move %.2g× less smoothly than in "
+                "the camera frame (their own sequence's poses make them smoother): are the ego poses "
+                "of this sequence?",
+                path,
+                ratio,
+            )
     return _LinkedFile(rf, linked.tracks, track_poses, stats)
+
+
+#: Frames between the three detections of :func:`ego_motion_ratio`'s second differences.
+EGO_CHECK_LAG = 5
+#: :func:`ego_motion_ratio` above which the ego poses look like another sequence's (module docstring).
+EGO_CHECK_RATIO = 1.3
+
+
+def ego_motion_ratio(tracks: Sequence[LinkedTrack], T_world_cam: FloatArray) -> float:
+    """How much less smooth the tracks move in the world frame of these ego poses than in the
+    camera frame: the median over detection triples ``k`` frames apart (``k`` =
+    :data:`EGO_CHECK_LAG`) of ``|p(t) − 2 p(t−k) + p(t−2k)|`` in the world frame, over the same in the
+    camera frame (NaN without such a triple). The sequence's own poses remove the ego car's turns
+    and speed changes: 0.30–1.03 on the repository's 26 files (13 PointRCNN, 13 lifted RRC, their
+    own poses); another sequence's add some: above :data:`EGO_CHECK_RATIO` smoothing warns, which
+    flags 110 of the 238 pairings of those files with a long-enough pose file of another sequence
+    and none with their own. A heuristic: a warning, not a refusal (an ego car that barely moves
+    gives ≈ 1 with any poses)."""
+    k = EGO_CHECK_LAG
+    cam: list[FloatArray] = []
+    world: list[FloatArray] = []
+    for t in tracks:
+        if len(t) < 2 * k + 1:
+            continue
+        d = t.detected
+        ok = d[2 * k :] & d[k:-k] & d[: -2 * k]
+        if not ok.any():
+            continue
+        p = t.meas[:, :3]
+        T = T_world_cam[t.frames]
+        w = np.einsum("nij,nj->ni", T[:, :3, :3], p) + T[:, :3, 3]
+        for a, out in ((p, cam), (w, world)):
+            out.append(np.linalg.norm(a[2 * k :] - 2 * a[k:-k] + a[: -2 * k], axis=1)[ok])
+    if not cam:
+        return float("nan")
+    c = float(np.median(np.concatenate(cam)))
+    return float(np.median(np.concatenate(world))) / c if c > 0 else float("nan")
 
 
 def _written(f: _LinkedFile, paths: Sequence[str], estimates: Sequence[FloatArray | None]) -> str:

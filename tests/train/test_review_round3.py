@@ -216,3 +216,24 @@ def test_the_world_frame_oracle_says_it_cannot_smooth_files() -> None:
     assert make_agent("rts-oracle", scenario="kitti-mono").smooths_files is False
     assert make_agent("rts-oracle", scenario="kitti-mono", frame="camera").smooths_files is False
     assert make_agent("rts-cv-tuned", scenario="kitti-mono").smooths_files is True
+
+
+def test_smooth_warns_about_ego_poses_of_another_sequence(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    """Ego poses of another, longer sequence (so no frame is missing) were accepted without a word:
+    PointRCNN 0008 with the poses of 0007 moves 2.3x less smoothly in that world frame than in the
+    camera frame; with its own poses 0.56x."""
+    d, ego = tmp_path / "dets", tmp_path / "ego"
+    d.mkdir()
+    ego.mkdir()
+    shutil.copy(POINTRCNN / "0008.txt", d / "0008.txt")
+    poses = data_path("kitti_tracking", "ego_poses")
+    for own, warned in ((True, False), (False, True)):
+        shutil.copy(poses / ("0008.txt" if own else "0007.txt"), ego / "0008.txt")
+        out = tmp_path / f"out-{own}"
+        argv = ["smooth", "--detections", str(d), "--agent", "rts-cv-tuned", "--scenario", "kitti-pointrcnn"]
+        caplog.clear()
+        with caplog.at_level("WARNING"):
+            assert main([*argv, "--ego-poses", str(ego), "--out", str(out)]) == 0
+        assert ("are the ego poses of this sequence?" in caplog.text) is warned, caplog.text
