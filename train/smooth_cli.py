@@ -133,6 +133,7 @@ def add_smooth_parser(subparsers: Any) -> argparse.ArgumentParser:
         default=GROUP_BYTES / 2**20,
         help="MiB of result files smoothed as one batch: the tracks of a batch's files share the agent's "
         "batched calls (faster), each batch is one task of --jobs / --engine ray, memory grows with it "
+        "(about 14 MB per MiB) "
         f"(default {GROUP_BYTES / 2**20:g})",
     )
     add_engine_arguments(p)  # --jobs, --engine, --ray-address (train/smooth_engine.py)

@@ -67,7 +67,8 @@ class SmoothSettings:
         group_bytes: result-file bytes smoothed as one batch (:func:`train.smooth.file_groups`):
             the tracks of a batch's files share the agent's batched calls (a few long calls instead
             of one per track length per file), and a batch is one task of ``--jobs`` /
-            ``--engine ray``. Memory grows with it (about 3 kB per detection).
+            ``--engine ray``. Memory grows with it: about 1.5 kB per detection (measured: 185 MB for
+            one batch of 13.5 MiB, 127,572 PointRCNN detections, world-frame rts-cv-tuned).
     """
 
     window: int = 20
