@@ -13,14 +13,15 @@ What happens to each ``DIR/NNNN.txt``:
    than ``max_gap`` frames.
 2. **estimate** — the agent runs over each track's measurements ``[x, y, z, rotation_y]``:
 
-   * agents that take any length (the Kalman filters and RTS smoothers, ``raw``) run once over the
-     **whole track**;
+   * agents that take any length (the Kalman filters and RTS smoothers, the robust smoother and
+     filter ``rts-robust-tuned`` / ``kf-robust-tuned``, ``raw``) run once over the **whole track**
+     (tracks of a batch of files padded into a few length buckets, one batched call each);
    * a world-frame agent (``--frame world``, :mod:`agents.frame`) filters with the ego motion
      removed, reading ``T_world_cam`` of each frame from ``--ego-poses DIR`` (``DIR/NNNN.txt``, one
      row-major 3×4 pose per frame, as ``kitti_tracking/ego_poses``); estimates come back in the
      camera frame;
-   * every other agent (the learned EDLKF / DeepKalPose family, the hybrid smoothers, the robust
-     smoother, the RL-tuned filters) runs on windows of the agent's trained T frames (20):
+   * every other agent (the learned EDLKF / DeepKalPose family, the hybrid smoothers, the RL-tuned
+     filters) runs on windows of the agent's trained T frames (20):
 
      - a track of ``L ≥ T`` frames: its windows of T frames, stride 1 — exactly the windows the
        windows dataset would cut — and frame ``k`` takes the estimate of the window in which it is

@@ -22,6 +22,7 @@ import numpy.typing as npt
 from agents.base import Agent
 from agents.frame import WorldFrameAgent
 from agents.kalman.agent import KalmanAgent
+from agents.kalman.robust_agent import RobustAgent
 from agents.raw import RawAgent
 from kalpose_env.linking import LinkedTrack, LinkSettings
 
@@ -96,9 +97,12 @@ def _inner(agent: Agent) -> Agent:
 
 
 def takes_whole_tracks(agent: Agent) -> bool:
-    """Whether an agent runs over a track of any length as one sequence (Kalman/RTS, raw; in either
-    frame)."""
-    return isinstance(_inner(agent), KalmanAgent | RawAgent)
+    """Whether an agent runs over a track of any length as one sequence (Kalman/RTS, the robust
+    smoother and filter, raw; in either frame). The robust smoother was fitted on windows of 20
+    frames but runs on whole tracks as well: on the simulated mono detector's subval files
+    (``kalpose detect --split subval``) AP_3D@0.7 (moderate) 31.58 whole against 29.40 on windows
+    of T, on the held-out PointRCNN files 87.13 against 87.12, at a quarter of the CPU time."""
+    return isinstance(_inner(agent), KalmanAgent | RawAgent | RobustAgent)
 
 
 def _is_instance(agent: Agent, module: str, names: tuple[str, ...]) -> bool:

@@ -2,8 +2,9 @@
 buckets padded with missed frames, and batches of files, change no estimate beyond rounding.
 
 The oracle is the unpadded run: ``bucket_overhead=0`` gives one call per distinct track length
-(no padding), as ``kalpose smooth`` ran before buckets; every model-based whole-track agent is
-checked on the linked tracks of real PointRCNN files, in both frames.
+(no padding), as ``kalpose smooth`` ran before buckets; every model-based whole-track agent (the
+Kalman filters and RTS smoothers, the robust smoother and filter, raw) is checked on the linked
+tracks of real PointRCNN files, in both frames.
 """
 
 from __future__ import annotations
@@ -51,6 +52,8 @@ def test_length_buckets_pad_each_track_to_its_buckets_longest() -> None:
         ("kf-cv", "camera"),
         ("kf-ca", "camera"),
         ("raw", "world"),
+        ("rts-robust-tuned", "world"),
+        ("kf-robust-tuned", "camera"),
     ],
 )
 def test_padded_buckets_equal_the_unpadded_run(name: str, frame: str) -> None:
