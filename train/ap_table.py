@@ -239,7 +239,7 @@ def format_ap_section(ap: Mapping[str, Any]) -> str:
         f"Detections: {ap['detections']}; sequences {seqs} ({ap['n_images']} images; valid cars easy "
         f"{n_gt[0]} / moderate {n_gt[1]} / hard {n_gt[2]}). Smoothed as `kalpose smooth` does (tracks "
         f"linked without ground truth, {ap.get('link', 'mono')} association gates; whole tracks for "
-        "Kalman/RTS agents, most-central windows of T for the others); 'smoothed' = share of the "
+        "Kalman/RTS and robust agents, most-central windows of T for the others); 'smoothed' = share of the "
         "detections whose pose an agent changed. "
         "Official KITTI rules, R40, class Car.\n\n"
     )
