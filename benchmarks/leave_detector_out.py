@@ -1,7 +1,8 @@
 """Does smoothing a detector's files help or hurt, per detector, per way of choosing the noise? (issue #24)
 
-For every detector the result files are smoothed (:func:`train.smooth.smooth_directory`, whole
-tracks, linked with the gates :func:`agents.selffit.data.choose_link` picks from the files, camera
+For every detector the result files are smoothed (:func:`train.smooth.smooth_directory` as
+``kalpose smooth`` does: the model-based smoothers on whole tracks, the self-fit on windows of T;
+linked with the gates :func:`agents.selffit.data.choose_link` picks from the files, camera
 frame, no ego poses) by each smoother and scored against the labels. Rows (smoothers):
 
 * ``raw`` — the files as they are;
