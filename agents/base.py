@@ -111,7 +111,11 @@ def observation_backward(observation: ObsDict, n: int) -> BoolArray | None:
     0 forward, 1 backward); None if the observation does not say."""
     if OBS_DIRECTION not in observation:
         return None
-    return np.asarray(observation[OBS_DIRECTION]).reshape(n) > 0.5
+    d = np.asarray(observation[OBS_DIRECTION], dtype=np.float64).reshape(n)
+    bad = (d != 0.0) & (d != 1.0)
+    if bad.any():
+        raise ValueError(f"observation direction must be 0 (forward) or 1 (backward), got {d[bad][0]:g}")
+    return d > 0.5
 
 
 def batch_observation(
@@ -122,6 +126,13 @@ def batch_observation(
     Returns ``window`` (B, T, 4), ``window_mask`` (B, T), ``step`` (B,) (checked by
     :func:`observation_steps`) and whether the input was a single (unbatched) observation.
     """
+    missing = [k for k in (OBS_WINDOW, OBS_WINDOW_MASK) if k not in observation]
+    if missing:
+        raise ValueError(
+            f"observation has no {' / '.join(map(repr, missing))} entry: a windowed agent reads the "
+            f"observed window and its mask (KalPose-v0 observations have both); got keys "
+            f"{', '.join(map(str, observation)) or 'none'}"
+        )
     window = np.asarray(observation[OBS_WINDOW], dtype=np.float64)
     single = window.ndim == 2
     if single:

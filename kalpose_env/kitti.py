@@ -116,6 +116,12 @@ def _parse_rows(
     names: list[str] = []
     rows: list[list[float]] = []
     text = path.read_text(encoding="utf-8", errors="replace")
+    if "\x00" in text:  # UTF-16 (or binary): every field would read as garbage or as another type
+        raise KittiFormatError(
+            f"{path}: holds NUL bytes (UTF-16 or a binary file?): KITTI files are plain text, "
+            "ASCII or UTF-8; save it as UTF-8"
+        )
+    seen: dict[tuple[str, ...], int] = {}
     for lineno, line in enumerate(text.splitlines(), start=1):
         parts = line.split()
         if not parts:
@@ -140,6 +146,17 @@ def _parse_rows(
             raise KittiFormatError(f"{path}:{lineno}: non-finite value: {line.strip()!r}")
         if type_col > 0 and (vals[0] < 0 or vals[0] != int(vals[0])):
             raise KittiFormatError(f"{path}:{lineno}: frame must be a non-negative integer: {parts[0]!r}")
+        if type_col > 1 and (vals[1] != int(vals[1]) or vals[1] < -1 or vals[1] >= 2**53):
+            raise KittiFormatError(
+                f"{path}:{lineno}: track id must be an integer >= -1 (-1: no id), got {parts[1]!r}"
+            )
+        key = tuple(parts)
+        if parts[type_col] != DONT_CARE and key in seen:
+            raise KittiFormatError(
+                f"{path}:{lineno}: repeats line {seen[key]} exactly (a duplicated detection would be "
+                f"linked and scored twice): {line.strip()!r}"
+            )
+        seen.setdefault(key, lineno)
         if depth_cols is not None and parts[type_col] != DONT_CARE:
             z, trunc = vals[depth_cols[0]], vals[depth_cols[1]]
             if z <= 0 and not trunc > 0:

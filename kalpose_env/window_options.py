@@ -71,13 +71,21 @@ def _given(options: dict[str, Any], name: str) -> bool:
     return options.get(name) is not None
 
 
-def refuse_without_effect(source: str, detector: str, window: int, options: dict[str, Any]) -> None:
+#: The most frames a linear-gaussian split may draw (n_tracks × track_length): 2000 tracks of 10,000.
+MAX_LINEAR_GAUSSIAN_FRAMES = 20_000_000
+
+
+def refuse_without_effect(
+    source: str, detector: str, window: int, options: dict[str, Any], stride: int = 1
+) -> None:
     """Refuse (``ValueError`` naming it) a build option that would do nothing with this source and
     detector, as ``KalPoseEnv(dataset=...)`` refuses its build arguments: ``kitti_root`` without
     the kitti source, ``detections`` / ``score_threshold`` without the file detector, ``n_tracks``
     / ``track_length`` without the linear-gaussian source, ``score_model`` without the mono
-    detector; also a ``track_length`` shorter than ``window`` (no window could be cut) and the
-    file detector without the kitti source or without ``detections``. None is "not given"."""
+    detector, ``stride`` on linear-gaussian tracks that are one window long; also a
+    ``track_length`` shorter than ``window`` (no window could be cut), a linear-gaussian split of
+    more than :data:`MAX_LINEAR_GAUSSIAN_FRAMES` frames, and the file detector without the kitti
+    source or without ``detections``. None is "not given"."""
 
     def no_effect(name: str, on: str, only: str) -> ValueError:
         return ValueError(f"{name} has no effect on {on} ({only}); drop it")
@@ -94,6 +102,20 @@ def refuse_without_effect(source: str, detector: str, window: int, options: dict
         raise no_effect(
             "score_model", f"the {detector} detector", "it applies to the simulated mono detector only"
         )
+    if source == "linear-gaussian":
+        length = int(options["track_length"]) if _given(options, "track_length") else window
+        n_tracks = int(options["n_tracks"]) if _given(options, "n_tracks") else 2000
+        if stride != 1 and length == window:
+            raise ValueError(
+                f"stride has no effect on the linear-gaussian source with track_length = window ({window}): "
+                "each track is one window; drop it, or give a longer track_length"
+            )
+        if n_tracks * length > MAX_LINEAR_GAUSSIAN_FRAMES:
+            raise ValueError(
+                f"the linear-gaussian source would draw n_tracks × track_length = {n_tracks} × {length} = "
+                f"{n_tracks * length:,} frames per split (more than {MAX_LINEAR_GAUSSIAN_FRAMES:,}, several "
+                "GB): give fewer n_tracks or a shorter window / track_length"
+            )
     if _given(options, "track_length") and options["track_length"] < window:
         raise ValueError(
             f"track_length must be >= window ({window}), got {options['track_length']}: "

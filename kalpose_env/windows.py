@@ -417,7 +417,7 @@ def build_windows(
     check_build_options(options)
     if detector is None:
         detector = "gaussian" if source == "linear-gaussian" else "mono"
-    refuse_without_effect(source, detector, window, options)
+    refuse_without_effect(source, detector, window, options, stride)
     options = dict(options)  # the checked values, plain (hashable once frozen): the caller's stay as given
     if options.get("sequences") is not None:
         options["sequences"] = check_sequences(source, options["sequences"])

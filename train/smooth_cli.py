@@ -153,8 +153,11 @@ def run_smooth(ns: argparse.Namespace) -> int:
     if ns.window is None:
         ns.window = DEFAULT_WINDOW
     refuse_inputs_inside_out(ns)
-    if Path(ns.out).resolve() != Path(ns.detections).resolve():  # (that one: "must differ" below)
-        check_output_folder(ns.out, ns.overwrite)  # a non-empty --out: refused before any work
+    if Path(ns.out).resolve() == Path(ns.detections).resolve():
+        raise ValueError(
+            f"--out must differ from --detections ({ns.detections}): the input files would be overwritten"
+        )
+    check_output_folder(ns.out, ns.overwrite)  # a non-empty --out: refused before any work
     if not Path(ns.detections).is_dir():
         raise FileNotFoundError(f"detections directory not found: {ns.detections}")
     link_name = ns.link if ns.link != "auto" else None
@@ -193,6 +196,12 @@ def run_smooth(ns: argparse.Namespace) -> int:
         raise ValueError(
             f"smooth: {ns.agent} needs a simulated scenario's hidden truth and cannot smooth detection "
             "files; leave --agent out (self-fit) or name a smoother"
+        )
+    if ns.scenario == "linear-gaussian" and ns.agent not in UNFITTED_AGENTS:
+        raise ValueError(
+            f"smooth: --scenario linear-gaussian has fits and weights of the linear-gaussian toy model's "
+            f"tracks (4 independent random-walk axes), not of a detector: {ns.agent} would smooth these "
+            "files with them; name the scenario of your detector, or leave --agent out (self-fit)"
         )
     if ns.train_seed and not list(getattr(agent, "train_seeds", []) or []):
         raise ValueError(
