@@ -276,6 +276,11 @@ def load_eval_set(gt: Path, detections: Path, sequences: Sequence[int] | None = 
                 f"(first line has {det_fields} fields, expected 18)"
             )
         return load_tracking(label_dir, detections, sequences, root=label_dir.parent)
+    if not any(gt.glob("*.txt")):  # neither a tracking root nor object-format labels
+        raise FileNotFoundError(
+            f"ground truth {gt} holds no labels: neither a KITTI tracking root (label_02/NNNN.txt) nor "
+            "object-format label files (NNNNNN.txt)"
+        )
     if sequences is not None:
         raise ValueError(f"sequences only apply to KITTI tracking inputs; {gt} holds object-format files")
     if det_fields not in (None, 16):

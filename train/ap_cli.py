@@ -85,14 +85,19 @@ def format_ap_table(result: APResult) -> str:
 
 def empty_detection_files(detections: Path, sequences: Sequence[int] | None) -> list[str]:
     """The per-sequence result files (``NNNN.txt``) of ``detections`` — those of ``sequences`` when
-    given — that hold no line at all."""
+    given — that hold no Car detection (no line at all, or only other types: AP is of Cars)."""
     if not Path(detections).is_dir():
         return []
     files = sorted(Path(detections).glob("[0-9][0-9][0-9][0-9].txt"))
     if sequences is not None:
         want = {f"{int(q):04d}.txt" for q in sequences}
         files = [f for f in files if f.name in want]
-    return [str(f) for f in files if not f.read_text(encoding="utf-8", errors="replace").strip()]
+    out = []
+    for f in files:
+        lines = [ln.split() for ln in f.read_text(encoding="utf-8", errors="replace").splitlines()]
+        if not any(len(p) > 2 and p[2] == "Car" for p in lines):  # no Car row: AP is of Cars only
+            out.append(str(f))
+    return out
 
 
 def _tracking_folder(d: Path) -> bool:
@@ -134,7 +139,7 @@ def run_ap(ns: argparse.Namespace) -> int:
         # it, as in smooth and fit (object-format folders, NNNNNN.txt, are read by the evaluator)
         sequence_files(ns.detections)
     for name in empty_detection_files(ns.detections, sequences):
-        print(f"warning: {name} holds no detections (its frames count with no detection)", file=sys.stderr)
+        print(f"warning: {name} holds no Car detections (its frames count with none)", file=sys.stderr)
     result = evaluate_kitti_ap(gt, ns.detections, sequences)
     print(format_ap_table(result))
     if ns.json is not None:

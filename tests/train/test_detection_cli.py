@@ -75,4 +75,4 @@ def test_detection_directory_mistakes(tmp_path: Path, capsys: pytest.CaptureFixt
     assert main(["smooth", "--detections", str(empty), "--agent", "raw", "--out", out]) == 0
     assert "0004.txt" in capsys.readouterr().out
     assert main(["ap", "--detections", str(empty), "--sequences", "4"]) == 0
-    assert "warning:" in (err := capsys.readouterr().err) and "0004.txt holds no detections" in err
+    assert "warning:" in (err := capsys.readouterr().err) and "0004.txt holds no Car detections" in err

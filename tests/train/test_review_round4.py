@@ -104,3 +104,21 @@ def test_predict_names_a_bad_direction_and_a_missing_window_mask() -> None:
     obs["direction"] = np.zeros(1, np.float32)
     with pytest.raises(ValueError, match="no 'window_mask' entry"):
         agent.predict(obs)
+
+
+def test_ap_warns_about_a_file_without_cars_and_names_a_ground_truth_without_labels(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """A file of only Pedestrian rows was scored as AP 0 without a word; a --gt folder without
+    label_02 was said to hold object-format files."""
+    d = tmp_path / "dets"
+    d.mkdir()
+    text = (POINTRCNN / "0006.txt").read_text().replace(" Car ", " Pedestrian ")
+    (d / "0006.txt").write_text(text)
+    assert main(["ap", "--detections", str(d), "--sequences", "6"]) == 0
+    assert "0006.txt holds no Car detections" in capsys.readouterr().err
+    empty = tmp_path / "gt"
+    (empty / "splits").mkdir(parents=True)
+    shutil.copy(POINTRCNN / "0006.txt", d / "0006.txt")
+    assert main(["ap", "--detections", str(d), "--gt", str(empty), "--sequences", "6"]) == 2
+    assert "holds no labels: neither a KITTI tracking root" in capsys.readouterr().err
