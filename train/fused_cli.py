@@ -6,8 +6,6 @@ import argparse
 import shlex
 from typing import Any
 
-import torch
-
 from train.cli_args import (
     int_list,
     non_negative_float,
@@ -36,6 +34,8 @@ def command_line(ns: argparse.Namespace, out: Any) -> str:
 
 
 def _train_fused_cmd(ns: argparse.Namespace) -> int:
+    import torch  # here, not at the top: the parser (kalpose --help) imports no torch
+
     from train.fused import FusedTrainConfig, train_seeds
 
     torch.set_num_threads(ns.threads)

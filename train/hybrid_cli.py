@@ -5,8 +5,6 @@ from __future__ import annotations
 import argparse
 from typing import Any
 
-import torch
-
 from train.cli_args import int_list, non_negative_float, output_dir, positive_float, positive_int
 from train.commands import command_help
 
@@ -18,6 +16,8 @@ def _scenarios() -> list[str]:
 
 
 def _train_hybrid_cmd(ns: argparse.Namespace) -> int:
+    import torch  # here, not at the top: the parser (kalpose --help) imports no torch
+
     from train.hybrid import HybridTrainConfig, train_seeds
 
     torch.set_num_threads(ns.threads)
@@ -108,6 +108,8 @@ def add_hybrid_cli(subparsers: Any) -> None:
 
 
 def _train_noise_cmd(ns: argparse.Namespace) -> int:
+    import torch  # here, not at the top: the parser (kalpose --help) imports no torch
+
     from train.hybrid_noise import NoiseTrainConfig, train_seeds
 
     torch.set_num_threads(ns.threads)

@@ -6,8 +6,6 @@ from __future__ import annotations
 import argparse
 from typing import Any
 
-import torch
-
 from train.cli_args import int_list, output_dir, positive_float, positive_int
 from train.commands import command_help
 
@@ -19,6 +17,8 @@ def _scenarios() -> list[str]:
 
 
 def _cmd(ns: argparse.Namespace) -> int:
+    import torch  # here, not at the top: the parser (kalpose --help) imports no torch
+
     from train.rl_hybrid import RLHybridConfig, finetune_seeds
 
     torch.set_num_threads(ns.threads)

@@ -31,7 +31,26 @@ def _imports_after(argv: list[str]) -> dict[str, object]:
     return result
 
 
-@pytest.mark.parametrize("argv", [["--help"], ["smooth", "--help"], ["ap", "--help"], ["fit", "--help"]])
+#: Commands whose --help imports no torch: all but the trainers (train, ship-weights, train-hybrid,
+#: train-hybrid-noise, train-fused, finetune-rl-hybrid), whose parsers read their defaults from config
+#: dataclasses in modules that import torch (issue #27 moves those).
+TORCH_FREE = (
+    "compare",
+    "windows",
+    "calibrate",
+    "debug",
+    "fit-kf",
+    "demo",
+    "tune-rl",
+    "finetune-rl",
+    "detect",
+    "fit",
+    "smooth",
+    "ap",
+)
+
+
+@pytest.mark.parametrize("argv", [["--help"], *([c, "--help"] for c in TORCH_FREE)], ids=lambda a: a[0])
 def test_help_imports_no_torch(argv: list[str]) -> None:
     code = (
         "import json, sys\n"
