@@ -25,6 +25,7 @@ survives a write/read round trip to 5e-7.
 
 from __future__ import annotations
 
+import logging
 import re
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
@@ -60,6 +61,7 @@ POSE_DECIMALS: Final[int] = 6
 _SEPARATORS = re.compile(r"(\s+)")
 _ENCODING = "utf-8"
 _ERRORS = "surrogateescape"  # undecodable bytes survive the round trip
+logger = logging.getLogger(__name__)
 
 
 def observation_angle(pose: npt.ArrayLike) -> FloatArray:
@@ -155,6 +157,17 @@ def read_result_file(path: str | Path, types: Sequence[str] | None = (CAR,)) -> 
     ]
     if len(index) != len(objects):  # parse_kitti_file reads the same lines; guard the invariant
         raise KittiFormatError(f"{p}: {len(index)} lines of {types} but {len(objects)} rows parsed")
+    outside = np.abs(objects.pose[:, YAW]) > np.pi + 1e-6
+    if outside.any():  # KITTI's rotation_y is in [-pi, pi]; smoothed rows are written wrapped
+        first = int(np.flatnonzero(outside)[0])
+        logger.warning(
+            "%s: %d row(s) with rotation_y outside [-pi, pi] (first: line %d, %.4g): read as angles; "
+            "smoothed rows are written wrapped, rows left unchanged keep their value",
+            p,
+            int(outside.sum()),
+            index[first] + 1,
+            float(objects.pose[first, YAW]),
+        )
     return ResultFile(path=p, lines=lines, objects=objects, line_index=np.asarray(index, dtype=np.int64))
 
 

@@ -163,9 +163,10 @@ def run_smooth(ns: argparse.Namespace) -> int:
     link_name = ns.link if ns.link != "auto" else None
     files_grade: str | None = None  # "lidar" / "mono" from the files' depth jitter, once measured
     if link_name is None:
-        from agents.selffit.data import choose_link
+        from agents.selffit.data import detector_grade
 
-        link_name = files_grade = choose_link(ns.detections, ns.sequences)
+        files_grade = detector_grade(ns.detections, ns.sequences)
+        link_name = files_grade or "mono"
         logger.info("--link auto: %s gates (from the files' depth jitter)", link_name)
     if self_fit_mode(ns):
         return _smooth_self_fit(ns, engine, link_name)
@@ -255,7 +256,7 @@ GRADE_WORDS: Final[dict[str, str]] = {
 
 def warn_other_grade(ns: argparse.Namespace, files_grade: str | None) -> None:
     """One warning when the files' depth precision (their depth jitter,
-    :func:`agents.selffit.data.choose_link`) is not the one ``--scenario``'s fits are for: a
+    :func:`agents.selffit.data.detector_grade`) is not the one ``--scenario``'s fits are for: a
     monocular scenario's noise on LiDAR files (or the reverse) smooths them with another
     detector's noise, often worse than raw."""
     from kalpose_env.scenarios import SCENARIOS
@@ -264,10 +265,10 @@ def warn_other_grade(ns: argparse.Namespace, files_grade: str | None) -> None:
     if grade is None:
         return
     if files_grade is None:
-        from agents.selffit.data import choose_link
+        from agents.selffit.data import detector_grade
 
-        files_grade = choose_link(ns.detections, ns.sequences)
-    if files_grade != grade:
+        files_grade = detector_grade(ns.detections, ns.sequences)
+    if files_grade is not None and files_grade != grade:  # None: too few detections to tell
         logger.warning(
             "--scenario %s: its fits are for %s, but these files look like %s (their frame-to-frame "
             "depth jitter): another detector's noise can make them worse than raw; drop --agent and "

@@ -132,12 +132,21 @@ def depth_second_difference(tracks: Sequence[LinkedTrack]) -> float:
     return float(np.median(np.concatenate(vals))) if vals else float("nan")
 
 
-def choose_link(detections: str | Path, sequences: Sequence[int] | None = None) -> str:
-    """``"lidar"`` or ``"mono"`` gates for a folder, from its depth jitter (:func:`depth_second_difference`
-    of the mono-gated tracks below :data:`LIDAR_SECOND_DIFF`: a LiDAR-grade detector)."""
+def detector_grade(detections: str | Path, sequences: Sequence[int] | None = None) -> str | None:
+    """``"lidar"`` or ``"mono"``: the depth precision of a folder's detector, from its depth jitter
+    (:func:`depth_second_difference` of the mono-gated tracks below :data:`LIDAR_SECOND_DIFF`: a
+    LiDAR-grade detector); None when no track has three consecutive detections to measure it."""
     tracks, _ = link_directory(detections, "mono", sequences)
     jitter = depth_second_difference(tracks)
-    return "lidar" if np.isfinite(jitter) and jitter < LIDAR_SECOND_DIFF else "mono"
+    if not np.isfinite(jitter):
+        return None
+    return "lidar" if jitter < LIDAR_SECOND_DIFF else "mono"
+
+
+def choose_link(detections: str | Path, sequences: Sequence[int] | None = None) -> str:
+    """``"lidar"`` or ``"mono"`` gates for a folder (:func:`detector_grade`; ``"mono"``, the wider
+    gates, when the jitter cannot be measured)."""
+    return detector_grade(detections, sequences) or "mono"
 
 
 def depth_argument(z: FloatArray, det: BoolArray) -> FloatArray:

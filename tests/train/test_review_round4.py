@@ -122,3 +122,27 @@ def test_ap_warns_about_a_file_without_cars_and_names_a_ground_truth_without_lab
     shutil.copy(POINTRCNN / "0006.txt", d / "0006.txt")
     assert main(["ap", "--detections", str(d), "--gt", str(empty), "--sequences", "6"]) == 2
     assert "holds no labels: neither a KITTI tracking root" in capsys.readouterr().err
+
+
+def test_no_grade_warning_without_tracks_and_a_warning_for_yaw_out_of_range(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    """A whitespace-only file drew a detector-grade warning (nothing to measure); rotation_y outside
+    [-pi, pi] passed without a word (unchanged rows keep it)."""
+    d = tmp_path / "dets"
+    d.mkdir()
+    (d / "0006.txt").write_text("  \n\n")
+    argv = ["smooth", "--detections", str(d), "--agent", "rts-cv-tuned", "--scenario", "kitti-mono"]
+    with caplog.at_level("WARNING"):
+        assert main([*argv, "--frame", "camera", "--out", str(tmp_path / "o1")]) == 0
+    assert "look like" not in caplog.text and "no Car detections" in caplog.text
+    rows = []
+    for line in (POINTRCNN / "0006.txt").read_text().splitlines(keepends=True):
+        f = line.split(" ")
+        f[16] = f"{float(f[16]) + 100:.6f}"
+        rows.append(" ".join(f))
+    (d / "0006.txt").write_text("".join(rows))
+    caplog.clear()
+    with caplog.at_level("WARNING"):
+        assert main([*argv, "--frame", "camera", "--out", str(tmp_path / "o2")]) == 0
+    assert "with rotation_y outside [-pi, pi] (first: line 1" in caplog.text
