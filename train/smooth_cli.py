@@ -169,7 +169,7 @@ def run_smooth(ns: argparse.Namespace) -> int:
         link_name = files_grade or "mono"
         logger.info("--link auto: %s gates (from the files' depth jitter)", link_name)
     if self_fit_mode(ns):
-        return _smooth_self_fit(ns, engine, link_name)
+        return _smooth_self_fit(ns, engine, link_name, files_grade)
     if ns.fit is not None:
         raise ValueError(f"smooth: --fit has no effect with --agent {ns.agent}; drop it (or drop --agent)")
     refuse_without_effect(ns)
@@ -336,7 +336,9 @@ def self_fit_mode(ns: argparse.Namespace) -> bool:
     return ns.agent is None and ((ns.scenario is None and ns.weights is None) or ns.fit is not None)
 
 
-def _smooth_self_fit(ns: argparse.Namespace, engine: bool, link_name: str) -> int:
+def _smooth_self_fit(
+    ns: argparse.Namespace, engine: bool, link_name: str, files_grade: str | None = None
+) -> int:
     """``smooth`` with a self-fit: fitted on the input files (one progress line with the fitted
     noise), or read from ``--fit RUN`` and checked against the files' fingerprint."""
     from agents.selffit import SelfFitAgent, check_fingerprint, link_directory, read_fit, self_fit_files
@@ -360,6 +362,13 @@ def _smooth_self_fit(ns: argparse.Namespace, engine: bool, link_name: str) -> in
         fit = read_fit(ns.fit)
         tracks, scores = link_directory(ns.detections, link_name, ns.sequences)
         warnings = check_fingerprint(fit, tracks, scores)
+        fitted_on = fit.info.get("link")  # the gates (detector grade) of the files it was fitted on
+        if fitted_on in GRADE_WORDS and files_grade in GRADE_WORDS and fitted_on != files_grade:
+            warnings.append(
+                f"it was fitted on files of {GRADE_WORDS[fitted_on]}, but these look like "
+                f"{GRADE_WORDS[files_grade]}: another detector's noise can make them worse than raw; fit "
+                "these files (drop --fit)"
+            )
         for w in warnings:
             logger.warning("--fit %s: %s", ns.fit, w)
         logger.info("using the self-fit of %s: %s", ns.fit, fit.summary())

@@ -146,3 +146,21 @@ def test_no_grade_warning_without_tracks_and_a_warning_for_yaw_out_of_range(
     with caplog.at_level("WARNING"):
         assert main([*argv, "--frame", "camera", "--out", str(tmp_path / "o2")]) == 0
     assert "with rotation_y outside [-pi, pi] (first: line 1" in caplog.text
+
+
+def test_a_stored_fit_of_another_grade_of_detector_is_warned_about(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    """``smooth --fit RUN`` with a fit made on LiDAR files, on simulated monocular files: no word
+    (the fingerprint's depth bins had too few frames to compare)."""
+    lidar = tmp_path / "lidar"
+    lidar.mkdir()
+    shutil.copy(POINTRCNN / "0008.txt", lidar / "0008.txt")
+    assert main(["fit", "--detections", str(lidar), "--out", str(tmp_path / "fit"), "-q"]) == 0
+    mono = tmp_path / "mono"
+    assert main(["detect", "--out", str(mono), "--sequences", "6", "--track-ids", "-q"]) == 0
+    caplog.clear()
+    with caplog.at_level("WARNING"):
+        argv = ["smooth", "--detections", str(mono), "--fit", str(tmp_path / "fit")]
+        assert main([*argv, "--out", str(tmp_path / "o")]) == 0
+    assert "it was fitted on files of a LiDAR-grade detector" in caplog.text
