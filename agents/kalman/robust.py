@@ -144,6 +144,8 @@ def axis_filter(
     mult = np.ones((n, t))
     p_tail = np.full(n, tail.prob if tail is not None else 0.0)
     loglik = np.zeros((n, POSE_DIM))
+    h0 = np.zeros((n, POSE_DIM, s))  # the measurement row: position 1 (and the AR(1) loading, per frame)
+    h0[..., 0] = 1.0
     for k in range(t):
         zk, vk = z[:, k], valid[:, k]
         xp = np.einsum("aij,naj->nai", F, x)
@@ -151,10 +153,10 @@ def axis_filter(
             xp[:, YAW, 0] = wrap_angle(xp[:, YAW, 0])
         Pp = F @ P @ FT + Q
         keep = ~started
-        xp = np.where(keep[..., None], x, xp)
-        Pp = np.where(keep[..., None, None], P, Pp)
-        h = np.zeros((n, POSE_DIM, s))
-        h[..., 0] = 1.0
+        if keep.any():  # (all started: the where would return xp, Pp themselves)
+            xp = np.where(keep[..., None], x, xp)
+            Pp = np.where(keep[..., None, None], P, Pp)
+        h = h0.copy()
         if plain is not None:
             sig = plain.r_std + plain.r_depth * np.maximum(xp[:, Z, 0], 0.0)[:, None]
             rk = sig**2
@@ -206,8 +208,11 @@ def axis_filter(
             xn[:, YAW, 0] = wrap_angle(xn[:, YAW, 0])
         Pn = Pp - K[..., :, None] * hP[..., None, :]
         Pn = 0.5 * (Pn + np.swapaxes(Pn, -1, -2))
-        x = np.where(upd[..., None], xn, xp)
-        P = np.where(upd[..., None, None], Pn, Pp)
+        if upd.all():  # (every axis updated: the where would return xn, Pn themselves)
+            x, P = xn, Pn
+        else:
+            x = np.where(upd[..., None], xn, xp)
+            P = np.where(upd[..., None, None], Pn, Pp)
         init = vk & ~started
         if init.any():
             xi = np.zeros((n, POSE_DIM, s))
@@ -252,8 +257,9 @@ def axis_filter(
         if wrap_yaw:
             dx[:, YAW, 0] = wrap_angle(dx[:, YAW, 0])
         xk = xs_f[k] + np.einsum("naji,naj->nai", Gt, dx)
-        back = np.einsum("aij,naj->nai", Finv, xsm[k + 1])
-        xk = np.where(st_f[k][..., None], xk, back)
+        if not st_f[k].all():  # before a track's start: the motion model run backwards
+            back = np.einsum("aij,naj->nai", Finv, xsm[k + 1])
+            xk = np.where(st_f[k][..., None], xk, back)
         if wrap_yaw:
             xk[:, YAW, 0] = wrap_angle(xk[:, YAW, 0])
         xsm[k] = xk
