@@ -50,6 +50,11 @@ def check_scenario(meta: dict[str, Any], scenario: str | None, path: Path) -> No
         )
 
 
+#: The window T every shipped EDLKF network was trained on (the paper's; ``kalpose train``'s default,
+#: docs/training.md), for shipped checkpoints written before ``training.window`` was recorded.
+SHIPPED_WINDOW = 20
+
+
 def _load(role: str, scenario: str | None, checkpoint: str | Path | None, train_seed: int = 0) -> EDLKF:
     path = role_path(role, scenario, checkpoint, train_seed)
     model, meta = load_edlkf(path)
@@ -75,6 +80,8 @@ def _with_seeds(
     agent.train_seeds = [] if checkpoint is not None else shipped_seeds(scenario, roles)
     # the window T the networks were trained on: kalpose smooth / compare refuse another --window
     window = next((w for w in (getattr(m, "trained_window", None) for m in models) if w), None)
+    if window is None and checkpoint is None and models:  # shipped weights older than the record
+        window = SHIPPED_WINDOW
     setattr(agent, "trained_window", window)  # noqa: B010
     agent.cost_paths = [role_path(r, scenario, checkpoint, seed) for r in roles]
     return agent

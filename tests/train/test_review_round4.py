@@ -164,3 +164,17 @@ def test_a_stored_fit_of_another_grade_of_detector_is_warned_about(
         argv = ["smooth", "--detections", str(mono), "--fit", str(tmp_path / "fit")]
         assert main([*argv, "--out", str(tmp_path / "o")]) == 0
     assert "it was fitted on files of a LiDAR-grade detector" in caplog.text
+
+
+def test_shipped_networks_refuse_a_window_they_were_not_trained_on(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """``smooth --agent deepkalpose --window 5`` ran the shipped networks on 5-frame windows without a
+    word: their checkpoints predate the recorded T, and every shipped one was trained on T = 20."""
+    assert make_agent("deepkalpose", scenario="kitti-mono", frame="camera").trained_window == 20
+    d = tmp_path / "dets"
+    d.mkdir()
+    shutil.copy(POINTRCNN / "0006.txt", d / "0006.txt")
+    argv = ["smooth", "--detections", str(d), "--agent", "deepkalpose", "--scenario", "kitti-pointrcnn"]
+    assert main([*argv, "--window", "5", "--out", str(tmp_path / "o")]) == 2
+    assert "was trained on windows of T = 20 frames, but --window is 5" in capsys.readouterr().err
