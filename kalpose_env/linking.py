@@ -191,19 +191,19 @@ def _gate_d(gate_m: float, gate_rel: float, widen: float, c: Vec3, z: Vec3) -> f
     return math.sqrt(dx * dx + dy * dy + dz * dz)
 
 
-def _ab_step(s: LinkSettings, q: _Piece, d: float, z: Vec3) -> None:
-    """The α-β update of piece ``q`` (centre ``c``, velocity ``v``) by detection ``z``, ``d`` frames
-    after the last one, in Python floats (a track's second detection sets the velocity directly):
-    ``c⁻ = c + d v``, ``c = c⁻ + α (z − c⁻)``, ``v = v + (β / d) (z − c⁻)``."""
-    if q.hits == 1:
-        q.v = ((z[0] - q.c[0]) / d, (z[1] - q.c[1]) / d, (z[2] - q.c[2]) / d)
-        q.c = z
-        return
+def _ab_step(s: LinkSettings, c: Vec3, v: Vec3, hits: int, d: float, z: Vec3) -> tuple[Vec3, Vec3]:
+    """The α-β update of centre ``c`` and velocity ``v`` (``hits`` detections so far) by detection
+    ``z``, ``d`` frames after the last one, in Python floats (a track's second detection sets the
+    velocity directly): ``c⁻ = c + d v``, ``c = c⁻ + α (z − c⁻)``, ``v = v + (β / d) (z − c⁻)``."""
+    if hits == 1:
+        return z, ((z[0] - c[0]) / d, (z[1] - c[1]) / d, (z[2] - c[2]) / d)
     a, b = s.alpha, s.beta / d
-    pred = (q.c[0] + d * q.v[0], q.c[1] + d * q.v[1], q.c[2] + d * q.v[2])
+    pred = (c[0] + d * v[0], c[1] + d * v[1], c[2] + d * v[2])
     inn = (z[0] - pred[0], z[1] - pred[1], z[2] - pred[2])
-    q.c = (pred[0] + a * inn[0], pred[1] + a * inn[1], pred[2] + a * inn[2])
-    q.v = (q.v[0] + b * inn[0], q.v[1] + b * inn[1], q.v[2] + b * inn[2])
+    return (
+        (pred[0] + a * inn[0], pred[1] + a * inn[1], pred[2] + a * inn[2]),
+        (v[0] + b * inn[0], v[1] + b * inn[1], v[2] + b * inn[2]),
+    )
 
 
 def associate(
@@ -244,9 +244,8 @@ def associate(
                     continue
                 matched_det[c] = True
                 ids[group[c]] = t_id[r]
-                q = _Piece([], t_c[r], t_v[r], t_last[r], t_c[r], t_hits[r])
-                _ab_step(s, q, float(dt[r]), (zs[c][0], zs[c][1], zs[c][2]))
-                t_c[r], t_v[r] = q.c, q.v
+                zc: Vec3 = (zs[c][0], zs[c][1], zs[c][2])
+                t_c[r], t_v[r] = _ab_step(s, t_c[r], t_v[r], t_hits[r], float(dt[r]), zc)
                 t_last[r] = fr
                 t_hits[r] += 1
         for c in np.flatnonzero(~matched_det).tolist():
@@ -313,7 +312,7 @@ def _gate_pieces(obj: KittiObjects, rows: IntArray, s: LinkSettings) -> list[_Pi
         if restart:  # the prediction was off (a velocity from noisy detections): restart the filter
             best.c, best.v, best.hits = z, zero, 1
         else:
-            _ab_step(s, best, float(fr - best.last), z)
+            best.c, best.v = _ab_step(s, best.c, best.v, best.hits, float(fr - best.last), z)
             best.hits += 1
         best.rows.append(r)
         best.last = fr

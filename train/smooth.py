@@ -94,6 +94,7 @@ from agents.base import Agent
 from agents.frame import WorldFrameAgent
 from kalpose_env.atomic import staged_folder
 from kalpose_env.detection_files import ResultFile, read_result_file, sequence_files, write_text
+from kalpose_env.ego import poses_to_world
 from kalpose_env.geometry import Z
 from kalpose_env.kitti import KittiFormatError, parse_ego_poses
 from kalpose_env.linking import LinkedTrack, link_tracks_stats
@@ -256,8 +257,7 @@ def ego_motion_ratio(tracks: Sequence[LinkedTrack], T_world_cam: FloatArray) -> 
         if not ok.any():
             continue
         p = t.meas[:, :3]
-        T = T_world_cam[t.frames]
-        w = np.einsum("nij,nj->ni", T[:, :3, :3], p) + T[:, :3, 3]
+        w = poses_to_world(t.meas, T_world_cam[t.frames])[:, :3]
         for a, out in ((p, cam), (w, world)):
             out.append(np.linalg.norm(a[2 * k :] - 2 * a[k:-k] + a[: -2 * k], axis=1)[ok])
     if not cam:

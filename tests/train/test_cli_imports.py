@@ -19,10 +19,16 @@ HEAVY = ("torch", "stable_baselines3", "torchrl")
 
 
 def _imports_after(argv: list[str]) -> dict[str, object]:
+    """``main(argv)`` in a fresh interpreter: its exit status (``--help``: argparse's) and which of
+    :data:`HEAVY` it imported."""
     code = (
-        "import json, sys\n"
+        "import contextlib, io, json, sys\n"
         "from train.cli import main\n"
-        f"rc = main({argv!r})\n"
+        "try:\n"
+        "    with contextlib.redirect_stdout(io.StringIO()):\n"
+        f"        rc = main({argv!r})\n"
+        "except SystemExit as e:\n"
+        "    rc = e.code\n"
         f"print(json.dumps({{'rc': rc, **{{m: m in sys.modules for m in {HEAVY!r}}}}}))\n"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=False)
@@ -52,18 +58,7 @@ TORCH_FREE = (
 
 @pytest.mark.parametrize("argv", [["--help"], *([c, "--help"] for c in TORCH_FREE)], ids=lambda a: a[0])
 def test_help_imports_no_torch(argv: list[str]) -> None:
-    code = (
-        "import json, sys\n"
-        "from train.cli import main\n"
-        "try:\n"
-        f"    main({argv!r})\n"
-        "except SystemExit:\n"
-        "    pass\n"
-        f"print(json.dumps({{m: m in sys.modules for m in {HEAVY!r}}}))\n"
-    )
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=False)
-    assert out.returncode == 0, out.stderr
-    assert json.loads(out.stdout.strip().splitlines()[-1]) == dict.fromkeys(HEAVY, False)
+    assert _imports_after(argv) == {"rc": 0, **dict.fromkeys(HEAVY, False)}
 
 
 def test_a_model_based_smooth_imports_no_torch(tmp_path: Path) -> None:
