@@ -157,12 +157,15 @@ def read_result_file(path: str | Path, types: Sequence[str] | None = (CAR,)) -> 
     ]
     if len(index) != len(objects):  # parse_kitti_file reads the same lines; guard the invariant
         raise KittiFormatError(f"{p}: {len(index)} lines of {types} but {len(objects)} rows parsed")
-    outside = np.abs(objects.pose[:, YAW]) > np.pi + 1e-6
-    if outside.any():  # KITTI's rotation_y is in [-pi, pi]; smoothed rows are written wrapped
+    # KITTI's rotation_y is in [-pi, pi]; detectors overshoot it a little (PointRCNN: up to 3.29),
+    # which reads fine as an angle, but beyond 2 pi the column is likely not radians in that range
+    outside = np.abs(objects.pose[:, YAW]) > 2.0 * np.pi
+    if outside.any():
         first = int(np.flatnonzero(outside)[0])
         logger.warning(
-            "%s: %d row(s) with rotation_y outside [-pi, pi] (first: line %d, %.4g): read as angles; "
-            "smoothed rows are written wrapped, rows left unchanged keep their value",
+            "%s: %d row(s) with |rotation_y| > 2 pi (first: line %d, %.4g; KITTI's is radians in "
+            "[-pi, pi], degrees?): read as angles; smoothed rows are written wrapped, rows left "
+            "unchanged keep their value",
             p,
             int(outside.sum()),
             index[first] + 1,

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from agents import make_agent
+from kalpose_env.detection_files import read_result_file
 from kalpose_env.paths import data_path
 from kalpose_env.windows import build_windows
 from train.cli import main
@@ -127,8 +128,8 @@ def test_ap_warns_about_a_file_without_cars_and_names_a_ground_truth_without_lab
 def test_no_grade_warning_without_tracks_and_a_warning_for_yaw_out_of_range(
     tmp_path: Path, caplog: pytest.LogCaptureFixture
 ) -> None:
-    """A whitespace-only file drew a detector-grade warning (nothing to measure); rotation_y outside
-    [-pi, pi] passed without a word (unchanged rows keep it)."""
+    """A whitespace-only file drew a detector-grade warning (nothing to measure); rotation_y of +100
+    passed without a word (unchanged rows keep it)."""
     d = tmp_path / "dets"
     d.mkdir()
     (d / "0006.txt").write_text("  \n\n")
@@ -145,7 +146,12 @@ def test_no_grade_warning_without_tracks_and_a_warning_for_yaw_out_of_range(
     caplog.clear()
     with caplog.at_level("WARNING"):
         assert main([*argv, "--frame", "camera", "--out", str(tmp_path / "o2")]) == 0
-    assert "with rotation_y outside [-pi, pi] (first: line 1" in caplog.text
+    assert "with |rotation_y| > 2 pi (first: line 1" in caplog.text
+    caplog.clear()  # the repository's own PointRCNN files overshoot pi a little: no warning
+    with caplog.at_level("WARNING"):
+        for f in sorted(POINTRCNN.glob("0*.txt")):
+            read_result_file(f)
+    assert "rotation_y" not in caplog.text
 
 
 def test_a_stored_fit_of_another_grade_of_detector_is_warned_about(
